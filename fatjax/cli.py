@@ -1,0 +1,54 @@
+"""The `fatjax` command line. Each subcommand lives in fatjax/commands/<name>.py and
+provides `add_parser(subparsers)` and `run(args) -> int`.
+
+Errors in the user's input print one line `fatjax: error: ...` and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from fatjax.config import ConfigError
+
+SUBCOMMANDS = ["simulate"]
+
+
+class UsageError(Exception):
+    """Bad command-line input other than a config error; exits 2 with one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def make_parser(prog: str = "fatjax", subcommands: Sequence[str] = SUBCOMMANDS) -> argparse.ArgumentParser:
+    parser = _Parser(prog=prog, description="Differentiable simulation of FAT adaptive impedance control.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name in subcommands:
+        importlib.import_module(f"fatjax.commands.{name}").add_parser(sub)
+    return parser
+
+
+def run_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, UsageError) as err:
+        sys.stderr.write(f"{parser.prog}: error: {err}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{parser.prog}: interrupted\n")
+        return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main(make_parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

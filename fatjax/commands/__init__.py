@@ -1,0 +1,1 @@
+"""Subcommands of the `fatjax` command line (one module each)."""

@@ -1,0 +1,85 @@
+"""The electrically driven arm in contact with the wall: eqs 1, 2, 44 and the payload window.
+
+State x = (q, q', I), each (n,). The payload adds `mass` kg to the last link on the
+step-index window [round(t_on/dt), round(t_off/dt)), so switches fall on step
+boundaries and no RK4 step straddles a jump (SPEC 1).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from fatjax import arm, contact, motor
+from fatjax.arm import ArmParams
+from fatjax.contact import WallParams
+from fatjax.controllers.base import Measurement
+from fatjax.motor import MotorParams
+
+
+class PayloadParams(NamedTuple):
+    """mass: () kg added to the last link; t_on, t_off: () s."""
+
+    mass: Array
+    t_on: Array
+    t_off: Array
+
+
+class PlantParams(NamedTuple):
+    arm: ArmParams
+    motor: MotorParams
+    wall: WallParams
+    payload: PayloadParams
+
+
+class PlantState(NamedTuple):
+    """q (rad), qd (rad/s), current (A), each (n,)."""
+
+    q: Array
+    qd: Array
+    current: Array
+
+
+def payload_steps(p: PayloadParams, dt: float) -> tuple[Array, Array]:
+    """First and one-past-last step index of the payload window."""
+    return jnp.round(p.t_on / dt), jnp.round(p.t_off / dt)
+
+
+def link_masses(p: PlantParams, payload_on: Array) -> Array:
+    """(n,) kg: the last link carries the payload while payload_on."""
+    extra = jnp.where(payload_on, p.payload.mass, 0.0)
+    return jnp.concatenate([p.arm.link_masses[:-1], p.arm.link_masses[-1:] + extra])
+
+
+def measure(p: PlantParams, x: PlantState) -> Measurement:
+    """Ideal sensors: joint and task positions and velocities, motor currents, wall force."""
+    h = arm.forward_kinematics(p.arm.link_lengths, x.q)
+    hd = arm.jacobian(p.arm.link_lengths, x.q) @ x.qd
+    return Measurement(x.q, x.qd, x.current, h, hd, contact.wall_force(p.wall, h))
+
+
+def derivative(p: PlantParams, x: PlantState, voltage: Array, payload_on: Array, meas: Measurement) -> tuple[PlantState, Array]:
+    """x' for motor voltages `voltage` (n,) V; also returns h'' (n,) for diagnostics."""
+    jac = arm.jacobian(p.arm.link_lengths, x.q)
+    m = link_masses(p, payload_on)
+    d = arm.mass_matrix(p.arm, x.q, m)
+    tau = motor.torque(p.motor, x.current) - jac.T @ meas.force
+    qdd = arm.small_solve(d, tau - arm.bias_forces(p.arm, x.q, x.qd, m))
+    i_dot = motor.current_rate(p.motor, x.current, x.qd, voltage)
+    hdd = jac @ qdd + arm.jacobian_dot_qdot(p.arm.link_lengths, x.q, x.qd)
+    return PlantState(x.qd, qdd, i_dot), hdd
+
+
+def lumped_uncertainty(p: PlantParams, x: PlantState, hdd: Array) -> Array:
+    """The true Xi of eq 9, Xi = h'' - J^-T H I, shape (n,) m/s^2 (for plots and diagnostics)."""
+    jac = arm.jacobian(p.arm.link_lengths, x.q)
+    return hdd - arm.small_solve(jac.T, motor.torque(p.motor, x.current))
+
+
+def initial_state(p: PlantParams, start: Array) -> PlantState:
+    """At rest at the task point `start` (elbow up, q2 > 0), currents zero (SPEC 1)."""
+    q = arm.inverse_kinematics_2link(p.arm.link_lengths, start)
+    zero = jnp.zeros_like(q)
+    return PlantState(q, zero, zero)

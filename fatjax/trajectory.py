@@ -1,0 +1,87 @@
+"""Desired task-space trajectories h_d(t) with their first three time derivatives (SPEC 2).
+
+Kinds (static): "circle" (the paper's), "square" (ours: quintic time scaling per side),
+"hold" (a constant set point at `center`, used to check steady contact forces).
+Positions in m, time in s.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+KINDS = ("circle", "square", "hold")
+
+
+class TrajectoryParams(NamedTuple):
+    """start: (2,) initial end-effector point of the robot (m); center: (2,) m;
+    radius: () m; period: () s; corners: (c, 2) m; side_time: () s per square side."""
+
+    start: Array
+    center: Array
+    radius: Array
+    period: Array
+    corners: Array
+    side_time: Array
+
+
+class Desired(NamedTuple):
+    """h_d and its derivatives, each (..., 2): m, m/s, m/s^2, m/s^3."""
+
+    pos: Array
+    vel: Array
+    acc: Array
+    jerk: Array
+
+
+def _circle(p: TrajectoryParams, t: Array) -> Desired:
+    w = 2.0 * jnp.pi / p.period
+    s, c = jnp.sin(w * t)[..., None], jnp.cos(w * t)[..., None]
+    r = p.radius
+    return Desired(
+        pos=p.center + r * jnp.concatenate([s, -c], -1),
+        vel=r * w * jnp.concatenate([c, s], -1),
+        acc=r * w**2 * jnp.concatenate([-s, c], -1),
+        jerk=r * w**3 * jnp.concatenate([-c, -s], -1),
+    )
+
+
+def _square(p: TrajectoryParams, t: Array) -> Desired:
+    corners = p.corners
+    n_sides = corners.shape[0]
+    ts = p.side_time
+    seg = jnp.clip(jnp.floor(t / ts), 0, n_sides - 1).astype(jnp.int32)
+    tau = jnp.clip(t / ts - seg, 0.0, 1.0)
+    moving = (t < n_sides * ts)[..., None]
+    start = corners[seg]
+    delta = corners[(seg + 1) % n_sides] - start
+    # s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5: rest-to-rest with zero end accelerations.
+    s = tau**3 * (10.0 + tau * (-15.0 + 6.0 * tau))
+    s1 = 30.0 * tau**2 * (1.0 - tau) ** 2
+    s2 = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau)
+    s3 = 60.0 - 360.0 * tau + 360.0 * tau**2
+    return Desired(
+        pos=start + delta * s[..., None],
+        vel=jnp.where(moving, delta * (s1 / ts)[..., None], 0.0),
+        acc=jnp.where(moving, delta * (s2 / ts**2)[..., None], 0.0),
+        jerk=jnp.where(moving, delta * (s3 / ts**3)[..., None], 0.0),
+    )
+
+
+def _hold(p: TrajectoryParams, t: Array) -> Desired:
+    pos = jnp.broadcast_to(p.center, t.shape + (2,))
+    zero = jnp.zeros_like(pos)
+    return Desired(pos, zero, zero, zero)
+
+
+def desired(p: TrajectoryParams, kind: str, t: Array) -> Desired:
+    """Evaluate the desired trajectory of static `kind` at times t (any shape)."""
+    if kind == "circle":
+        return _circle(p, t)
+    if kind == "square":
+        return _square(p, t)
+    if kind == "hold":
+        return _hold(p, t)
+    raise ValueError(f"trajectory.kind: unknown kind {kind!r}; expected one of {KINDS}")

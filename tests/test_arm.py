@@ -1,0 +1,78 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fatjax import arm
+from fatjax.arm import ArmParams
+from fatjax.integrator import rk4
+
+
+def params(masses=(0.5, 0.7), gravity=9.81):
+    return ArmParams(
+        jnp.array([0.75, 0.6]), jnp.array([0.375, 0.28]), jnp.array(masses), jnp.array([0.0234, 0.031]), jnp.array(gravity)
+    )
+
+
+def test_generic_model_equals_eq43():
+    p = params()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q, qd = jnp.array(rng.normal(size=2)), jnp.array(rng.normal(size=2) * 2)
+        np.testing.assert_allclose(arm.mass_matrix(p, q), arm.mass_matrix_generic(p, q), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(arm.bias_forces(p, q, qd), arm.bias_forces_generic(p, q, qd), rtol=0, atol=1e-12)
+
+
+def test_jacobians_match_autodiff():
+    p = params()
+    q, qd = jnp.array([0.3, 1.1]), jnp.array([0.7, -1.3])
+    jac = jax.jacfwd(lambda qq: arm.forward_kinematics(p.link_lengths, qq))(q)
+    np.testing.assert_allclose(arm.jacobian(p.link_lengths, q), jac, atol=1e-14)
+    jdot = jax.jvp(lambda qq: arm.jacobian(p.link_lengths, qq) @ qd, (q,), (qd,))[1]
+    np.testing.assert_allclose(arm.jacobian_dot_qdot(p.link_lengths, q, qd), jdot, atol=1e-14)
+
+
+def test_inverse_kinematics_spec_start():
+    q = arm.inverse_kinematics_2link(jnp.array([0.75, 0.75]), jnp.array([0.8, 0.75]))
+    np.testing.assert_allclose(q, [0.00222, 1.50185], atol=5e-6)
+    np.testing.assert_allclose(arm.forward_kinematics(jnp.array([0.75, 0.75]), q), [0.8, 0.75], atol=1e-14)
+
+
+def _free_field(p):
+    def f(y, _):
+        q, qd = y[:2], y[2:]
+        qdd = arm.small_solve(arm.mass_matrix(p, q), -arm.bias_forces(p, q, qd))
+        return jnp.concatenate([qd, qdd]), None
+
+    return f
+
+
+def test_bare_mechanism_conserves_kinetic_energy():
+    """No torque, no gravity, no wall: q'^T D q' / 2 is a constant of motion."""
+    p = params(gravity=0.0)
+    f = _free_field(p)
+    y = jnp.array([0.2, 0.9, 1.5, -2.0])
+    e0 = arm.kinetic_energy(p, y[:2], y[2:])
+    step = jax.jit(lambda y: jax.lax.fori_loop(0, 1000, lambda _, y: rk4(f, y, (None, None, None), 1e-3)[0], y))
+    energies = []
+    for _ in range(5):  # 5 s of coupled, fast motion
+        y = step(y)
+        energies.append(arm.kinetic_energy(p, y[:2], y[2:]))
+    drift = np.max(np.abs(np.array(energies) - e0)) / e0
+    assert drift < 1e-8, drift
+    # and the motion is not trivial: the elbow really moved
+    assert abs(float(y[1]) - 0.9) > 0.5
+
+
+def test_total_energy_with_gravity():
+    p = params()
+    f = _free_field(p)
+    y = jnp.array([0.2, 0.9, 0.0, 0.0])
+
+    def energy(y):
+        return arm.kinetic_energy(p, y[:2], y[2:]) + arm.potential_energy(p, y[:2])
+
+    e0 = energy(y)
+    y = jax.jit(lambda y: jax.lax.fori_loop(0, 3000, lambda _, y: rk4(f, y, (None, None, None), 1e-3)[0], y))(y)
+    assert abs(float(energy(y) - e0)) < 1e-7
+    # gravity did work: the arm fell and swings
+    assert float(arm.kinetic_energy(p, y[:2], y[2:])) > 0.1

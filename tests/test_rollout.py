@@ -1,0 +1,85 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fatjax import build, load_config, rollout
+from fatjax.rollout import _rollout
+
+
+def _metrics_close(a, b, rtol):
+    for name in a._fields:
+        np.testing.assert_allclose(np.asarray(getattr(a, name), float), np.asarray(getattr(b, name), float), rtol=rtol, err_msg=name)
+
+
+def test_jit_equals_eager(short_cfg):
+    cfg = short_cfg(**{"simulation.duration": 0.002})
+    for kind in ("proposed", "standard"):
+        params, static = build(cfg.with_values({"controller.kind": kind}), save_every=0)
+        jitted = rollout(params, static)
+        with jax.disable_jit():
+            eager = _rollout(params, static)
+        _metrics_close(jitted.metrics, eager.metrics, 1e-12)
+        np.testing.assert_allclose(jitted.final_state, eager.final_state, rtol=1e-12, atol=1e-14)
+
+
+def test_second_call_does_not_recompile(short_cfg):
+    params, static = build(short_cfg(), save_every=0)
+    rollout(params, static)
+    size = rollout._cache_size()
+    gains = params.controller.gains._replace(Kp=params.controller.gains.Kp * 1.1)
+    params2 = params._replace(controller=params.controller._replace(gains=gains))
+    out = rollout(params2, static)
+    jax.block_until_ready(out)
+    assert rollout._cache_size() == size
+
+
+def test_recording_does_not_change_the_result(short_cfg):
+    params, static = build(short_cfg(), save_every=0)
+    quiet = rollout(params, static)
+    rec = rollout(params, static.__class__(**{**static.__dict__, "save_every": 10}))
+    _metrics_close(quiet.metrics, rec.metrics, 1e-13)
+    assert rec.trajectory.t.shape == (static.n_steps // 10,)
+    np.testing.assert_allclose(rec.trajectory.t[1] - rec.trajectory.t[0], 10 * static.dt)
+
+
+def test_divergence_is_flagged_without_nan(short_cfg):
+    params, static = build(short_cfg(**{"simulation.duration": 0.05}), save_every=10)
+    # A negative current-loop gain makes (Kc + R)/L < 0: the currents grow at ~ 2e4 1/s.
+    gains = params.controller.gains._replace(Kc=jnp.array([-600.0, -600.0]))
+    bad = params._replace(controller=params.controller._replace(gains=gains))
+    res = rollout(bad, static)
+    m = res.metrics
+    assert bool(m.diverged)
+    assert 0.0 < float(m.divergence_time) < 0.05
+    for name in m._fields:
+        if name not in ("first_contact_time", "divergence_time"):
+            assert np.isfinite(float(getattr(m, name))), name
+    assert np.all(np.isfinite(res.final_state))
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in res.trajectory)
+    # and the gradient through a diverged rollout is finite too (double where)
+    g = jax.grad(lambda kc: rollout(bad._replace(controller=bad.controller._replace(gains=gains._replace(Kc=kc))), static).metrics.mse_task)(gains.Kc)
+    assert np.all(np.isfinite(g))
+
+
+def test_healthy_rollout_is_not_flagged(short_cfg):
+    params, static = build(short_cfg(), save_every=0)
+    m = rollout(params, static).metrics
+    assert not bool(m.diverged)
+    assert np.isinf(float(m.divergence_time))
+
+
+def test_vmap_equals_loop(short_cfg):
+    params, static = build(short_cfg(), save_every=0)
+    kps = jnp.array([[900.0, 900.0], [1200.0, 1200.0], [1500.0, 1400.0]])
+    masses = jnp.array([0.0, 2.0, 4.0])
+
+    def with_(p, kp, mass):
+        c = p.controller._replace(gains=p.controller.gains._replace(Kp=kp))
+        pl = p.plant._replace(payload=p.plant.payload._replace(mass=mass, t_on=jnp.array(0.05), t_off=jnp.array(0.15)))
+        return p._replace(controller=c, plant=pl)
+
+    batched = jax.vmap(lambda kp, m: rollout(with_(params, kp, m), static).metrics)(kps, masses)
+    for i in range(3):
+        single = rollout(with_(params, kps[i], masses[i]), static).metrics
+        for name in single._fields:
+            np.testing.assert_allclose(np.asarray(getattr(batched, name)[i], float), np.asarray(getattr(single, name), float), rtol=1e-10, err_msg=name)
