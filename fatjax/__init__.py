@@ -7,6 +7,7 @@ electrically driven robot arms (Izadbakhsh, Kheirkhahan, Khorashadizadeh, Roboti
     out = fatjax.rollout(params, static)       # the pure, jit/vmap/grad-able core
 """
 
+from fatjax.batch import simulate_batch
 from fatjax.config import Config, ConfigError, build, load_config
 from fatjax.metrics import Metrics
 from fatjax.rollout import Params, RolloutResult, Sample, Static, rollout
@@ -25,5 +26,6 @@ __all__ = [
     "load_config",
     "rollout",
     "simulate",
+    "simulate_batch",
 ]
 __version__ = "0.1.0"

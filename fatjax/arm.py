@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from fatjax.lanes import Lanes
+
 
 class ArmParams(NamedTuple):
     """Physical constants of the arm. Every leaf is an array.
@@ -52,46 +54,74 @@ def _tail_sums(xs: list[Array]) -> list[Array]:
     return _running_sum(xs[::-1])[::-1]
 
 
-def forward_kinematics(lengths: Array, q: Array) -> Array:
-    """End-effector task vector h (eq 3).
+TASK_SPACES = {2: "h = (x, y): end-effector position, m", 3: "h = (x, y, phi): position in m, orientation phi = q1 + q2 + q3 in rad"}
 
-    n = 2: h = (x, y) in m. n >= 3: h = (x, y, phi), phi = sum(q) in rad, the
+
+def check_task_space(n: int) -> None:
+    """Raise ValueError unless a square n-dimensional planar task space exists (n = 2, 3).
+
+    The paper's controllers need a square J; a planar arm's task has at most the
+    three coordinates (x, y, phi), so n >= 4 would be redundant (J not square).
+    The dynamics (mass_matrix_generic, bias_forces_generic) work for any n.
+    """
+    if n not in TASK_SPACES:
+        raise ValueError(
+            f"robot.link_lengths: {n}-link arms have no square planar task space (supported: n = 2, 3; "
+            "the planar task (x, y, phi) has at most 3 coordinates)"
+        )
+
+
+def _vec(parts: list, like: Array) -> Array:
+    """jnp.stack(parts), or a Lanes when `like` (the joint vector) is one (fatjax.lanes)."""
+    return Lanes(parts) if isinstance(like, Lanes) else jnp.stack(parts)
+
+
+def forward_kinematics(lengths: Array, q: Array) -> Array:
+    """End-effector task vector h (eq 3), shape (n,).
+
+    n = 2: h = (x, y) in m. n = 3: h = (x, y, phi), phi = q1 + q2 + q3 in rad, the
     end-effector orientation (the task space must be n-dimensional for the paper's
-    square-Jacobian controllers).
+    square-Jacobian controllers). Other n raise ValueError (check_task_space).
     """
     n = q.shape[0]
+    check_task_space(n)
     th = _running_sum([q[i] for i in range(n)])
     x = sum(lengths[i] * jnp.cos(th[i]) for i in range(n))
     y = sum(lengths[i] * jnp.sin(th[i]) for i in range(n))
     if n == 2:
-        return jnp.stack([x, y])
-    return jnp.stack([x, y, th[-1]])
+        return _vec([x, y], q)
+    return _vec([x, y, th[-1]], q)
 
 
 def jacobian(lengths: Array, q: Array) -> Array:
-    """Task Jacobian J(q) = dh/dq, shape (n, n) (eq 4; as printed in eq 43 for n = 2)."""
+    """Task Jacobian J(q) = dh/dq, shape (n, n) (eq 4; as printed in eq 43 for n = 2).
+
+    For n = 3, det J = l1 l2 sin q2: singular only where the first two links align.
+    """
     n = q.shape[0]
+    check_task_space(n)
     th = _running_sum([q[i] for i in range(n)])
     # d x_tip / d q_j sums the links from j outwards.
     sx = _tail_sums([lengths[i] * jnp.sin(th[i]) for i in range(n)])
     cx = _tail_sums([lengths[i] * jnp.cos(th[i]) for i in range(n)])
-    rows = [jnp.stack([-v for v in sx]), jnp.stack(cx)]
+    rows = [_vec([-v for v in sx], q), _vec(cx, q)]
     if n >= 3:
         rows.append(jnp.ones_like(q))
-    return jnp.stack(rows)
+    return _vec(rows, q)
 
 
 def jacobian_dot_qdot(lengths: Array, q: Array, qd: Array) -> Array:
     """J'(q, q') q', shape (n,): the velocity-product part of h'' (eq 5)."""
     n = q.shape[0]
+    check_task_space(n)
     th = _running_sum([q[i] for i in range(n)])
     thd = _running_sum([qd[i] for i in range(n)])
     # Each link contributes its centripetal term -l_i theta_i'^2 (cos, sin).
     ax = -sum(lengths[i] * jnp.cos(th[i]) * thd[i] ** 2 for i in range(n))
     ay = -sum(lengths[i] * jnp.sin(th[i]) * thd[i] ** 2 for i in range(n))
     if n == 2:
-        return jnp.stack([ax, ay])
-    return jnp.stack([ax, ay, jnp.zeros_like(ax)])
+        return _vec([ax, ay], q)
+    return _vec([ax, ay, jnp.zeros_like(ax)], q)
 
 
 def com_jacobians(p: ArmParams, q: Array) -> Array:
@@ -147,7 +177,7 @@ def mass_matrix(p: ArmParams, q: Array, masses: Array | None = None) -> Array:
         d22 = m2 * lc2**2 + i2
         d12 = d22 + m2 * l1 * lc2 * c2
         d11 = m1 * lc1**2 + i1 + m2 * (l1**2 + lc2**2 + 2.0 * l1 * lc2 * c2) + i2
-        return jnp.stack([jnp.stack([d11, d12]), jnp.stack([d12, d22])])
+        return _vec([_vec([d11, d12], q), _vec([d12, d22], q)], q)
     return mass_matrix_generic(p, q, m)
 
 
@@ -168,13 +198,13 @@ def bias_forces(p: ArmParams, q: Array, qd: Array, masses: Array | None = None) 
         m1, m2 = m[0], m[1]
         s2 = jnp.sin(q[1])
         hcor = m2 * l1 * lc2 * s2
-        cqd = jnp.stack([-2.0 * hcor * (qd[0] * qd[1] + 0.5 * qd[1] ** 2), hcor * qd[0] ** 2])
+        cq1, cq2 = -2.0 * hcor * (qd[0] * qd[1] + 0.5 * qd[1] ** 2), hcor * qd[0] ** 2
         c1, c12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
         g = p.gravity
         # eq 43 prints an extra g inside g1 (misprint, SPEC 1).
         g1 = m1 * lc1 * g * c1 + m2 * g * (lc2 * c12 + l1 * c1)
         g2 = m2 * lc2 * g * c12
-        return cqd + jnp.stack([g1, g2])
+        return _vec([cq1 + g1, cq2 + g2], q)
     return bias_forces_generic(p, q, qd, m)
 
 
@@ -183,12 +213,40 @@ def kinetic_energy(p: ArmParams, q: Array, qd: Array, masses: Array | None = Non
     return 0.5 * qd @ mass_matrix(p, q, masses) @ qd
 
 
+def matvec(a: Array, x: Array) -> Array:
+    """a @ x for a small matrix a (m, k) and x (k,), unrolled over k (static) into elementwise
+    ops: XLA:CPU fuses these into their neighbours, where a dot is a kernel of its own (SPEC 7).
+    A Lanes x (fatjax.lanes) gives a Lanes, computed entry by entry."""
+    if isinstance(x, Lanes) or isinstance(a, Lanes):
+        return Lanes(_row_dot([a[i, j] for j in range(a.shape[1])], x) for i in range(a.shape[0]))
+    acc = a[:, 0] * x[0]
+    for j in range(1, a.shape[1]):
+        acc = acc + a[:, j] * x[j]
+    return acc
+
+
+def matvec_t(a: Array, x: Array) -> Array:
+    """a^T @ x, like matvec (without forming a transposed copy of a for a Lanes x)."""
+    if isinstance(x, Lanes) or isinstance(a, Lanes):
+        return Lanes(_row_dot([a[j, i] for j in range(a.shape[0])], x) for i in range(a.shape[1]))
+    return matvec(a.T, x)
+
+
+def _row_dot(row: list[Array], x: Array) -> Array:
+    acc = row[0] * x[0]
+    for j in range(1, len(row)):
+        acc = acc + row[j] * x[j]
+    return acc
+
+
 def small_solve(a: Array, b: Array) -> Array:
-    """Solve a x = b, b of shape (n,), closed form (Cramer) for n = 2, 3 (SPEC 7)."""
+    """Solve a x = b, b of shape (n,), closed form (Cramer) for n = 2, 3 (SPEC 7); for n = 2 a
+    Lanes b gives a Lanes x."""
     n = a.shape[0]
     if n == 2:
         det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-        return jnp.stack([a[1, 1] * b[0] - a[0, 1] * b[1], a[0, 0] * b[1] - a[1, 0] * b[0]]) / det
+        x = [(a[1, 1] * b[0] - a[0, 1] * b[1]) / det, (a[0, 0] * b[1] - a[1, 0] * b[0]) / det]
+        return Lanes(x) if isinstance(b, Lanes) else jnp.stack(x)
     if n == 3:
         det = (
             a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
@@ -215,3 +273,14 @@ def inverse_kinematics_2link(lengths: Array, point: Array) -> Array:
     q2 = jnp.arccos(jnp.clip(c2, -1.0, 1.0))
     q1 = jnp.arctan2(y, x) - jnp.arctan2(l2 * jnp.sin(q2), l1 + l2 * jnp.cos(q2))
     return jnp.stack([q1, q2])
+
+
+def inverse_kinematics_3link(lengths: Array, point: Array, orientation: Array) -> Array:
+    """Joint angles (3,) placing a 3-link arm's tip at point (2,) m with orientation phi () rad.
+
+    Closed form: the wrist (tip of link 2) is point - l3 (cos phi, sin phi); links 1, 2
+    reach it elbow up (q2 > 0); q3 = phi - q1 - q2.
+    """
+    wrist = point - lengths[2] * jnp.stack([jnp.cos(orientation), jnp.sin(orientation)])
+    q12 = inverse_kinematics_2link(lengths[:2], wrist)
+    return jnp.concatenate([q12, (orientation - q12[0] - q12[1])[None]])

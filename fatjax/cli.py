@@ -13,7 +13,7 @@ from typing import Sequence
 
 from fatjax.config import ConfigError
 
-SUBCOMMANDS = ["simulate"]
+SUBCOMMANDS = ["simulate", "sweep", "scaling", "reproduce"]
 
 
 class UsageError(Exception):

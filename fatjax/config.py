@@ -81,6 +81,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "period": _f(2.0, "positive", "s"),
         "corners": Field("points", [[0.3, 0.8], [0.5, 0.8], [0.5, 1.0], [0.3, 1.0]], doc="m, square corners in order"),
         "side_time": _f(1.0, "positive", "s per square side"),
+        "orientation": _f(0.0, "", "rad, end-effector orientation phi held constant by 3-link tasks (and their start); unused for n = 2"),
     },
     "impedance": {
         "inertia": _v([0.5, 0.5], doc="Mt, kg"),
@@ -116,6 +117,19 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "basis_period": _f(2.0, "positive", "s, T_b"),
     },
 }
+
+# Defaults of the per-joint vectors when robot.link_lengths has 3 entries (configs/circle_3link.toml):
+# the paper's two links plus a light 0.3 m tool link; the orientation axis of the impedance has
+# the same natural frequency and damping ratio as the position axes (units kg m^2, N m s/rad, N m/rad).
+DEFAULTS_3LINK: dict[str, list[float]] = {
+    "robot.link_com": [0.375, 0.375, 0.15],
+    "robot.link_masses": [0.5, 0.5, 0.2],
+    "robot.link_inertias": [0.0234, 0.0234, 0.0015],
+    "impedance.inertia": [0.5, 0.5, 0.05],
+    "impedance.damping": [100.0, 100.0, 10.0],
+    "impedance.stiffness": [1500.0, 1500.0, 150.0],
+}
+SUPPORTED_LINKS = (2, 3)
 
 # Tables validated by their own modules (sweeps, tuning); kept as plain mappings here.
 FREE_TABLES: dict[str, Callable[[Mapping[str, Any]], None] | None] = {"sweep": None, "tune": None}
@@ -252,9 +266,12 @@ def validate(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
     robot_raw = raw.get("robot", {})
     lengths = robot_raw.get("link_lengths", SCHEMA["robot"]["link_lengths"].default)
     n = len(lengths) if isinstance(lengths, list) else 0
-    if n not in (2,):
+    if n not in SUPPORTED_LINKS:
         if isinstance(lengths, list) and len(lengths) > 0:
-            raise ConfigError(f"robot.link_lengths: {n}-link arms are not supported (supported: n = 2)")
+            raise ConfigError(
+                f"robot.link_lengths: {n}-link arms are not supported (supported: n = 2 with h = (x, y), "
+                "n = 3 with h = (x, y, phi); a planar task has no more coordinates)"
+            )
         raise ConfigError(f"robot.link_lengths: expected an array of link lengths, got {lengths!r}")
     tables: dict[str, Any] = {}
     for table, fields in SCHEMA.items():
@@ -263,10 +280,14 @@ def validate(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
         for key, f in fields.items():
             value = body.get(key, f.default)
             default_vec = f.kind == "vec" and key not in body
-            if default_vec and f.length in ("n", "2n"):
+            if default_vec and n == 3 and f"{table}.{key}" in DEFAULTS_3LINK:
+                value = list(DEFAULTS_3LINK[f"{table}.{key}"])
+            elif default_vec and f.length in ("n", "2n"):
                 value = _resize(f.default, n if f.length == "n" else 2 * n)
             out[key] = _check_value(f"{table}.{key}", f, value, n)
         tables[table] = MappingProxyType(out)
+    if "sweep" in raw and FREE_TABLES.get("sweep") is None:
+        import fatjax.sweep  # noqa: F401  (registers the [sweep] validator)
     for table, validator in FREE_TABLES.items():
         if table in raw:
             if validator is not None:
@@ -352,31 +373,43 @@ def desired_path(cfg: Config, samples: int = 2001) -> np.ndarray:
     from fatjax.trajectory import TrajectoryParams, desired
 
     t = cfg["trajectory"]
-    with jax.default_device(jax.devices("cpu")[0]):
-        p = TrajectoryParams(*(np.asarray(t[k], float) for k in ("start", "center", "radius", "period", "corners", "side_time")))
+    with jax.default_device(jax.local_devices(backend="cpu")[0]):
+        p = TrajectoryParams(**{k: np.asarray(t[k], float) for k in TrajectoryParams._fields})
         times = np.linspace(0.0, cfg["simulation"]["duration"], samples)
         return np.asarray(desired(p, t["kind"], times).pos)
 
 
 def _check_workspace(cfg: Config) -> None:
-    l1, l2 = cfg["robot"]["link_lengths"]
+    """The start and h_d must be reachable elbow up, |sin q2| >= simulation.singularity_margin.
+
+    n = 3: the test applies to the wrist point h - l3 (cos phi, sin phi) and links 1, 2,
+    since det J = l1 l2 sin q2 (the tool link's angle q3 never makes J singular).
+    """
+    lengths = cfg["robot"]["link_lengths"]
+    l1, l2 = lengths[0], lengths[1]
     margin = cfg["simulation"]["singularity_margin"]
     pts = [("trajectory.start", np.asarray(cfg["trajectory"]["start"])[None, :])]
     key = {"circle": "trajectory.center", "square": "trajectory.corners", "hold": "trajectory.center"}[cfg["trajectory"]["kind"]]
     pts.append((key, desired_path(cfg)))
+    wrist = ""
+    if len(lengths) == 3:
+        phi = cfg["trajectory"]["orientation"]
+        offset = lengths[2] * np.array([math.cos(phi), math.sin(phi)])
+        pts = [(name, p - offset) for name, p in pts]
+        wrist = f" (wrist point, trajectory.orientation = {phi:.3g} rad)"
     for name, p in pts:
         c2 = (np.sum(p**2, axis=1) - l1**2 - l2**2) / (2 * l1 * l2)
         if np.any(np.abs(c2) > 1.0):
             i = int(np.argmax(np.abs(c2)))
             raise ConfigError(
-                f"{name}: the path leaves the reachable workspace at ({p[i, 0]:.3g}, {p[i, 1]:.3g}) m "
+                f"{name}: the path leaves the reachable workspace at ({p[i, 0]:.3g}, {p[i, 1]:.3g}) m{wrist} "
                 f"(reach {abs(l1 - l2):.3g} to {l1 + l2:.3g} m)"
             )
         s2 = np.sqrt(1.0 - c2**2)
         if np.any(s2 < margin):
             i = int(np.argmin(s2))
             raise ConfigError(
-                f"{name}: the path comes within the singularity margin at ({p[i, 0]:.3g}, {p[i, 1]:.3g}) m "
+                f"{name}: the path comes within the singularity margin at ({p[i, 0]:.3g}, {p[i, 1]:.3g}) m{wrist} "
                 f"(|sin q2| = {s2[i]:.3g} < simulation.singularity_margin = {margin})"
             )
 

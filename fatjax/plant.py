@@ -16,6 +16,7 @@ from fatjax import arm, contact, motor
 from fatjax.arm import ArmParams
 from fatjax.contact import WallParams
 from fatjax.controllers.base import Measurement
+from fatjax.lanes import as_array
 from fatjax.motor import MotorParams
 
 
@@ -56,8 +57,8 @@ def link_masses(p: PlantParams, payload_on: Array) -> Array:
 def measure(p: PlantParams, x: PlantState) -> Measurement:
     """Ideal sensors: joint and task positions and velocities, motor currents, wall force."""
     h = arm.forward_kinematics(p.arm.link_lengths, x.q)
-    hd = arm.jacobian(p.arm.link_lengths, x.q) @ x.qd
-    return Measurement(x.q, x.qd, x.current, h, hd, contact.wall_force(p.wall, h))
+    hd = arm.matvec(arm.jacobian(p.arm.link_lengths, x.q), x.qd)
+    return Measurement(x.q, x.qd, x.current, h, hd, contact.wall_force(p.wall, as_array(h)))
 
 
 def derivative(p: PlantParams, x: PlantState, voltage: Array, payload_on: Array, meas: Measurement) -> tuple[PlantState, Array]:
@@ -65,10 +66,10 @@ def derivative(p: PlantParams, x: PlantState, voltage: Array, payload_on: Array,
     jac = arm.jacobian(p.arm.link_lengths, x.q)
     m = link_masses(p, payload_on)
     d = arm.mass_matrix(p.arm, x.q, m)
-    tau = motor.torque(p.motor, x.current) - jac.T @ meas.force
+    tau = motor.torque(p.motor, x.current) - arm.matvec_t(jac, meas.force)
     qdd = arm.small_solve(d, tau - arm.bias_forces(p.arm, x.q, x.qd, m))
     i_dot = motor.current_rate(p.motor, x.current, x.qd, voltage)
-    hdd = jac @ qdd + arm.jacobian_dot_qdot(p.arm.link_lengths, x.q, x.qd)
+    hdd = arm.matvec(jac, qdd) + arm.jacobian_dot_qdot(p.arm.link_lengths, x.q, x.qd)
     return PlantState(x.qd, qdd, i_dot), hdd
 
 
@@ -79,7 +80,16 @@ def lumped_uncertainty(p: PlantParams, x: PlantState, hdd: Array) -> Array:
 
 
 def initial_state(p: PlantParams, start: Array) -> PlantState:
-    """At rest at the task point `start` (elbow up, q2 > 0), currents zero (SPEC 1)."""
-    q = arm.inverse_kinematics_2link(p.arm.link_lengths, start)
+    """At rest at the task point `start` (elbow up, q2 > 0), currents zero (SPEC 1).
+
+    start: the initial h, (n,): (x, y) m for n = 2; (x, y, phi) (m, m, rad) for n = 3,
+    solved in closed form through the wrist point (arm.inverse_kinematics_3link).
+    """
+    n = p.arm.link_lengths.shape[0]
+    arm.check_task_space(n)
+    if n == 2:
+        q = arm.inverse_kinematics_2link(p.arm.link_lengths, start)
+    else:
+        q = arm.inverse_kinematics_3link(p.arm.link_lengths, start[:2], start[2])
     zero = jnp.zeros_like(q)
     return PlantState(q, zero, zero)

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,11 +23,15 @@ from jax.flatten_util import ravel_pytree
 
 from fatjax import plant as plant_mod
 from fatjax.basis import fourier_basis
-from fatjax.controllers import ControllerInputs, ControllerParams, Reference, make_controller
+from fatjax.controllers import ControllerInputs, ControllerParams, ControlOutput, Measurement, Reference, make_controller
+from fatjax.controllers.proposed import LinearForm
+from fatjax.controllers.proposed import linear_form as proposed_linear_form
+from fatjax.controllers.standard import linear_form as standard_linear_form
 from fatjax.integrator import INTEGRATORS
-from fatjax.metrics import Metrics, finalize, initial_peaks, integrands, update_peaks
-from fatjax.plant import PlantParams, PlantState
-from fatjax.trajectory import TrajectoryParams, desired
+from fatjax.lanes import Lanes, as_array, as_arrays, lane_sum
+from fatjax.metrics import Metrics, Peaks, finalize, initial_peaks, integrands, update_peaks
+from fatjax.plant import PlantParams
+from fatjax.trajectory import Desired, TrajectoryParams, desired, task_start
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +101,7 @@ class RolloutResult(NamedTuple):
 
 def reference_signals(params: Params, static: Static, t: Array) -> Reference:
     """Time-only signals at times t: the same for every scenario that shares the task and basis."""
-    d = desired(params.trajectory, static.trajectory, t)
+    d = desired(params.trajectory, static.trajectory, t, static.n_links)
     z = fourier_basis(t, params.controller.gains.basis_period, static.basis_terms)
     return Reference(t, d, z)
 
@@ -114,13 +119,16 @@ def _pack(ref: Reference) -> tuple[Array, Callable[[Array], Reference]]:
     offsets = [sum(sizes[:i]) for i in range(len(sizes))]
 
     def unpack(row: Array) -> Reference:
-        parts = [row[o : o + s].reshape(sh) for o, s, sh in zip(offsets, sizes, shapes)]
+        parts = [row[o : o + s].reshape(sh) for o, s, sh in zip(offsets, sizes, shapes, strict=True)]
         return jax.tree_util.tree_unflatten(treedef, parts)
 
     return jnp.concatenate(cols, axis=1), unpack
 
 
-def _rollout(params: Params, static: Static) -> RolloutResult:
+def _rollout_reference(params: Params, static: Static) -> RolloutResult:
+    """The straightforward rollout: one flat state (plant, controller, integrals) through the
+    generic integrator and the controller's step. Kept as the reference of the fast path
+    (tests/test_performance_guards.py) and for integrators without a tableau."""
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
     ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
@@ -138,7 +146,7 @@ def _rollout(params: Params, static: Static) -> RolloutResult:
     steps = jnp.arange(n_steps)
     k_on, k_off = plant_mod.payload_steps(pp.payload, dt)
 
-    x0 = plant_mod.initial_state(pp, params.trajectory.start)
+    x0 = plant_mod.initial_state(pp, task_start(params.trajectory, n))
     ref0 = _select(ref_all, 0)
     c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), ref0))
     y0, unravel = ravel_pytree((x0, c0, jnp.zeros(6, dtype)))
@@ -205,6 +213,344 @@ def _rollout(params: Params, static: Static) -> RolloutResult:
     return RolloutResult(finalize(integrals, peaks, static.duration, n), traj, y_end)
 
 
+
+class _Tableau(NamedTuple):
+    """An explicit Runge-Kutta method on the stage grid of the scan inputs.
+
+    a[s]: stage s's increments as multiples of dt on k_0..k_{s-1}; the step is
+    y + (dt / b_div) * sum_j b[j] k_j (written so that rk4 rounds like fatjax.integrator.rk4);
+    node[s]: stage s's time, 0: t, 1: t + dt/2, 2: t + dt.
+    """
+
+    a: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    b_div: float
+    node: tuple[int, ...]
+
+
+_TABLEAUS = {
+    "rk4": _Tableau(a=((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), b=(1.0, 2.0, 2.0, 1.0), b_div=6.0, node=(0, 1, 1, 2)),
+    "euler": _Tableau(a=((),), b=(1.0,), b_div=1.0, node=(0,)),
+}
+
+
+def _linear_form(static: Static) -> LinearForm:
+    if static.controller == "proposed":
+        return proposed_linear_form(static.n_links, static.basis_terms, static.reference)
+    if static.controller == "standard":
+        return standard_linear_form(static.n_links, static.basis_terms)
+    raise ValueError(f"controller.kind: unknown controller {static.controller!r}")
+
+
+def _combine(terms: list[tuple[float, Array]]) -> Array | None:
+    """sum of coef * x over the terms with coef != 0, left to right; None if there are none."""
+    acc = None
+    for coef, x in terms:
+        if coef == 0.0 or x is None:
+            continue
+        term = x if coef == 1.0 else coef * x
+        acc = term if acc is None else acc + term
+    return acc
+
+
+def _integrands(meas: Measurement, out: ControlOutput, hd: Array) -> Lanes:
+    """metrics.integrands, (6,), as a Lanes (summing lane by lane when the vectors are Lanes)."""
+
+    def half_sq(v: Array) -> Array:
+        return 0.5 * lane_sum(v * v)
+
+    return Lanes([
+        half_sq(meas.h - out.target),
+        half_sq(meas.h - hd),
+        half_sq(meas.h - out.reference),
+        half_sq(meas.current - out.current_ref),
+        lane_sum(out.voltage * out.voltage),
+        lane_sum(out.voltage * meas.current),
+    ])
+
+
+def _chunks(scalars: list[Array], size: int = 8) -> tuple[Array, ...]:
+    """0-d arrays stacked into vectors of at most `size` (XLA:CPU leaves a concatenate of more
+    than 8 operands unfused, each operand a kernel of its own, and flattens nested ones)."""
+    return tuple(jnp.stack(scalars[i : i + size]) for i in range(0, len(scalars), size))
+
+
+def _scalars(tree: Any) -> list[Array]:
+    """The 0-d entries of every leaf of `tree` (Lanes count as their lanes), in ravel_pytree order."""
+    out: list[Array] = []
+    for leaf in jax.tree_util.tree_leaves(tree):
+        leaf = jnp.ravel(leaf)
+        out.extend(leaf[i] for i in range(leaf.shape[0]))
+    return out
+
+
+def _barrier(tree: Any) -> Any:
+    """The tree's values through one optimization barrier, in stacks of at most 8."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree, is_leaf=lambda a: isinstance(a, Lanes))
+    scalars = _scalars(leaves)
+    stacked = jax.lax.optimization_barrier(_chunks(scalars))
+    flat = _scalars(stacked)
+    out, i = [], 0
+    for leaf in leaves:
+        size = len(_scalars(leaf))
+        part = flat[i : i + size]
+        i += size
+        out.append(Lanes(part) if isinstance(leaf, Lanes) else jnp.stack(part).reshape(jnp.shape(leaf)) if jnp.ndim(leaf) else part[0])
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _lane_max_abs(v: Array) -> Array:
+    """max |v_i| over the lanes of an (n,) vector (Lanes or array)."""
+    lanes = Lanes.of(v)
+    acc = jnp.abs(lanes[0])
+    for x in lanes.xs[1:]:
+        acc = jnp.maximum(acc, jnp.abs(x))
+    return acc
+
+
+def _all_finite(xs: list[Array]) -> Array:
+    acc = jnp.isfinite(xs[0])
+    for x in xs[1:]:
+        acc = acc & jnp.isfinite(x)
+    return acc
+
+
+def _peaks_update(peaks: Array, t: Array, vmax: Array, fmax: Array, force0: Array, bad: Array) -> Array:
+    """metrics.update_peaks from the step-start scalars max|u| (V), max|F_ext| (N) and F_ext[0] (N)."""
+    p = Peaks(*(peaks[i] for i in range(5)))
+    was_diverged = p.diverged > 0
+    live = ~was_diverged
+    touching = jnp.abs(force0) > 0.0
+    new = Peaks(
+        jnp.where(live, jnp.maximum(p.peak_voltage, vmax), p.peak_voltage),
+        jnp.where(live, jnp.maximum(p.peak_force, fmax), p.peak_force),
+        jnp.where(live & touching & jnp.isinf(p.first_contact_time), t, p.first_contact_time),
+        jnp.where(bad | was_diverged, 1.0, 0.0),
+        jnp.where(bad & live, t, p.divergence_time),
+    )
+    return jnp.stack(new)
+
+
+def _rollout_fast(params: Params, static: Static) -> RolloutResult:
+    """The rollout of _rollout_reference, organised for speed; equal to it up to rounding.
+
+    Both controllers' weights Wt (R, K) obey Wt' = drive Z^T - decay * Wt, linear in Wt,
+    so within one RK step every stage's weights are alpha_s * Wt + sum_x C_s[x] Z_x^T over
+    the three stage times x (alpha_s, C_s[x]: (R,) vectors), and the estimates the law
+    needs are est_s = alpha_s * (Wt Z_x) + sum_y C_s[y] (Z_y . Z_x). So a step touches the
+    weights once: it writes Wt_new and its products with the next step's three Z
+    (carried as `proj`, (R, 3)); the stages run on the small state only (plant,
+    impedance / reference model, integrals), as scalar code (fatjax.lanes).
+
+    XLA:CPU specifics that shape the code (measured, see fatjax.bench):
+    - it runs a loop body's kernels one after another in the calling thread (cheap) only
+      when every buffer they touch is small (512 bytes by default); otherwise it schedules
+      them as a task graph over its thread pool, about a microsecond per kernel. So the
+      body touches no large buffer: the time-only signals (basis, h_d) are evaluated in
+      the body from the step index (under vmap they stay unbatched, shared by the batch),
+      the weights are carried in row blocks of at most 64 numbers, and the small state in
+      vectors of at most 8, and no per-step input array is scanned over;
+    - a concatenate of more than 8 operands is not fused, so vectors are built in 8s.
+
+    Divergence: as in the reference, except that non-finite weights are detected through
+    proj (a non-finite Wt_new makes Wt_new Z non-finite; the converse needs |Wt Z| > 1e308).
+    """
+    tab = _TABLEAUS[static.integrator]
+    form = _linear_form(static)
+    ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
+    dt, n_steps, n = static.dt, static.n_steps, static.n_links
+    pp, cp = params.plant, params.controller
+    dtype = pp.arm.link_lengths.dtype
+    k_on, k_off = plant_mod.payload_steps(pp.payload, dt)
+
+    def signals(k: Array) -> tuple[Reference, Array]:
+        """Reference at the half-step times t_(k + j/2), j = 0..4, and the regressor Z there, (5, K)."""
+        t5 = (2 * k + jnp.arange(5)).astype(dtype) * (0.5 * dt)
+        ref = reference_signals(params, static, t5)
+        return ref, form.regressor(ref.z)
+
+    x0 = plant_mod.initial_state(pp, task_start(params.trajectory, n))
+    ref5_0, zz5_0 = signals(jnp.asarray(0))
+    c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), _select(ref5_0, 0)))
+    low_c0, wt0_full = form.split(c0)
+    tree0 = (x0, low_c0, jnp.zeros(6, dtype))
+    leaves0, treedef = jax.tree_util.tree_flatten(tree0)
+    leaf_sizes = [leaf.size for leaf in leaves0]
+    n_r, n_plant = wt0_full.shape[0], 3 * n
+    n_k = wt0_full.shape[1]
+    # Row blocks of the weights, each at most 64 numbers (see the docstring).
+    rows_per = max(1, min(8, 64 // n_k))
+    blocks = [(r, min(r + rows_per, n_r)) for r in range(0, n_r, rows_per)]
+    wt0 = tuple(wt0_full[a:b] for a, b in blocks)
+    proj0 = jnp.sum(wt0_full[:, None, :] * zz5_0[None, 0:3, :], axis=-1)  # (R, 3)
+    low0 = _chunks(_scalars(tree0))
+    # Two links: every (n,) vector of a stage as Lanes (0-d arrays), which XLA:CPU fuses into
+    # a few kernels per stage (fatjax.lanes). Other n: plain arrays (same code).
+    lanes = n == 2
+    decay = Lanes(_scalars(form.decay(cp)))  # (R,) 1/s
+
+    def tree_of(scalars: list[Array]) -> Any:
+        out, i = [], 0
+        for leaf, size in zip(leaves0, leaf_sizes, strict=True):
+            part = scalars[i : i + size]
+            i += size
+            out.append(Lanes(part) if lanes and leaf.ndim == 1 else jnp.stack(part).reshape(leaf.shape) if leaf.ndim else part[0])
+        return jax.tree_util.tree_unflatten(treedef, out)
+
+    def wrap(a: Array) -> Array:
+        return Lanes.of(a) if lanes and not isinstance(a, Lanes) else a
+
+    def field(low: list[Array], est: Lanes, ref: Reference, on: Array, first: bool) -> tuple[list[Array], list[Array], list[Array], tuple]:
+        """One stage from the small state's scalars: (low' scalars, drive (R,), extras, aux)."""
+        x, cl, _ = tree_of(low)
+        meas = Measurement(*(wrap(v) for v in plant_mod.measure(pp, x)))
+        meas = _barrier(meas)
+        ref = Reference(ref.t, Desired(*(wrap(v) for v in ref.desired)), None)
+        cl_dot, drive, out = form.law(cp, cl, est if lanes else as_array(est), ControllerInputs(meas, ref))
+        out, drive = _barrier((out, drive))
+        x_dot, hdd = plant_mod.derivative(pp, x, out.voltage, on, meas)
+        k_low = _scalars((x_dot, cl_dot, _integrands(meas, out, ref.desired.pos)))
+        extras = [_lane_max_abs(out.voltage), _lane_max_abs(meas.force), meas.force[0]] if first else []
+        return k_low, _scalars(drive), extras, (x, meas, out, hdd)
+
+    def stack8(scalars: list[Array]) -> Array:
+        """(m,) from 0-d arrays, in stacks of at most 8 (one fused kernel each)."""
+        parts = _chunks(scalars)
+        return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+
+    def rechunk(scalars: list[Array]) -> tuple[Array, ...]:
+        return _chunks(scalars)
+
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def step(carry: tuple, _: None) -> tuple[tuple, tuple]:
+        k, low, wt, proj, peaks = carry
+        ref5, zz5 = signals(k)
+        zs, zs_next = zz5[0:3], zz5[2:5]
+        gram = jnp.sum(zs[:, None, :] * zs[None, :, :], axis=-1)  # (3, 3): Z_x . Z_y
+        refs = [_select(ref5, i) for i in range(3)]
+        on = (k >= k_on) & (k < k_off)
+        diverged = peaks[3] > 0
+        # Double where: once diverged, step from the (finite) initial state so that
+        # neither values nor gradients of the discarded branch can be NaN.
+        low_in = tuple(jnp.where(diverged, a, b) for a, b in zip(low0, low, strict=True))
+        wt_in = tuple(jnp.where(diverged, w0, w) for w0, w in zip(wt0, wt, strict=True))
+        proj_in = jnp.where(diverged, 0.0, proj)
+        decay_v = as_array(decay)
+
+        # Between stages everything travels as vectors of at most 8 (the small state in
+        # chunks, alpha / C / est / drive as (R,) arrays): XLA:CPU then keeps each stage's
+        # scalar code in a few fused kernels.
+        k_low: list[tuple[Array, ...]] = []
+        k_alpha: list[Array] = []
+        k_c: list[dict[int, Array]] = []
+        aux = extras = None
+        for s, node in enumerate(tab.node):
+            coefs = [c * dt for c in tab.a[s]]
+            low_s = low_in
+            for cf, kl in zip(coefs, k_low, strict=True):
+                if cf != 0.0:
+                    low_s = tuple(a + cf * b for a, b in zip(low_s, kl, strict=True))
+            da = _combine(list(zip(coefs, k_alpha, strict=True)))
+            alpha = None if da is None else 1.0 + da
+            c_s = {x: _combine([(cf, kc.get(x)) for cf, kc in zip(coefs, k_c, strict=True)]) for x in range(3)}
+            c_s = {x: v for x, v in c_s.items() if v is not None}
+            est = proj_in[:, node] if alpha is None else alpha * proj_in[:, node]
+            for x, cx in c_s.items():
+                est = est + cx * gram[x, node]
+            kl, drive, ex, stage_aux = field(_scalars(low_s), Lanes(_scalars(est)), refs[node], on, s == 0)
+            if s == 0:
+                aux, extras = stage_aux, stack8(ex)
+            k_low.append(rechunk(kl))
+            drive = stack8(drive)
+            k_alpha.append(-decay_v if alpha is None else -decay_v * alpha)
+            kc = {x: -decay_v * cx for x, cx in c_s.items()}
+            kc[node] = drive if node not in kc else kc[node] + drive
+            k_c.append(kc)
+
+        h = dt / tab.b_div
+        acc = None
+        for b, kl in zip(tab.b, k_low, strict=True):
+            term = kl if b == 1.0 else tuple(b * v for v in kl)
+            acc = term if acc is None else tuple(u + v for u, v in zip(acc, term, strict=True))
+        low_new = tuple(a + h * v for a, v in zip(low_in, acc, strict=True))
+        alpha_new = 1.0 + h * _combine(list(zip(tab.b, k_alpha, strict=True)))
+        c_new = {}
+        for x in range(3):
+            cx = _combine([(b, kc.get(x)) for b, kc in zip(tab.b, k_c, strict=True)])
+            if cx is not None:
+                c_new[x] = h * cx
+        wt_new, proj_new = [], []
+        for (a, b), w in zip(blocks, wt_in, strict=True):
+            wn = alpha_new[a:b, None] * w
+            for x, cx in c_new.items():
+                wn = wn + cx[a:b, None] * zs[x][None, :]
+            wt_new.append(wn)
+            proj_new.append(jnp.sum(wn[:, None, :] * zs_next[None, :, :], axis=-1))  # (rows, 3), next step
+        proj_new = jnp.concatenate(proj_new, axis=0)
+
+        low_sc = _scalars(low_new)
+        finite = _all_finite(low_sc) & _all_finite([proj_new[r, x] for r in range(n_r) for x in range(3)])
+        plant_max = _lane_max_abs(Lanes(low_sc[:n_plant]))
+        bad = ~finite | (plant_max > static.divergence_threshold)
+        keep = diverged | bad
+        low_next = tuple(jnp.where(keep, a, b) for a, b in zip(low, low_new, strict=True))
+        wt_next = tuple(jnp.where(keep, w, wn) for w, wn in zip(wt, wt_new, strict=True))
+        proj_next = jnp.where(keep, 0.0, proj_new)  # unused once diverged (the step restarts from y0)
+        peaks = _peaks_update(peaks, refs[0].t, extras[0], extras[1], extras[2], bad)
+        return (k + 1, low_next, wt_next, proj_next, peaks), (as_arrays(aux), on, refs[0])
+
+    def sample(aux: tuple, on: Array, r0: Reference) -> Sample:
+        x, meas, out, hdd = aux
+        return Sample(
+            r0.t, x.q, x.qd, x.current, meas.h, meas.hd, meas.force, r0.desired.pos, out.target, out.reference,
+            out.current_ref, out.voltage, out.xi_hat, plant_mod.lumped_uncertainty(pp, x, hdd), out.f_hat, on & (pp.payload.mass > 0),
+        )
+
+    carry0 = (jnp.asarray(0), low0, wt0, proj0, initial_peaks(dtype))
+    if static.save_every <= 0:
+        def quiet(carry: tuple, _: None) -> tuple[tuple, None]:
+            return step(carry, None)[0], None
+
+        (_, low_end, wt_end, _, peaks), _ = jax.lax.scan(quiet, carry0, None, length=n_steps)
+        traj = None
+    else:
+        se = static.save_every
+        if n_steps % se:
+            raise ValueError(f"simulation.save_every: {se} must divide the number of steps {n_steps}")
+
+        def block(carry: tuple, _: None) -> tuple[tuple, Sample]:
+            carry, (aux, on, r0) = step(carry, None)
+            if se > 1:
+                carry, _ = jax.lax.scan(lambda c, _: (step(c, None)[0], None), carry, None, length=se - 1)
+            return carry, sample(aux, on, r0)
+
+        (_, low_end, wt_end, _, peaks), traj = jax.lax.scan(block, carry0, None, length=n_steps // se)
+    x_end, cl_end, integrals = as_arrays(tree_of(_scalars(low_end)))
+    y_end = ravel_pytree((x_end, form.join(cl_end, jnp.concatenate(wt_end, axis=0)), integrals))[0]
+    return RolloutResult(finalize(integrals, peaks, static.duration, n), traj, y_end)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _rollout_fast_primal(params: Params, static: Static) -> RolloutResult:
+    return _rollout_fast(params, static)
+
+
+@_rollout_fast_primal.defjvp
+def _rollout_fast_jvp(static: Static, primals: tuple[Params], tangents: tuple[Params]) -> tuple[RolloutResult, RolloutResult]:
+    # Derivatives (jvp, jacfwd, and grad / vjp through the linearised jvp) come from the
+    # straightforward formulation: its checkpointed scan differentiates into far fewer,
+    # larger kernels than the scalar code of the fast path (measured by fatjax.bench).
+    return jax.jvp(lambda p: _rollout_reference(p, static), primals, tangents)
+
+
+def _rollout(params: Params, static: Static) -> RolloutResult:
+    if static.integrator not in INTEGRATORS:
+        raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
+    if static.integrator in _TABLEAUS and static.controller in ("proposed", "standard"):
+        return _rollout_fast_primal(params, static)
+    return _rollout_reference(params, static)
+
+
 rollout = jax.jit(_rollout, static_argnames="static")
 rollout.__doc__ = """Simulate one scenario: `rollout(params: Params, static: Static) -> RolloutResult`.
 
@@ -212,4 +558,12 @@ Pure and differentiable in every leaf of `params` (reverse mode checkpoints each
 step, so memory is one flat state per step). Divergence never raises: the state
 freezes at the last finite value, `metrics.diverged` is True and
 `metrics.divergence_time` gives the time (s); other metrics stay finite.
+
+Values come from the fast formulation (_rollout_fast); derivatives (jax.grad, jvp,
+jacfwd) from the straightforward one (rollout_reference), which agrees with it to
+rounding (a test checks 1e-12) and differentiates more cheaply.
 """
+
+rollout_reference = jax.jit(_rollout_reference, static_argnames="static")
+rollout_reference.__doc__ = """`rollout` by the straightforward formulation (flat state, generic integrator, the
+controller's step): slower; equal to `rollout` up to rounding (a test checks 1e-12)."""

@@ -3,6 +3,10 @@
 Kinds (static): "circle" (the paper's), "square" (ours: quintic time scaling per side),
 "hold" (a constant set point at `center`, used to check steady contact forces).
 Positions in m, time in s.
+
+The task space has dimension n (static, the number of links): n = 2, h_d = (x, y);
+n = 3, h_d = (x, y, phi) with the end-effector orientation phi held at the constant
+`orientation` (rad; its derivatives are 0).
 """
 
 from __future__ import annotations
@@ -17,7 +21,9 @@ KINDS = ("circle", "square", "hold")
 
 class TrajectoryParams(NamedTuple):
     """start: (2,) initial end-effector point of the robot (m); center: (2,) m;
-    radius: () m; period: () s; corners: (c, 2) m; side_time: () s per square side."""
+    radius: () m; period: () s; corners: (c, 2) m; side_time: () s per square side;
+    orientation: () rad, the constant end-effector orientation phi of 3-link tasks
+    (also the robot's initial orientation; unused for n = 2)."""
 
     start: Array
     center: Array
@@ -25,10 +31,11 @@ class TrajectoryParams(NamedTuple):
     period: Array
     corners: Array
     side_time: Array
+    orientation: Array
 
 
 class Desired(NamedTuple):
-    """h_d and its derivatives, each (..., 2): m, m/s, m/s^2, m/s^3."""
+    """h_d and its derivatives, each (..., n): m, m/s, m/s^2, m/s^3 (orientation: rad, rad/s, ...)."""
 
     pos: Array
     vel: Array
@@ -76,12 +83,31 @@ def _hold(p: TrajectoryParams, t: Array) -> Desired:
     return Desired(pos, zero, zero, zero)
 
 
-def desired(p: TrajectoryParams, kind: str, t: Array) -> Desired:
-    """Evaluate the desired trajectory of static `kind` at times t (any shape)."""
+def desired(p: TrajectoryParams, kind: str, t: Array, task_dim: int = 2) -> Desired:
+    """Evaluate the desired trajectory of static `kind` at times t (any shape).
+
+    task_dim (static): 2 gives (..., 2) positions; 3 appends the constant orientation
+    entry (p.orientation, derivatives 0), giving (..., 3).
+    """
     if kind == "circle":
-        return _circle(p, t)
-    if kind == "square":
-        return _square(p, t)
-    if kind == "hold":
-        return _hold(p, t)
-    raise ValueError(f"trajectory.kind: unknown kind {kind!r}; expected one of {KINDS}")
+        d = _circle(p, t)
+    elif kind == "square":
+        d = _square(p, t)
+    elif kind == "hold":
+        d = _hold(p, t)
+    else:
+        raise ValueError(f"trajectory.kind: unknown kind {kind!r}; expected one of {KINDS}")
+    if task_dim == 2:
+        return d
+    if task_dim == 3:
+        phi = jnp.broadcast_to(jnp.asarray(p.orientation, d.pos.dtype), d.pos.shape[:-1])[..., None]
+        zero = jnp.zeros_like(phi)
+        return Desired(*(jnp.concatenate([a, b], -1) for a, b in zip(d, (phi, zero, zero, zero), strict=True)))
+    raise ValueError(f"task_dim: {task_dim} is not a supported task dimension (2 or 3)")
+
+
+def task_start(p: TrajectoryParams, task_dim: int = 2) -> Array:
+    """The robot's initial task point h(0), (task_dim,): start (x, y), plus orientation for 3."""
+    if task_dim == 2:
+        return p.start
+    return jnp.concatenate([p.start, jnp.asarray(p.orientation, p.start.dtype)[None]])

@@ -7,15 +7,17 @@ with the signs of the Lyapunov derivation (eqs 26-28).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.arm import jacobian
+from fatjax.arm import jacobian, matvec_t
 from fatjax.basis import stacked_basis
-from fatjax.controllers.base import ControlOutput, Controller, ControllerInputs, ControllerParams
+from fatjax.controllers.base import Controller, ControllerInputs, ControllerParams, ControlOutput
 from fatjax.impedance import target_acceleration
+from fatjax.lanes import concat
 
 READINGS = ("filtered", "exact")
 
@@ -61,15 +63,91 @@ def lyapunov_pb(kp: Array, kd: Array, q: Array) -> tuple[Array, Array]:
     return p12, p22
 
 
+class LinearForm(NamedTuple):
+    """A controller whose adaptive weights enter linearly, split for the fast rollout.
+
+    The controller state splits into `low` (a tuple of small arrays) and the weights
+    Wt, shape (R, K): R estimated scalars, each a K-term series in the regressor
+    Z = regressor(z) (K,). Every row obeys  Wt_r' = drive_r(t) Z(t) - decay_r Wt_r
+    (both FAT laws have this form) and the law reads the weights only through the
+    estimates est = Wt @ Z, shape (R,). The rollout integrates Wt in closed form per
+    RK step, from three dot products per step (fatjax.rollout).
+
+    split(state) -> (low, Wt); join(low, Wt) -> state;
+    law(params, low, est, inputs) -> (low_dot, drive (R,), ControlOutput);
+    decay(params) -> (R,) 1/s; regressor(z (..., beta)) -> (..., K).
+    """
+
+    split: Callable[[Any], tuple[Any, Array]]
+    join: Callable[[Any, Array], Any]
+    law: Callable[[ControllerParams, Any, Array, ControllerInputs], tuple[Any, Array, ControlOutput]]
+    decay: Callable[[ControllerParams], Array]
+    regressor: Callable[[Array], Array]
+
+
+def _check_reading(reference: str) -> None:
+    if reference not in READINGS:
+        raise ValueError(f"proposed.reference: unknown reading {reference!r}; expected one of {READINGS}")
+
+
+def linear_form(n: int, basis_terms: int, reference: str = "filtered") -> LinearForm:
+    """The proposed law split as LinearForm: low = (h_t, h_t', h_r, h_r'), each (n,);
+    Wt = [W_xi^T; W_f^T], shape (2n, n beta); est = (xi_hat, f_hat) = Wt @ Z; Z = 1_n (x) z."""
+    _check_reading(reference)
+
+    def split(s: ProposedState) -> tuple[tuple[Array, ...], Array]:
+        return (s.ht, s.ht_dot, s.hr, s.hr_dot), jnp.concatenate([s.w_xi.T, s.w_f.T], axis=0)
+
+    def join(low: tuple[Array, ...], wt: Array) -> ProposedState:
+        return ProposedState(*low, wt[:n].T, wt[n:].T)
+
+    def law(params: ControllerParams, low: tuple[Array, ...], est: Array, inputs: ControllerInputs) -> tuple[tuple, Array, ControlOutput]:
+        g = params.gains
+        m, d = inputs.meas, inputs.ref.desired
+        ht, ht_dot, hr, hr_dot = low
+        ht_ddot = target_acceleration(params.impedance, ht, ht_dot, d.pos, d.vel, d.acc, m.force)
+        if reference == "filtered":
+            vd = ht
+        else:
+            vd = ht + (g.Kd * ht_dot + ht_ddot) / g.Kp
+        hr_ddot = -g.Kp * hr - g.Kd * hr_dot + g.Kp * vd
+
+        xi_hat, f_hat = est[:n], est[n:]  # W_xi^T Z, W_f^T Z
+        aleph = -xi_hat / g.Kp  # eq 17
+        v = aleph + vd  # eq 18
+        jac = jacobian(params.model.link_lengths, m.q)
+        current_ref = matvec_t(jac, -g.Kp * m.h - g.Kd * m.hd + g.Kp * v) / params.model.torque_constant  # eq 11
+        e_i = m.current - current_ref
+        voltage = f_hat - g.Kc * e_i  # eqs 20, 23
+
+        p12, p22 = lyapunov_pb(g.Kp, g.Kd, g.lyapunov_q)
+        pbx = p12 * (m.h - hr) + p22 * (m.hd - hr_dot)  # B^T P x~, (n,)
+        # eq 29 as Wt_r' = drive_r Z - decay_r Wt_r: W_xi' = (Z pbx^T - sigma_xi W_xi) / gamma_xi,
+        # W_f' = -(Z e_I^T + sigma_f W_f) / gamma_f.
+        drive = concat([pbx / g.gamma_xi, -e_i / g.gamma_f])
+        out = ControlOutput(voltage, current_ref, ht, hr, xi_hat, f_hat)
+        return (ht_dot, ht_ddot, hr_dot, hr_ddot), drive, out
+
+    def decay(params: ControllerParams) -> Array:
+        g = params.gains
+        ones = jnp.ones(n, jnp.result_type(g.sigma_xi, g.gamma_xi))
+        return jnp.concatenate([ones * (g.sigma_xi / g.gamma_xi), ones * (g.sigma_f / g.gamma_f)])
+
+    def regressor(z: Array) -> Array:
+        return stacked_basis(z, n)
+
+    return LinearForm(split, join, law, decay, regressor)
+
+
 def make_proposed(n: int, basis_terms: int, reference: str = "filtered") -> Controller:
     """Build the proposed controller for n joints, beta = basis_terms, and a reference-model reading.
 
     reference = "filtered" (SPEC reading A): v_d = h_t.
     reference = "exact" (reading B): v_d = h_t + Kp^-1 (Kd h_t' + h_t''), so x_r = [h_t; h_t'].
     """
-    if reference not in READINGS:
-        raise ValueError(f"proposed.reference: unknown reading {reference!r}; expected one of {READINGS}")
+    _check_reading(reference)
     nb = n * basis_terms
+    form = linear_form(n, basis_terms, reference)
 
     def init(params: ControllerParams, inputs: ControllerInputs) -> ProposedState:
         d = inputs.ref.desired
@@ -78,33 +156,12 @@ def make_proposed(n: int, basis_terms: int, reference: str = "filtered") -> Cont
         return ProposedState(d.pos, d.vel, d.pos, d.vel, zeros, zeros)
 
     def step(params: ControllerParams, s: ProposedState, inputs: ControllerInputs) -> tuple[ProposedState, ControlOutput]:
-        g = params.gains
-        m, ref = inputs.meas, inputs.ref
-        d = ref.desired
-        ht_ddot = target_acceleration(params.impedance, s.ht, s.ht_dot, d.pos, d.vel, d.acc, m.force)
-        if reference == "filtered":
-            vd = s.ht
-        else:
-            vd = s.ht + (g.Kd * s.ht_dot + ht_ddot) / g.Kp
-        hr_ddot = -g.Kp * s.hr - g.Kd * s.hr_dot + g.Kp * vd
-
-        zz = stacked_basis(ref.z, n)
-        xi_hat = s.w_xi.T @ zz
-        aleph = -xi_hat / g.Kp  # eq 17
-        v = aleph + vd  # eq 18
-        jac = jacobian(params.model.link_lengths, m.q)
-        current_ref = jac.T @ (-g.Kp * m.h - g.Kd * m.hd + g.Kp * v) / params.model.torque_constant  # eq 11
-        e_i = m.current - current_ref
-        f_hat = s.w_f.T @ zz
-        voltage = f_hat - g.Kc * e_i  # eqs 20, 23
-
-        p12, p22 = lyapunov_pb(g.Kp, g.Kd, g.lyapunov_q)
-        pbx = p12 * (m.h - s.hr) + p22 * (m.hd - s.hr_dot)  # B^T P x~, (n,)
-        w_xi_dot = (jnp.outer(zz, pbx) - g.sigma_xi * s.w_xi) / g.gamma_xi  # eq 29
-        w_f_dot = -(jnp.outer(zz, e_i) + g.sigma_f * s.w_f) / g.gamma_f
-
-        state_dot = ProposedState(s.ht_dot, ht_ddot, s.hr_dot, hr_ddot, w_xi_dot, w_f_dot)
-        out = ControlOutput(voltage, current_ref, s.ht, s.hr, xi_hat, f_hat)
-        return state_dot, out
+        # The straightforward evaluation: estimates W^T Z (eqs 17, 20) and the weight rates (eq 29)
+        # from the full weights at this stage. (The fast rollout integrates the weights in closed form.)
+        low, wt = form.split(s)
+        zz = form.regressor(inputs.ref.z)
+        low_dot, drive, out = form.law(params, low, wt @ zz, inputs)
+        wt_dot = drive[:, None] * zz[None, :] - form.decay(params)[:, None] * wt
+        return form.join(low_dot, wt_dot), out
 
     return Controller("proposed", init, step, num_weights=2 * nb * n)

@@ -13,9 +13,11 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.arm import jacobian, small_solve
-from fatjax.controllers.base import ControlOutput, Controller, ControllerInputs, ControllerParams
+from fatjax.arm import jacobian, matvec, matvec_t, small_solve
+from fatjax.controllers.base import Controller, ControllerInputs, ControllerParams, ControlOutput
+from fatjax.controllers.proposed import LinearForm
 from fatjax.impedance import target_acceleration
+from fatjax.lanes import Lanes, concat, outer_flat, zeros_like
 
 
 class StandardGains(NamedTuple):
@@ -44,9 +46,74 @@ class StandardState(NamedTuple):
     w_f: Array
 
 
+def _matvec_flat(flat: Array, x: Array, n: int) -> Array:
+    """flat.reshape(n, n) @ x for a row-major flat (n n,) matrix; a Lanes if flat or x is one."""
+    if isinstance(flat, Lanes) or isinstance(x, Lanes):
+        rows = []
+        for i in range(n):
+            acc = flat[i * n] * x[0]
+            for j in range(1, n):
+                acc = acc + flat[i * n + j] * x[j]
+            rows.append(acc)
+        return Lanes(rows)
+    return matvec(flat.reshape(n, n), x)
+
+
+def linear_form(n: int, basis_terms: int) -> LinearForm:
+    """The standard law split as LinearForm: low = (h_t, h_t'), each (n,);
+    Wt = [w_M (n n rows); w_C (n n); w_g (n); w_f (n)], shape (2 n^2 + 2 n, beta), rows of
+    w_M and w_C in row-major (i, j) order; est = Wt @ z; the regressor is z itself."""
+    b = basis_terms
+    nn = n * n
+
+    def split(s: StandardState) -> tuple[tuple[Array, Array], Array]:
+        wt = jnp.concatenate([s.w_m.reshape(nn, b), s.w_c.reshape(nn, b), s.w_g, s.w_f], axis=0)
+        return (s.ht, s.ht_dot), wt
+
+    def join(low: tuple[Array, Array], wt: Array) -> StandardState:
+        w_m, w_c = wt[:nn].reshape(n, n, b), wt[nn : 2 * nn].reshape(n, n, b)
+        return StandardState(low[0], low[1], w_m, w_c, wt[2 * nn : 2 * nn + n], wt[2 * nn + n :])
+
+    def law(params: ControllerParams, low: tuple[Array, Array], est: Array, inputs: ControllerInputs) -> tuple[tuple, Array, ControlOutput]:
+        g = params.gains
+        m, d = inputs.meas, inputs.ref.desired
+        ht, ht_dot = low
+        ht_ddot = target_acceleration(params.impedance, ht, ht_dot, d.pos, d.vel, d.acc, m.force)
+        e = m.h - ht
+        e_dot = m.hd - ht_dot
+        sl = e_dot + g.Lam * e
+        v = ht_dot - g.Lam * e
+        a = ht_ddot - g.Lam * e_dot
+        # est = (M^ row-major, C^ row-major, g^, f^)
+        g_hat = est[2 * nn : 2 * nn + n]
+        f_hat = est[2 * nn + n :]
+        force_ref = _matvec_flat(est[:nn], a, n) + _matvec_flat(est[nn : 2 * nn], v, n) + g_hat + m.force - g.Kd * sl
+        jac = jacobian(params.model.link_lengths, m.q)
+        h_diag = params.model.torque_constant
+        current_ref = matvec_t(jac, force_ref) / h_diag
+        e_i = m.current - current_ref
+        # The last term cancels the s^T J^-T H e_I coupling in V'.
+        voltage = f_hat - g.Kc * e_i - h_diag * small_solve(jac, sl)
+        # w_M,ij' = -qM (s_i a_j z + sigma w_M,ij), and alike for w_C (v), w_g (1), w_f (e_I).
+        drive = concat([-g.qM * outer_flat(sl, a), -g.qC * outer_flat(sl, v), -g.qg * sl, -g.qf * e_i])
+        out = ControlOutput(voltage, current_ref, ht, ht, zeros_like(e), f_hat)
+        return (ht_dot, ht_ddot), drive, out
+
+    def decay(params: ControllerParams) -> Array:
+        g = params.gains
+        rates = (g.qM, g.qC, g.qg, g.qf)
+        return jnp.concatenate([jnp.broadcast_to(r * g.sigma, (k,)) for r, k in zip(rates, (nn, nn, n, n), strict=True)])
+
+    def regressor(z: Array) -> Array:
+        return z
+
+    return LinearForm(split, join, law, decay, regressor)
+
+
 def make_standard(n: int, basis_terms: int) -> Controller:
     """Build the standard controller for n joints and beta = basis_terms."""
     b = basis_terms
+    form = linear_form(n, basis_terms)
 
     def init(params: ControllerParams, inputs: ControllerInputs) -> StandardState:
         d = inputs.ref.desired
@@ -56,34 +123,12 @@ def make_standard(n: int, basis_terms: int) -> Controller:
         )
 
     def step(params: ControllerParams, s: StandardState, inputs: ControllerInputs) -> tuple[StandardState, ControlOutput]:
-        g = params.gains
-        m, ref = inputs.meas, inputs.ref
-        d, z = ref.desired, ref.z
-        ht_ddot = target_acceleration(params.impedance, s.ht, s.ht_dot, d.pos, d.vel, d.acc, m.force)
-        e = m.h - s.ht
-        e_dot = m.hd - s.ht_dot
-        sl = e_dot + g.Lam * e
-        v = s.ht_dot - g.Lam * e
-        a = ht_ddot - g.Lam * e_dot
-        m_hat = s.w_m @ z
-        c_hat = s.w_c @ z
-        g_hat = s.w_g @ z
-        f_hat = s.w_f @ z
-        force_ref = m_hat @ a + c_hat @ v + g_hat + m.force - g.Kd * sl
-        jac = jacobian(params.model.link_lengths, m.q)
-        h_diag = params.model.torque_constant
-        current_ref = jac.T @ force_ref / h_diag
-        e_i = m.current - current_ref
-        # The last term cancels the s^T J^-T H e_I coupling in V'.
-        voltage = f_hat - g.Kc * e_i - h_diag * small_solve(jac, sl)
-
-        w_m_dot = -g.qM * (jnp.einsum("i,j,b->ijb", sl, a, z) + g.sigma * s.w_m)
-        w_c_dot = -g.qC * (jnp.einsum("i,j,b->ijb", sl, v, z) + g.sigma * s.w_c)
-        w_g_dot = -g.qg * (jnp.outer(sl, z) + g.sigma * s.w_g)
-        w_f_dot = -g.qf * (jnp.outer(e_i, z) + g.sigma * s.w_f)
-        state_dot = StandardState(s.ht_dot, ht_ddot, w_m_dot, w_c_dot, w_g_dot, w_f_dot)
-        xi_hat = jnp.zeros_like(e)
-        out = ControlOutput(voltage, current_ref, s.ht, s.ht, xi_hat, f_hat)
-        return state_dot, out
+        # The straightforward evaluation: estimates w z and weight rates from the full weights at
+        # this stage. (The fast rollout integrates the weights in closed form.)
+        low, wt = form.split(s)
+        z = inputs.ref.z
+        low_dot, drive, out = form.law(params, low, wt @ z, inputs)
+        wt_dot = drive[:, None] * z[None, :] - form.decay(params)[:, None] * wt
+        return form.join(low_dot, wt_dot), out
 
     return Controller("standard", init, step, num_weights=2 * n * n * b + 2 * n * b)

@@ -1,0 +1,287 @@
+"""Batched scenarios: one compiled, vmapped rollout over per-scenario parameter values.
+
+    metrics = simulate_batch(cfg, {"payload.mass": [0.0, 2.0, 4.0], "wall.stiffness": [1e3, 5e3, 2e4]})
+    metrics["mse_task"]            # (3,) one value per scenario
+
+A scenario is a set of dotted config keys (see BATCHABLE) with per-scenario values;
+every other parameter stays shared. Keys of the plant tables ([robot], [motor],
+[wall], [payload]) change only the TRUE plant: the controller's model (J's link
+lengths and H, `ControllerParams.model`) keeps the config's nominal values, so
+perturbing them is plant/model mismatch.
+
+The scenario axis is processed in chunks of C scenarios (C a multiple of LANES times
+the device count; the last chunk is padded by repeating one of its scenarios and the
+padding dropped, so every chunk has the same shape and compiles once) and sharded over
+all devices of a one-axis mesh ("batch") with jax.sharding. Results do not depend on C
+or on the number of devices (bit for bit on one machine's CPU; see chunk_size).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
+
+import jax
+import numpy as np
+from jax import Array
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from fatjax.config import SCHEMA, Config, ConfigError, _suggest, build
+from fatjax.controllers import KINDS, ProposedGains, StandardGains
+from fatjax.metrics import METRIC_NAMES, Metrics
+from fatjax.rollout import Params, Static, rollout
+
+# Config table -> the Params sub-tree its leaves live in.
+_PLANT_GROUPS = {"robot": "arm", "motor": "motor", "wall": "wall", "payload": "payload"}
+_NUMERIC = ("float", "vec", "point")
+
+
+def _batchable() -> frozenset[str]:
+    keys = set()
+    for table in (*_PLANT_GROUPS, "impedance", *KINDS):
+        keys.update(f"{table}.{k}" for k, f in SCHEMA[table].items() if f.kind in _NUMERIC)
+    keys.add("trajectory.start")
+    return frozenset(keys)
+
+
+BATCHABLE: frozenset[str] = _batchable()
+"""Dotted config keys that may vary per scenario (every numeric key of [robot], [motor],
+[wall], [payload], [impedance], the numeric gains of [proposed] and [standard], and
+trajectory.start). basis_terms, reference, kind and the other [trajectory] keys are static
+or shared."""
+
+DEFAULT_MAX_CHUNK = 4096
+# Scenarios per device come in multiples of LANES: XLA's CPU code handles a batch in SIMD
+# vectors (4 or 8 doubles) plus a scalar remainder that rounds a few operations differently,
+# so a scenario's last bits would otherwise depend on where the chunk boundaries fall.
+LANES = 8
+
+
+def gains_kind(gains: Any) -> str:
+    """"proposed" or "standard", from the type of ControllerParams.gains."""
+    if isinstance(gains, ProposedGains):
+        return "proposed"
+    if isinstance(gains, StandardGains):
+        return "standard"
+    raise TypeError(f"unknown controller gains type {type(gains).__name__}")
+
+
+def check_keys(keys: Iterable[str], controller_kind: str) -> None:
+    """Raise ConfigError (one line, naming the key) unless every key is batchable for this controller.
+
+    A gains key of the other controller's table (standard.Kd while running proposed)
+    is an error: it would silently do nothing.
+    """
+    for key in keys:
+        if key not in BATCHABLE:
+            why = "is not a config key" if not _in_schema(key) else "cannot vary per scenario (static or shared)"
+            raise ConfigError(f"{key}: {why}{_suggest(key, BATCHABLE)}")
+        table = key.split(".")[0]
+        if table in KINDS and table != controller_kind:
+            raise ConfigError(f"{key}: not a gain of the controller being run ({controller_kind})")
+
+
+def _in_schema(key: str) -> bool:
+    table, _, field = key.partition(".")
+    return field in SCHEMA.get(table, {})
+
+
+def _leaf(params: Params, key: str) -> Array:
+    table, field = key.split(".")
+    if table in _PLANT_GROUPS:
+        return getattr(getattr(params.plant, _PLANT_GROUPS[table]), field)
+    if table == "impedance":
+        return getattr(params.controller.impedance, field)
+    if table == "trajectory":
+        return getattr(params.trajectory, field)
+    return getattr(params.controller.gains, field)
+
+
+def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
+    import jax.numpy as jnp
+
+    v = jnp.asarray(value, dtype=leaf.dtype)
+    if v.shape == leaf.shape:
+        return v
+    if v.ndim == 0:
+        return jnp.broadcast_to(v, leaf.shape)
+    raise ConfigError(f"{key}: a scenario value has shape {v.shape}; expected () or {leaf.shape}")
+
+
+def with_scenario(params: Params, values: Mapping[str, Any]) -> Params:
+    """Params with the leaves named by dotted config keys replaced by `values`.
+
+    Each value is shaped like its leaf or is a scalar broadcast to it. Pure and
+    jit/vmap-friendly (errors for unknown keys are raised at trace time). Plant keys
+    change params.plant only; params.controller.model (what the controller assumes of
+    J and H) is never touched. Gains keys go to params.controller.gains, impedance.*
+    to params.controller.impedance, trajectory.start to params.trajectory.start.
+    """
+    check_keys(values, gains_kind(params.controller.gains))
+    repl: dict[str, dict[str, Array]] = defaultdict(dict)
+    for key, value in values.items():
+        table, field = key.split(".")
+        group = _PLANT_GROUPS.get(table, "gains" if table in KINDS else table)
+        repl[group][field] = _as_leaf(key, _leaf(params, key), value)
+
+    def put(tree: Any, group: str) -> Any:
+        return tree._replace(**repl[group]) if group in repl else tree
+
+    pl, ct = params.plant, params.controller
+    plant = pl._replace(**{g: put(getattr(pl, g), g) for g in _PLANT_GROUPS.values()})
+    controller = ct._replace(gains=put(ct.gains, "gains"), impedance=put(ct.impedance, "impedance"))
+    return Params(plant, controller, put(params.trajectory, "trajectory"))
+
+
+# ----------------------------------------------------------------------------- compiled batch
+def _scenario_metrics(params: Params, values: Mapping[str, Array], static: Static) -> Metrics:
+    return jax.vmap(lambda v: rollout(with_scenario(params, v), static).metrics)(values)
+
+
+@functools.lru_cache(maxsize=8)
+def _mesh(devices: tuple) -> Mesh:
+    return Mesh(np.array(devices, dtype=object), ("batch",))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(devices: tuple) -> Callable:
+    mesh = _mesh(devices)
+    rep, bat = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec("batch"))
+    return jax.jit(_scenario_metrics, static_argnums=2, in_shardings=(rep, bat), out_shardings=bat)
+
+
+def batch_function() -> Callable:
+    """The jitted `(params, values, static) -> Metrics` for the current devices (its
+    `_cache_size()` counts compilations)."""
+    return _compiled(tuple(jax.devices()))
+
+
+def chunk_size(n_scenarios: int, chunk: int | None, n_devices: int) -> int:
+    """Scenarios per compiled call: `chunk` (default: all, at most DEFAULT_MAX_CHUNK) rounded up
+    so that each device gets a multiple of LANES scenarios (just one when n_scenarios is 1).
+
+    Equal per-device widths that are multiples of the SIMD width send every scenario down the
+    same vectorised code, so results are bit-identical whatever the chunk size or device count.
+    """
+    c = min(n_scenarios, DEFAULT_MAX_CHUNK) if chunk is None else chunk
+    if not isinstance(c, (int, np.integer)) or isinstance(c, bool) or c < 1:
+        raise ConfigError(f"chunk: must be a positive number of scenarios, got {chunk!r}")
+    per_device = math.ceil(int(c) / n_devices)
+    if n_scenarios > 1:
+        per_device = LANES * math.ceil(per_device / LANES)
+    return n_devices * per_device
+
+
+def _global_array(x: np.ndarray, sharding: NamedSharding) -> Array:
+    # Works for one process and for several (jax.distributed): each process fills its own shards.
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def _to_host(x: Array) -> np.ndarray:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def scenario_arrays(params: Params, scenarios: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], int]:
+    """Per-key numpy arrays in the leaves' dtypes, each (B,) or (B,) + leaf shape, and B.
+
+    Raises ConfigError naming the key on a ragged batch or a wrongly shaped value."""
+    out, size = {}, None
+    for key, value in scenarios.items():
+        leaf = _leaf(params, key)
+        a = np.asarray(value, dtype=np.dtype(leaf.dtype))
+        if a.ndim == 0 or a.shape[1:] not in ((), tuple(leaf.shape)):
+            raise ConfigError(f"{key}: scenario values have shape {a.shape}; expected (B,) or (B, {', '.join(map(str, leaf.shape))})")
+        if size is not None and a.shape[0] != size:
+            raise ConfigError(f"{key}: {a.shape[0]} scenarios, but other keys have {size}")
+        size = a.shape[0]
+        out[key] = a
+    if not size:
+        raise ConfigError("scenarios: at least one key with at least one value is needed")
+    return out, size
+
+
+def batched_metrics(
+    params: Params,
+    static: Static,
+    scenarios: Mapping[str, Any],
+    chunk: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Metrics:
+    """Metrics of every scenario: each leaf has a leading axis B (numpy arrays).
+
+    scenarios: {dotted key: values of shape (B,) or (B,) + leaf shape}. Runs one jitted
+    vmap of the rollout per chunk of C scenarios (see chunk_size), sharded over all
+    devices; a second call with the same key set, C and static does not recompile.
+    progress(done_chunks, total_chunks) is called after each chunk.
+    """
+    check_keys(scenarios, gains_kind(params.controller.gains))
+    values, size = scenario_arrays(params, scenarios)
+    devices = tuple(jax.devices())
+    fn, mesh = _compiled(devices), _mesh(devices)
+    c = chunk_size(size, chunk, len(devices))
+    rep, bat = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec("batch"))
+    params_g = jax.tree_util.tree_map(lambda a: _global_array(np.asarray(a), rep), params)
+    starts = range(0, size, c)
+    parts: list[list[np.ndarray]] = []
+    for i, start in enumerate(starts):
+        idx = np.arange(start, start + c)
+        idx = np.where(idx < size, idx, start)  # pad by repeating this chunk's first scenario
+        vals = {k: _global_array(np.ascontiguousarray(v[idx]), bat) for k, v in values.items()}
+        out = fn(params_g, vals, static)
+        valid = min(c, size - start)
+        parts.append([_to_host(leaf)[:valid] for leaf in out])
+        if progress is not None:
+            progress(i + 1, len(starts))
+    return Metrics(*(np.concatenate(col) for col in zip(*parts, strict=True)))
+
+
+def check_values(scenarios: Mapping[str, np.ndarray]) -> None:
+    """The schema's per-key rules (finite; positive / non-negative) on every scenario value."""
+    for key, a in scenarios.items():
+        table, field = key.split(".")
+        check = SCHEMA[table][field].check
+        flat = np.asarray(a, float).reshape(len(a), -1)
+        bad = ~np.all(np.isfinite(flat), axis=1)
+        rule = "finite"
+        if check == "positive":
+            bad |= ~np.all(flat > 0, axis=1)
+            rule = "positive"
+        elif check == "nonneg":
+            bad |= ~np.all(flat >= 0, axis=1)
+            rule = "non-negative"
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ConfigError(f"{key}: scenario {i} has {a[i].tolist()!r}; values must be {rule}")
+
+
+def simulate_batch(
+    config: Config,
+    scenarios: Mapping[str, Any],
+    chunk: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Run B scenarios of `config`: {metric name: array (B,)} (diverged is bool).
+
+    scenarios: {dotted config key (BATCHABLE): array-like of length B}; a value per
+    scenario is a scalar (broadcast over a vector key's entries) or a full vector.
+    Diverged scenarios have diverged True and divergence_time the time (s); their
+    other metrics are those of the state frozen at divergence (finite, not meaningful).
+    Raises ConfigError (one line naming the key) on bad keys, shapes or values.
+    """
+    from fatjax.simulate import use_precision
+
+    use_precision(config)
+    params, static = build(config, save_every=0)
+    check_keys(scenarios, static.controller)
+    values, _ = scenario_arrays(params, scenarios)
+    check_values(values)
+    m = batched_metrics(params, static, values, chunk, progress)
+    return {name: np.asarray(getattr(m, name), bool if name == "diverged" else float) for name in METRIC_NAMES}
+

@@ -1,0 +1,73 @@
+"""Figures that overlay both controllers on one scenario (like the paper's Figs 15 and 24), and the
+reproduction summary (ours against the paper's numbers). matplotlib, Agg backend; one PNG per figure."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fatjax.plots import Traj, _save, _shade_payload, path_figure, plt, time_figure
+
+Runs = Sequence[tuple[str, Traj]]
+
+
+def norm_figure(runs: Runs, pairs: Sequence[tuple[str, str, str]], title: str, path: Path) -> Path:
+    """One panel per (key_a, key_b, label): |a - b| (Euclidean over axes) against time for each run, log y."""
+    fig, axs = plt.subplots(len(pairs), 1, figsize=(7, 2.6 * len(pairs)), sharex=True, squeeze=False)
+    for ax, (ka, kb, label) in zip(axs[:, 0], pairs, strict=True):
+        _shade_payload(ax, runs[0][1])
+        for name, tr in runs:
+            err = np.linalg.norm(np.asarray(tr[ka]) - np.asarray(tr[kb]), axis=-1)
+            ax.semilogy(tr["t"], np.maximum(err, 1e-12), lw=1.1, label=name)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="best")
+    axs[-1, 0].set_xlabel("t [s]")
+    axs[0, 0].set_title(title)
+    return _save(fig, path)
+
+
+def comparison_figures(runs: Runs, wall_x: float, name: str, title: str, out: str | Path) -> list[Path]:
+    """Both controllers on scenario `name` (`title` is its printed name): path, tracking and current
+    errors, contact force, voltages. Files out/<name>_compare_*.png."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    who = " vs ".join(label for label, _ in runs)
+    case = f"\n{title}: {who}"
+    return [
+        path_figure(runs, wall_x, f"Task-space tracking{case}", out / f"{name}_compare_path.png"),
+        norm_figure(
+            runs,
+            [("h", "h_target", "|h - h_t| [m]"), ("current", "current_ref", "|I - I_d| [A]")],
+            f"Task and current tracking errors{case}",
+            out / f"{name}_compare_errors.png",
+        ),
+        time_figure(runs, [("force", "$F_{ext}$")], "force [N], axis", f"Contact force{case}", out / f"{name}_compare_force.png", axes=1),
+        time_figure(runs, [("voltage", "$u$")], "voltage [V], motor", f"Motor voltages{case}", out / f"{name}_compare_voltage.png"),
+    ]
+
+
+def summary_figure(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
+    """Bars of mse_task per case: the paper's (hatched) beside ours, log scale.
+
+    rows: the `cases` of fatjax.reproduce.build_report (scenario, controller, paper, ours).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    labels = [f"{r['scenario']}\n{r['controller']}" for r in rows]
+    paper = [r["paper"]["mse_task"] if r["paper"]["mse_task"] is not None else np.nan for r in rows]
+    ours = [r["ours"]["mse_task"] for r in rows]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(rows)), 4.2))
+    ax.bar(x - 0.2, paper, 0.4, label="paper", color="0.75", hatch="//", edgecolor="0.3")
+    ax.bar(x + 0.2, ours, 0.4, label="ours", color=["tab:blue" if r["controller"] == "proposed" else "tab:orange" for r in rows])
+    ax.set_yscale("log")
+    ax.set_xticks(x, labels, fontsize=7)
+    ax.set_ylabel(r"mse_task = $\frac{1}{2}\int |h - h_t|^2 dt$ [m$^2$ s]")
+    ax.set_title("mse_task per case, paper vs ours\n(the standard controller is a reconstruction, SPEC 4)")
+    ax.grid(alpha=0.3, axis="y", which="both")
+    ax.legend(fontsize=8)
+    return _save(fig, path)

@@ -1,0 +1,226 @@
+"""Monte Carlo sweeps (fatjax.sweep, `fatjax sweep`): distributions, sampling, summaries, the CLI."""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fatjax.cli import main
+from fatjax.config import ConfigError, load_config
+from fatjax.sweep import parse_distributions, sample, summarize, sweep_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _write(tmp_path, body, name="s.toml"):
+    path = tmp_path / name
+    path.write_text(f'include = "{ROOT / "configs/circle.toml"}"\n' + body)
+    return path
+
+
+SWEEP = """
+[simulation]
+duration = 0.02
+[sweep]
+samples = 5
+seed = 3
+chunk = 4
+controllers = ["proposed", "standard"]
+[sweep.dist."payload.mass"]
+kind = "uniform"
+low = 0.0
+high = 4.0
+[sweep.dist."wall.stiffness"]
+kind = "lognormal"
+mean = 8.4
+std = 0.5
+[sweep.dist."wall.position"]
+kind = "choice"
+values = [0.79, 0.95]
+weights = [3.0, 1.0]
+[sweep.dist."robot.link_masses"]
+kind = "normal"
+mean = [0.5, 0.5]
+std = [0.05, 0.02]
+"""
+
+
+# ----------------------------------------------------------------------------- spec errors
+@pytest.mark.parametrize(
+    "table, msg",
+    [
+        ({"payload.mas": {"kind": "uniform", "low": 0, "high": 1}}, "sweep.dist.payload.mas: not a config key that can vary per scenario; did you mean 'payload.mass'?"),
+        ({"trajectory.center": {"kind": "uniform", "low": 0, "high": 1}}, "sweep.dist.trajectory.center: not a config key"),
+        ({"payload.mass": {"kind": "gauss", "mean": 0, "std": 1}}, "sweep.dist.payload.mass.kind: unknown distribution 'gauss'"),
+        ({"payload.mass": {"low": 0, "high": 1}}, "sweep.dist.payload.mass.kind: missing"),
+        ({"payload.mass": {"kind": "uniform", "low": 0}}, "sweep.dist.payload.mass.high: missing parameter of uniform"),
+        ({"payload.mass": {"kind": "uniform", "low": 0, "high": 1, "hi": 2}}, "sweep.dist.payload.mass.hi: not a parameter of uniform"),
+        ({"payload.mass": {"kind": "normal", "mean": 1, "std": -0.1}}, "sweep.dist.payload.mass.std: must be non-negative"),
+        ({"wall.stiffness": {"kind": "lognormal", "mean": 8, "std": -1}}, "sweep.dist.wall.stiffness.std: must be non-negative"),
+        ({"payload.mass": {"kind": "uniform", "low": 2, "high": 1}}, "sweep.dist.payload.mass: low 2 exceeds high 1"),
+        ({"robot.link_masses": {"kind": "uniform", "low": [0.4, 0.6], "high": [0.5, 0.5]}}, "sweep.dist.robot.link_masses: low [0.4, 0.6] exceeds high"),
+        ({"robot.link_masses": {"kind": "uniform", "low": [0.4, 0.4], "high": [0.5, 0.5, 0.5]}}, "sweep.dist.robot.link_masses: parameter lists differ"),
+        ({"payload.mass": {"kind": "uniform", "low": [0.0, 0.1], "high": 1.0}}, "sweep.dist.payload.mass: payload.mass is a scalar"),
+        ({"payload.mass": {"kind": "uniform", "low": "a", "high": 1}}, "sweep.dist.payload.mass.low: expected a number"),
+        ({"payload.mass": {"kind": "choice", "values": [1, 2], "weights": [1]}}, "sweep.dist.payload.mass.weights: expected 2 weights"),
+        ({"payload.mass": {"kind": "choice", "values": [1, 2], "weights": [-1, 2]}}, "sweep.dist.payload.mass.weights: must be non-negative"),
+        ({"payload.mass": {"kind": "choice", "values": [1, 2], "weights": [0, 0]}}, "sweep.dist.payload.mass.weights: must be non-negative with a positive sum"),
+        ({"payload.mass": {"kind": "choice", "values": []}}, "sweep.dist.payload.mass.values: expected a number"),
+    ],
+)
+def test_bad_distributions_are_one_line_config_errors(table, msg):
+    with pytest.raises(ConfigError) as err:
+        parse_distributions(table)
+    assert str(err.value).startswith(msg), str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_where_names_the_table_in_messages():
+    with pytest.raises(ConfigError, match=r"^tune\.dist\.payload\.mass\.std: must be non-negative"):
+        parse_distributions({"payload.mass": {"kind": "normal", "mean": 0, "std": -1}}, where="tune.dist")
+
+
+@pytest.mark.parametrize(
+    "body, key",
+    [
+        ('[sweep.dist."payload.mas"]\nkind = "uniform"\nlow = 0.0\nhigh = 1.0\n', "sweep.dist.payload.mas"),
+        ('[sweep.dist."payload.mass"]\nkind = "beta"\nlow = 0.0\nhigh = 1.0\n', "sweep.dist.payload.mass.kind"),
+        ('[sweep.dist."payload.mass"]\nkind = "normal"\nmean = 1.0\nstd = -1.0\n', "sweep.dist.payload.mass.std"),
+        ('[sweep.dist."payload.mass"]\nkind = "uniform"\nlow = 3.0\nhigh = 1.0\n', "sweep.dist.payload.mass"),
+        ('[sweep]\nsampels = 3\n[sweep.dist."payload.mass"]\nkind = "uniform"\nlow = 0.0\nhigh = 1.0\n', "sweep.sampels"),
+        ('[sweep]\ncontrollers = ["proposed"]\n[sweep.dist."standard.Kd"]\nkind = "uniform"\nlow = 1.0\nhigh = 2.0\n', "sweep.dist.standard.Kd"),
+        ("[sweep]\nsamples = 3\n", "sweep.dist"),
+    ],
+)
+def test_cli_rejects_bad_sweep_specs_with_exit_2(tmp_path, capsys, body, key):
+    path = _write(tmp_path, body)
+    rc = main(["sweep", str(path), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith(f"fatjax: error: {key}"), err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_rejects_bad_flags_with_exit_2(tmp_path, capsys):
+    path = _write(tmp_path, SWEEP)
+    assert main(["sweep", str(path), "--samples", "0"]) == 2
+    assert capsys.readouterr().err.startswith("fatjax: error: --samples: expected an integer >= 1")
+    assert main(["sweep", str(ROOT / "configs/circle.toml")]) == 2
+    assert "has no [sweep] table" in capsys.readouterr().err
+
+
+def test_shipped_sweep_config():
+    cfg = load_config(ROOT / "configs/sweep.toml")
+    spec = sweep_spec(cfg)
+    assert spec.controllers == ("proposed", "standard")
+    assert cfg["trajectory"]["kind"] == "circle" and cfg["wall"]["position"] == 0.95
+    d = spec.dists
+    assert set(d) == {"payload.mass", "wall.stiffness"}
+    assert (float(d["payload.mass"].params["low"]), float(d["payload.mass"].params["high"])) == (0.0, 4.0)
+    assert (float(d["wall.stiffness"].params["low"]), float(d["wall.stiffness"].params["high"])) == (1e3, 2e4)
+    # dt stays inside the RK4 stability estimate at the stiffest wall and the heaviest payload
+    for kind in spec.controllers:
+        cfg.with_values({"controller.kind": kind, "wall.stiffness": 2e4, "payload.mass": 4.0})
+    assert sweep_spec(cfg, samples=10, seed=7).samples == 10
+
+
+# ----------------------------------------------------------------------------- sampling
+def _dists():
+    return parse_distributions({
+        "payload.mass": {"kind": "uniform", "low": 1.0, "high": 3.0},
+        "wall.stiffness": {"kind": "lognormal", "mean": 8.0, "std": 0.3},
+        "motor.resistance": {"kind": "normal", "mean": [1.0, 2.0], "std": [0.1, 0.0]},
+        "wall.position": {"kind": "choice", "values": [0.8, 0.9, 1.0], "weights": [1.0, 0.0, 1.0]},
+        "trajectory.start": {"kind": "choice", "values": [[0.8, 0.75], [0.81, 0.74]]},
+    })
+
+
+def test_sample_is_deterministic_and_prefix_stable():
+    d = _dists()
+    a, b, c = sample(d, 400, 0), sample(d, 400, 0), sample(d, 400, 1)
+    for k in d:
+        np.testing.assert_array_equal(a[k], b[k])
+        assert a[k].dtype == np.float64 and a[k].shape[0] == 400
+    assert not np.array_equal(a["payload.mass"], c["payload.mass"])
+    short = sample(d, 37, 0)
+    for k in d:
+        np.testing.assert_array_equal(short[k], a[k][:37])
+    # a key's draws do not depend on which other keys are sampled
+    alone = sample({"payload.mass": d["payload.mass"]}, 400, 0)
+    np.testing.assert_array_equal(alone["payload.mass"], a["payload.mass"])
+    assert not np.array_equal(a["payload.mass"], (a["wall.stiffness"] - a["wall.stiffness"].min()))
+
+
+def test_samples_follow_their_distributions():
+    d = _dists()
+    s = sample(d, 4000, 5)
+    m = s["payload.mass"]
+    assert m.shape == (4000,) and m.min() >= 1.0 and m.max() <= 3.0
+    assert abs(m.mean() - 2.0) < 4 * (2.0 / np.sqrt(12)) / np.sqrt(4000)
+    logk = np.log(s["wall.stiffness"])
+    assert abs(logk.mean() - 8.0) < 4 * 0.3 / np.sqrt(4000) and abs(logk.std() - 0.3) < 0.02
+    r = s["motor.resistance"]
+    assert r.shape == (4000, 2) and np.all(r[:, 1] == 2.0) and abs(r[:, 0].std() - 0.1) < 0.01
+    assert set(np.unique(s["wall.position"])) == {0.8, 1.0}  # weight 0 is never drawn
+    assert abs(np.mean(s["wall.position"] == 0.8) - 0.5) < 0.04
+    start = s["trajectory.start"]
+    assert start.shape == (4000, 2) and {tuple(p) for p in start} == {(0.8, 0.75), (0.81, 0.74)}
+
+
+def test_summary_excludes_diverged_scenarios():
+    metrics = {name: np.array([1.0, 3.0, np.nan, 5.0]) for name in ("mse_task", "mse_desired", "mse_reference", "mse_current", "peak_voltage", "rms_voltage", "peak_force", "energy")}
+    metrics["first_contact_time"] = np.array([0.3, np.inf, 0.1, 0.5])
+    metrics["diverged"] = np.array([False, False, True, False])
+    metrics["divergence_time"] = np.array([np.inf, np.inf, 0.2, np.inf])
+    s = summarize(metrics)
+    assert (s["scenarios"], s["diverged"], s["fraction_diverged"]) == (4, 1, 0.25)
+    st = s["metrics"]["mse_task"]
+    assert st["count"] == 3 and st["mean"] == 3.0 and st["max"] == 5.0 and st["p50"] == 3.0
+    np.testing.assert_allclose(st["std"], np.std([1.0, 3.0, 5.0]))
+    np.testing.assert_allclose([st["p5"], st["p95"]], np.percentile([1.0, 3.0, 5.0], [5, 95]))
+    assert s["metrics"]["first_contact_time"]["count"] == 2  # never touched: inf, left out
+    none = summarize({**metrics, "diverged": np.ones(4, bool)})
+    assert none["metrics"]["mse_task"] is None and none["fraction_diverged"] == 1.0
+
+
+# ----------------------------------------------------------------------------- end to end
+def _read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_cli_sweep_is_reproducible_and_consistent(tmp_path, capsys):
+    path = _write(tmp_path, SWEEP)
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["sweep", str(path), "--out", str(a)]) == 0
+    out = capsys.readouterr()
+    assert "5 scenarios x 2 controller(s)" in out.out and "sweep proposed" in out.err and "sweep standard" in out.err
+    assert main(["sweep", str(path), "--out", str(b), "--no-plots"]) == 0
+    assert (a / "scenarios.csv").read_bytes() == (b / "scenarios.csv").read_bytes()
+    rows = _read_csv(a / "scenarios.csv")
+    assert [r["controller"] for r in rows] == ["proposed"] * 5 + ["standard"] * 5
+    assert {"payload.mass", "wall.stiffness", "wall.position", "robot.link_masses[0]", "robot.link_masses[1]", "mse_task", "diverged"} <= set(rows[0])
+    # the sampled values are those of sample() with the config's seed, the same for both controllers
+    spec = sweep_spec(load_config(path))
+    vals = sample(spec.dists, 5, 3)
+    for r in rows:
+        i = int(r["scenario"])
+        assert float(r["payload.mass"]) == vals["payload.mass"][i]
+        assert float(r["robot.link_masses[1]"]) == vals["robot.link_masses"][i, 1]
+    summ = json.loads((a / "summary.json").read_text())
+    for kind in ("proposed", "standard"):
+        mine = [r for r in rows if r["controller"] == kind]
+        ok = [float(r["mse_task"]) for r in mine if r["diverged"] == "False"]
+        s = summ["controllers"][kind]
+        assert s["scenarios"] == 5 and s["diverged"] == 5 - len(ok)
+        np.testing.assert_allclose(s["metrics"]["mse_task"]["mean"], np.mean(ok), rtol=1e-12)
+        np.testing.assert_allclose(s["metrics"]["peak_voltage"]["max"], max(float(r["peak_voltage"]) for r in mine if r["diverged"] == "False"), rtol=1e-12)
+    # different controllers, different results; contact (wall at 0.79 m) in some scenarios only
+    assert rows[0]["mse_task"] != rows[5]["mse_task"]
+    touched = {float(r["peak_force"]) > 0 for r in rows}
+    assert touched == {True, False}
+    figs = {p.name for p in a.glob("*.png")}
+    assert {"hist_mse_task.png", "hist_peak_voltage.png", "mse_task_vs_payload_mass.png", "mse_task_vs_robot_link_masses_1.png"} <= figs
+    assert not list(b.glob("*.png"))

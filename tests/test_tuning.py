@@ -1,0 +1,125 @@
+"""Gain tuning: objective gradients, descent, bounds, NaN skipping, exact resume, bad configs."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from fdcheck import fd_check
+
+import tuning  # noqa: F401  (registers [tune])
+from fatjax.config import ConfigError, load_config
+from tuning.objective import initial_theta, make_batch_loss
+from tuning.spec import parse_tune
+from tuning.train import apply_update, make_optimizer, setup, skipped_steps, train
+
+SHORT = {
+    "simulation.duration": 0.05,
+    "tune.iterations": 4,
+    "tune.batch": 2,
+    "tune.train_samples": 2,
+    "tune.validation_samples": 2,
+    "tune.validate_every": 2,
+    "tune.checkpoint_every": 2,
+    "tune.learning_rate": 0.2,
+}
+
+
+def short_tune(**over):
+    return load_config("configs/tune_proposed.toml", {**SHORT, **over})
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return setup(short_tune())
+
+
+def test_objective_gradient_matches_finite_differences_in_both_modes():
+    """Reverse mode against central differences, then forward mode (jacfwd) against reverse."""
+    from tuning.objective import make_value_and_grad
+
+    # voltage_margin 0.8 keeps the effort penalty active, away from its kink at the limit.
+    pb = setup(short_tune(**{"tune.voltage_margin": 0.8}))
+    loss_fn = make_batch_loss(pb.static, pb.spec)
+    theta = initial_theta(pb.params, pb.spec)
+    args = (pb.params, pb.train, pb.train_limits)
+    rev = fd_check(lambda th: loss_fn(th, *args)[0], theta, rel=1e-4, rtol=1e-4)
+    fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.mode": "forward"}))
+    loss, fwd = jax.jit(make_value_and_grad(pb.static, fwd_spec))(theta, *args)
+    np.testing.assert_allclose(float(loss), float(loss_fn(theta, *args)[0]), rtol=1e-13)
+    for k in theta:
+        np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-9, err_msg=k)
+
+
+def test_a_few_steps_lower_the_loss(problem, tmp_path):
+    res = train(problem.config, tmp_path, progress=False, problem=problem)
+    losses = [r["loss"] for r in res.history if r["step"] > 0]
+    assert losses[-1] < losses[0]
+    assert res.history[-1]["best_val_loss"] <= res.history[0]["val_loss"]
+
+
+def test_bounds_hold_after_any_step(problem):
+    spec = problem.spec
+    opt = make_optimizer(spec)
+    theta = initial_theta(problem.params, spec)
+    state = opt.init(theta)
+    huge = {k: jnp.full_like(v, 1e6) for k, v in theta.items()}  # clip_by_global_norm + adam still move
+    update = jax.jit(lambda th, g, st: apply_update(opt, spec, th, g, st))
+    for sign in (1.0, -1.0) * 20:
+        theta, state = update(theta, {k: sign * g for k, g in huge.items()}, state)
+        for k, v in theta.items():
+            lo, hi = spec.bounds[k]
+            assert np.all(np.exp(np.asarray(v)) >= lo * (1 - 1e-12)) and np.all(np.exp(np.asarray(v)) <= hi * (1 + 1e-12)), k
+
+
+def test_nan_gradient_step_is_skipped(problem):
+    spec = problem.spec
+    opt = make_optimizer(spec)
+    theta = initial_theta(problem.params, spec)
+    state = opt.init(theta)
+    good = {k: jnp.ones_like(v) for k, v in theta.items()}
+    theta1, state = apply_update(opt, spec, theta, good, state)
+    bad = {**good, "Kp": jnp.array([jnp.nan, 1.0])}
+    theta2, state = apply_update(opt, spec, theta1, bad, state)
+    assert skipped_steps(state) == 1
+    for k in theta:
+        np.testing.assert_array_equal(theta2[k], theta1[k])
+        assert not np.array_equal(theta1[k], theta[k])  # the good step did move
+
+
+def test_resume_equals_uninterrupted(problem, tmp_path):
+    full = train(problem.config, tmp_path / "full", progress=False, problem=problem)
+    train(problem.config, tmp_path / "cut", stop_after=2, progress=False, problem=problem)
+    resumed = train(problem.config, tmp_path / "cut", resume=True, progress=False, problem=problem)
+    for k in full.theta:
+        np.testing.assert_array_equal(np.asarray(full.theta[k]), np.asarray(resumed.theta[k]))
+        np.testing.assert_array_equal(np.asarray(full.best_theta[k]), np.asarray(resumed.best_theta[k]))
+    assert [r["loss"] for r in full.history] == pytest.approx([r["loss"] for r in resumed.history], nan_ok=True, rel=0, abs=0)
+
+
+BAD = [
+    ({"tune.gains": ["Kp", "Kq"]}, "tune.gains: 'Kq' is not a tunable gain"),
+    ({"tune.bounds": {"Kp": [5000.0, 100.0]}}, "tune.bounds.Kp: lower bound 5000.0 is not below upper bound 100.0"),
+    ({"tune.iterations": 0}, "tune.iterations: must be a positive integer"),
+    ({"tune.validation_seed": 0}, "tune.validation_seed: must differ from tune.seed"),
+    ({"tune.learnig_rate": 0.1}, "tune.learnig_rate: unknown key; did you mean 'learning_rate'"),
+]
+
+
+@pytest.mark.parametrize("over, message", BAD, ids=[next(iter(o)) for o, _ in BAD])
+def test_bad_tune_config(over, message):
+    with pytest.raises(ConfigError) as err:
+        parse_tune(load_config("configs/tune_proposed.toml", over))
+    assert message in str(err.value)
+
+
+def test_cli_bad_tune_config_exits_2(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "tuning", "configs/tune_proposed.toml", "--out", str(tmp_path), "--set", "tune.iterations=0"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+    assert "tune.iterations: must be a positive integer" in proc.stderr

@@ -1,0 +1,98 @@
+"""The tuning objective over a batch of scenarios, differentiable in log-gains.
+
+theta = {gain name: log(gain)} (arrays shaped like the gains). For scenario i,
+
+    loss_i = mse_task + w_c mse_current + w_e relu(effort_i / limit_i - 1)^2,
+
+or `divergence_loss` (a constant) if the rollout diverged; the batch loss is the mean,
+or CVaR_alpha: the mean of the worst ceil((1 - alpha) B) scenario losses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from fatjax.batch import with_scenario
+from fatjax.rollout import Params, Static, rollout
+from tuning.spec import TuneSpec
+
+Theta = dict[str, Array]
+
+
+def initial_theta(params: Params, spec: TuneSpec) -> Theta:
+    """log of the configured gains, clipped into the bounds."""
+    g = params.controller.gains
+    return {k: jnp.clip(jnp.log(getattr(g, k)), math.log(spec.bounds[k][0]), math.log(spec.bounds[k][1])) for k in spec.gains}
+
+
+def project(theta: Theta, spec: TuneSpec) -> Theta:
+    """Back into the box bounds (projected gradient descent in log space)."""
+    return {k: jnp.clip(v, math.log(spec.bounds[k][0]), math.log(spec.bounds[k][1])) for k, v in theta.items()}
+
+
+def gains_of(theta: Theta) -> dict[str, Array]:
+    return {k: jnp.exp(v) for k, v in theta.items()}
+
+
+def with_gains(params: Params, theta: Theta) -> Params:
+    gains = params.controller.gains._replace(**gains_of(theta))
+    return params._replace(controller=params.controller._replace(gains=gains))
+
+
+def effort_of(metrics: Any, spec: TuneSpec) -> Array:
+    return metrics.peak_voltage if spec.effort == "peak" else metrics.rms_voltage
+
+
+def aggregate(losses: Array, spec: TuneSpec) -> Array:
+    """Mean or CVaR_alpha of per-scenario losses (B,)."""
+    if spec.objective == "mean":
+        return jnp.mean(losses)
+    k = max(1, math.ceil((1.0 - spec.cvar_alpha) * losses.shape[0]))
+    return jnp.mean(jnp.sort(losses)[-k:])
+
+
+def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, tuple[Array, Any]]]:
+    """loss(theta, params, scenarios, limits) -> (batch loss, (per-scenario losses (B,), Metrics (B,)))."""
+
+    def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Any]:
+        m = rollout(with_scenario(with_gains(params, theta), scenario), static).metrics
+        penalty = jnp.square(jax.nn.relu(effort_of(m, spec) / limit - 1.0))
+        loss = m.mse_task + spec.weight_current * m.mse_current + spec.weight_effort * penalty
+        return jnp.where(m.diverged, spec.divergence_loss, loss), m
+
+    def batch_loss(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, tuple[Array, Any]]:
+        losses, m = jax.vmap(per_scenario, in_axes=(None, None, 0, 0))(theta, params, scenarios, limits)
+        return aggregate(losses, spec), (losses, m)
+
+    return batch_loss
+
+
+def make_value_and_grad(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, Theta]]:
+    """(theta, params, scenarios, limits) -> (loss, d loss / d theta), by spec.mode.
+
+    reverse: jax.value_and_grad through the checkpointed scan (memory: one state per step);
+    forward: jax.jacfwd, one tangent per tuned scalar (cheap for a few gains, no tape).
+    """
+    batch_loss = make_batch_loss(static, spec)
+
+    def scalar(theta: Theta, *args: Any) -> tuple[Array, Array]:
+        loss = batch_loss(theta, *args)[0]
+        return loss, loss
+
+    if spec.mode == "reverse":
+
+        def vg(theta: Theta, *args: Any) -> tuple[Array, Theta]:
+            return jax.value_and_grad(lambda th: batch_loss(th, *args)[0])(theta)
+    else:
+
+        def vg(theta: Theta, *args: Any) -> tuple[Array, Theta]:
+            grad, loss = jax.jacfwd(scalar, has_aux=True)(theta, *args)
+            return loss, grad
+
+    return vg

@@ -1,0 +1,130 @@
+"""Outputs of a tuning run: best_gains.toml, history.csv, loss curve, report.md / report.json."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fatjax.simulate import json_safe
+from tuning.objective import Theta, gains_of
+from tuning.train import TuneResult, make_evaluator
+
+REPORT_METRICS = ("mse_task", "mse_current", "peak_voltage", "rms_voltage")
+
+
+def gains_toml(controller: str, gains: dict[str, Any]) -> str:
+    """A config fragment: `include = "best_gains.toml"` or `--set` accepts its values."""
+    lines = [f"# tuned by fatjax-tune; include it from a config, or pass each line as --set {controller}.KEY=VALUE", f"[{controller}]"]
+    for k, v in gains.items():
+        arr = np.atleast_1d(np.asarray(v, float))
+        lit = f"[{', '.join(repr(float(x)) for x in arr)}]" if np.ndim(v) else repr(float(arr[0]))
+        lines.append(f"{k} = {lit}")
+    return "\n".join(lines) + "\n"
+
+
+def summarize(metrics: Any) -> dict[str, dict[str, float]]:
+    """Mean and p95 of the report metrics over the non-diverged scenarios; diverged count."""
+    div = np.asarray(metrics.diverged, bool)
+    out: dict[str, dict[str, float]] = {}
+    for name in REPORT_METRICS:
+        v = np.asarray(getattr(metrics, name), float)[~div]
+        out[name] = {"mean": float(v.mean()) if v.size else math.nan, "p95": float(np.percentile(v, 95)) if v.size else math.nan}
+    out["diverged"] = {"count": int(div.sum()), "of": int(div.size)}
+    return out
+
+
+def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
+    pb = result.problem
+    evaluate = make_evaluator(pb.static, pb.spec)
+    return evaluate(theta, pb.params, pb.val, pb.val_limits)[1][1]
+
+
+def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
+    """Write every output of a run into `out`; returns the report dict."""
+    from fatjax.plots import plt
+
+    out = Path(out)
+    pb, spec = result.problem, result.problem.spec
+    best = {k: np.asarray(v) for k, v in gains_of(result.best_theta).items()}
+    initial = {k: np.asarray(getattr(pb.params.controller.gains, k)) for k in spec.gains}
+    (out / "best_gains.toml").write_text(gains_toml(spec.controller, best))
+
+    fields = list(result.history[0].keys())
+    with open(out / "history.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        w.writerows(result.history)
+
+    tuned_m = evaluate_gains(result, result.best_theta)
+    init_m = pb.initial_val_metrics
+    s_init, s_tuned = summarize(init_m), summarize(tuned_m)
+    live = ~(np.asarray(init_m.diverged) | np.asarray(tuned_m.diverged))
+    peak_ratio = np.asarray(tuned_m.peak_voltage)[live] / np.asarray(init_m.peak_voltage)[live]
+    report = {
+        "controller": spec.controller,
+        "config": str(pb.config.source),
+        "gains": {"initial": {k: v.tolist() for k, v in initial.items()}, "tuned": {k: v.tolist() for k, v in best.items()}},
+        "validation": {"samples": spec.validation_samples, "seed": spec.validation_seed, "initial": s_init, "tuned": s_tuned},
+        "mse_task_ratio": s_tuned["mse_task"]["mean"] / s_init["mse_task"]["mean"],
+        "max_peak_voltage_ratio": float(peak_ratio.max()) if peak_ratio.size else math.nan,
+        "iterations": spec.iterations,
+        "skipped_steps": result.skipped,
+        "wall_time_s": result.wall_time,
+        "budget": spec.budget(),
+    }
+    (out / "report.json").write_text(json.dumps(json_safe(report), indent=2) + "\n")
+    (out / "report.md").write_text(report_markdown(report))
+
+    steps = [r["step"] for r in result.history if r["step"] > 0]
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    ax.semilogy(steps, [r["loss"] for r in result.history if r["step"] > 0], label="training loss (batch)")
+    vs = [(r["step"], r["val_loss"]) for r in result.history if r["val_loss"] == r["val_loss"]]
+    ax.semilogy([s for s, _ in vs], [v for _, v in vs], "o-", label="validation loss")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(f"Gain tuning — {spec.controller} controller")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss_curve.png", dpi=110)
+    plt.close(fig)
+    return report
+
+
+def _fmt(v: Any) -> str:
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4g}"
+
+
+def report_markdown(r: dict[str, Any]) -> str:
+    v = r["validation"]
+    lines = [
+        f"# Tuning report — {r['controller']} controller",
+        "",
+        f"Held-out validation set: {v['samples']} scenarios (seed {v['seed']}); {r['iterations']} steps, "
+        f"{r['skipped_steps']} skipped (non-finite gradient), {r['wall_time_s']:.0f} s.",
+        "",
+        "| metric | initial mean | tuned mean | initial p95 | tuned p95 |",
+        "|---|---|---|---|---|",
+    ]
+    for name in REPORT_METRICS:
+        a, b = v["initial"][name], v["tuned"][name]
+        lines.append(f"| {name} | {_fmt(a['mean'])} | {_fmt(b['mean'])} | {_fmt(a['p95'])} | {_fmt(b['p95'])} |")
+    lines += [
+        f"| diverged | {v['initial']['diverged']['count']}/{v['initial']['diverged']['of']} | {v['tuned']['diverged']['count']}/{v['tuned']['diverged']['of']} | | |",
+        "",
+        f"mean mse_task, tuned / initial: **{_fmt(r['mse_task_ratio'])}**; "
+        f"largest per-scenario peak-voltage ratio, tuned / initial: **{_fmt(r['max_peak_voltage_ratio'])}**.",
+        "",
+        "| gain | initial | tuned |",
+        "|---|---|---|",
+    ]
+    for k, init in r["gains"]["initial"].items():
+        tuned = r["gains"]["tuned"][k]
+        fmt = (lambda x: ", ".join(f"{y:.4g}" for y in x)) if isinstance(init, list) else (lambda x: f"{x:.4g}")
+        lines.append(f"| {k} | {fmt(init)} | {fmt(tuned)} |")
+    return "\n".join(lines) + "\n"
