@@ -11,9 +11,10 @@ import dataclasses
 import difflib
 import math
 import tomllib
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -339,7 +340,7 @@ def fastest_mode(cfg: Config) -> tuple[float, str]:
 
 
 def _check_physics(cfg: Config) -> None:
-    sim, pay, traj = cfg["simulation"], cfg["payload"], cfg["trajectory"]
+    sim, pay = cfg["simulation"], cfg["payload"]
     if pay["t_off"] < pay["t_on"]:
         raise ConfigError(f"payload.t_off: {pay['t_off']} is before payload.t_on {pay['t_on']}")
     dt, duration = sim["dt"], sim["duration"]
@@ -360,7 +361,7 @@ def _check_physics(cfg: Config) -> None:
             f"of the fastest mode ({what}, about {lam:.4g} 1/s)"
         )
     lc, ll = cfg["robot"]["link_com"], cfg["robot"]["link_lengths"]
-    for i, (c, length) in enumerate(zip(lc, ll)):
+    for i, (c, length) in enumerate(zip(lc, ll, strict=True)):
         if c > length:
             raise ConfigError(f"robot.link_com: entry {i + 1} ({c} m) lies beyond its link ({length} m)")
     _check_workspace(cfg)

@@ -6,7 +6,8 @@ precomputed time-only signals; aux is returned from the first stage (at t).
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from jax import Array
 

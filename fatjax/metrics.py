@@ -86,7 +86,7 @@ def update_peaks(peaks: Array, t: Array, meas: Measurement, out: ControlOutput, 
 
 
 def finalize(integrals: Array, peaks: Array, duration: float, n: int) -> Metrics:
-    i = dict(zip(INTEGRALS, integrals))
+    i = dict(zip(INTEGRALS, integrals, strict=True))
     p = Peaks(*peaks)
     return Metrics(
         mse_task=i["mse_task"],

@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fatjax import build, load_config, rollout
+from fatjax import build, rollout
 from fatjax.rollout import _rollout
 
 

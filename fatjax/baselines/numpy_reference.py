@@ -256,7 +256,7 @@ class _Model:
         """
         l1, l2, lc1, lc2 = self.l1, self.l2, self.lc1, self.lc2
         q1, q2, qd1, qd2 = y[0:4].tolist()
-        qd, I = y[2:4], y[4:6]
+        qd, I = y[2:4], y[4:6]  # noqa: E741 (I: the paper's motor currents)
         ht, ht1 = y[6:8], y[8:10]
 
         # kinematics (eq 43): h, J, h' = J q'
@@ -472,7 +472,7 @@ def simulate_solve_ivp(cfg: dict, rtol: float = 1e-6, atol: float = 1e-9) -> dic
     if model.dm2 != 0.0:
         cuts = sorted({0.0, T, *(c for c in (model.t_on, model.t_off) if 0.0 < c < T)})
     nfev = 0
-    for a, b in zip(cuts[:-1], cuts[1:]):
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
         pay = model.dm2 != 0.0 and model.t_on <= 0.5 * (a + b) < model.t_off
         sol = solve_ivp(lambda t, yy, p=pay: model.rhs_t(t, yy, p), (a, b), y,
                         method="RK45", rtol=rtol, atol=atol)

@@ -1,10 +1,10 @@
 """Controllers: each an (init, step) pair over its own state (see base)."""
 
 from fatjax.controllers.base import (
-    ControlOutput,
     Controller,
     ControllerInputs,
     ControllerParams,
+    ControlOutput,
     Measurement,
     ModelParams,
     Reference,
