@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from fatjax import trig
 from fatjax.lanes import Lanes
 
 
@@ -86,8 +87,8 @@ def forward_kinematics(lengths: Array, q: Array) -> Array:
     n = q.shape[0]
     check_task_space(n)
     th = _running_sum([q[i] for i in range(n)])
-    x = sum(lengths[i] * jnp.cos(th[i]) for i in range(n))
-    y = sum(lengths[i] * jnp.sin(th[i]) for i in range(n))
+    x = sum(lengths[i] * trig.cos(th[i]) for i in range(n))
+    y = sum(lengths[i] * trig.sin(th[i]) for i in range(n))
     if n == 2:
         return _vec([x, y], q)
     return _vec([x, y, th[-1]], q)
@@ -102,8 +103,8 @@ def jacobian(lengths: Array, q: Array) -> Array:
     check_task_space(n)
     th = _running_sum([q[i] for i in range(n)])
     # d x_tip / d q_j sums the links from j outwards.
-    sx = _tail_sums([lengths[i] * jnp.sin(th[i]) for i in range(n)])
-    cx = _tail_sums([lengths[i] * jnp.cos(th[i]) for i in range(n)])
+    sx = _tail_sums([lengths[i] * trig.sin(th[i]) for i in range(n)])
+    cx = _tail_sums([lengths[i] * trig.cos(th[i]) for i in range(n)])
     rows = [_vec([-v for v in sx], q), _vec(cx, q)]
     if n >= 3:
         rows.append(jnp.ones_like(q))
@@ -117,8 +118,8 @@ def jacobian_dot_qdot(lengths: Array, q: Array, qd: Array) -> Array:
     th = _running_sum([q[i] for i in range(n)])
     thd = _running_sum([qd[i] for i in range(n)])
     # Each link contributes its centripetal term -l_i theta_i'^2 (cos, sin).
-    ax = -sum(lengths[i] * jnp.cos(th[i]) * thd[i] ** 2 for i in range(n))
-    ay = -sum(lengths[i] * jnp.sin(th[i]) * thd[i] ** 2 for i in range(n))
+    ax = -sum(lengths[i] * trig.cos(th[i]) * thd[i] ** 2 for i in range(n))
+    ay = -sum(lengths[i] * trig.sin(th[i]) * thd[i] ** 2 for i in range(n))
     if n == 2:
         return _vec([ax, ay], q)
     return _vec([ax, ay, jnp.zeros_like(ax)], q)
@@ -132,8 +133,8 @@ def com_jacobians(p: ArmParams, q: Array) -> Array:
     k = jnp.arange(n)[None, :]
     # Lever of link k in COM i: the full link before i, the COM offset at i, nothing after.
     lever = jnp.where(k < i, p.link_lengths[None, :], jnp.where(k == i, p.link_com[:, None], 0.0))
-    seg_x = lever * jnp.cos(th)[None, :]
-    seg_y = lever * jnp.sin(th)[None, :]
+    seg_x = lever * trig.cos(th)[None, :]
+    seg_y = lever * trig.sin(th)[None, :]
     # Joint j turns every segment k >= j: reversed cumulative sums over k.
     dx = -jnp.cumsum(seg_y[:, ::-1], axis=1)[:, ::-1]
     dy = jnp.cumsum(seg_x[:, ::-1], axis=1)[:, ::-1]
@@ -173,7 +174,7 @@ def mass_matrix(p: ArmParams, q: Array, masses: Array | None = None) -> Array:
         l1, lc1, lc2 = p.link_lengths[0], p.link_com[0], p.link_com[1]
         m1, m2 = m[0], m[1]
         i1, i2 = p.link_inertias[0], p.link_inertias[1]
-        c2 = jnp.cos(q[1])
+        c2 = trig.cos(q[1])
         d22 = m2 * lc2**2 + i2
         d12 = d22 + m2 * l1 * lc2 * c2
         d11 = m1 * lc1**2 + i1 + m2 * (l1**2 + lc2**2 + 2.0 * l1 * lc2 * c2) + i2
@@ -185,7 +186,7 @@ def potential_energy(p: ArmParams, q: Array, masses: Array | None = None) -> Arr
     """Gravitational potential energy, J (y up)."""
     m = p.link_masses if masses is None else masses
     th = absolute_angles(q)
-    s = jnp.sin(th)
+    s = trig.sin(th)
     joint_y = jnp.concatenate([jnp.zeros(1, q.dtype), jnp.cumsum(p.link_lengths * s)[:-1]])
     return p.gravity * jnp.sum(m * (joint_y + p.link_com * s))
 
@@ -196,10 +197,10 @@ def bias_forces(p: ArmParams, q: Array, qd: Array, masses: Array | None = None) 
     if q.shape[0] == 2:
         l1, lc1, lc2 = p.link_lengths[0], p.link_com[0], p.link_com[1]
         m1, m2 = m[0], m[1]
-        s2 = jnp.sin(q[1])
+        s2 = trig.sin(q[1])
         hcor = m2 * l1 * lc2 * s2
         cq1, cq2 = -2.0 * hcor * (qd[0] * qd[1] + 0.5 * qd[1] ** 2), hcor * qd[0] ** 2
-        c1, c12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
+        c1, c12 = trig.cos(q[0]), trig.cos(q[0] + q[1])
         g = p.gravity
         # eq 43 prints an extra g inside g1 (misprint, SPEC 1).
         g1 = m1 * lc1 * g * c1 + m2 * g * (lc2 * c12 + l1 * c1)
@@ -271,7 +272,7 @@ def inverse_kinematics_2link(lengths: Array, point: Array) -> Array:
     x, y = point[0], point[1]
     c2 = (x**2 + y**2 - l1**2 - l2**2) / (2.0 * l1 * l2)
     q2 = jnp.arccos(jnp.clip(c2, -1.0, 1.0))
-    q1 = jnp.arctan2(y, x) - jnp.arctan2(l2 * jnp.sin(q2), l1 + l2 * jnp.cos(q2))
+    q1 = jnp.arctan2(y, x) - jnp.arctan2(l2 * trig.sin(q2), l1 + l2 * trig.cos(q2))
     return jnp.stack([q1, q2])
 
 
@@ -281,6 +282,6 @@ def inverse_kinematics_3link(lengths: Array, point: Array, orientation: Array) -
     Closed form: the wrist (tip of link 2) is point - l3 (cos phi, sin phi); links 1, 2
     reach it elbow up (q2 > 0); q3 = phi - q1 - q2.
     """
-    wrist = point - lengths[2] * jnp.stack([jnp.cos(orientation), jnp.sin(orientation)])
+    wrist = point - lengths[2] * jnp.stack([trig.cos(orientation), trig.sin(orientation)])
     q12 = inverse_kinematics_2link(lengths[:2], wrist)
     return jnp.concatenate([q12, (orientation - q12[0] - q12[1])[None]])

@@ -9,6 +9,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
+from fatjax import trig
+
 
 def fourier_basis(t: Array, period: Array, terms: int) -> Array:
     """z(t), shape t.shape + (terms,); terms (static) must be odd."""
@@ -16,8 +18,9 @@ def fourier_basis(t: Array, period: Array, terms: int) -> Array:
         raise ValueError(f"basis_terms must be a positive odd integer, got {terms}")
     k = jnp.arange(1, (terms - 1) // 2 + 1, dtype=jnp.result_type(t, float))
     wt = (2.0 * jnp.pi / period) * jnp.asarray(t)[..., None] * k
-    trig = jnp.stack([jnp.cos(wt), jnp.sin(wt)], axis=-1).reshape(wt.shape[:-1] + (-1,))
-    return jnp.concatenate([jnp.ones(wt.shape[:-1] + (1,), trig.dtype), trig], axis=-1)
+    sin_wt, cos_wt = trig.sincos(wt)
+    pairs = jnp.stack([cos_wt, sin_wt], axis=-1).reshape(wt.shape[:-1] + (-1,))
+    return jnp.concatenate([jnp.ones(wt.shape[:-1] + (1,), pairs.dtype), pairs], axis=-1)
 
 
 def stacked_basis(z: Array, n: int) -> Array:

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 from fatjax.config import ConfigError
 
-SUBCOMMANDS = ["simulate", "sweep", "scaling", "reproduce"]
+SUBCOMMANDS = ["simulate", "sweep", "scaling", "reproduce", "bench"]
 
 
 class UsageError(Exception):
@@ -51,4 +51,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # Run the package's copy of this module: the subcommands raise fatjax.cli.UsageError,
+    # which is not this __main__ module's class.
+    from fatjax.cli import main as package_main
+
+    raise SystemExit(package_main())

@@ -299,6 +299,18 @@ def _barrier(tree: Any) -> Any:
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
+def _once(flag: Array, dtype: Any) -> Array:
+    """`flag` (one bool per scenario), routed through a reduction so that it is computed once.
+
+    XLA's fusion duplicates cheap elementwise producers into each consumer, element by
+    element; it does not duplicate a reduction. Under vmap the step's final selects
+    (every state entry and weight: where(keep, old, new)) otherwise recomputed the whole
+    finiteness test per entry, a quarter of a B = 1024 step (measured with perf, see
+    fatjax.bench); with one scenario it costs nothing.
+    """
+    return jnp.max(jnp.stack([flag.astype(dtype), jnp.zeros((), dtype)])) > 0.5
+
+
 def _lane_max_abs(v: Array) -> Array:
     """max |v_i| over the lanes of an (n,) vector (Lanes or array)."""
     lanes = Lanes.of(v)
@@ -492,7 +504,8 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
         finite = _all_finite(low_sc) & _all_finite([proj_new[r, x] for r in range(n_r) for x in range(3)])
         plant_max = _lane_max_abs(Lanes(low_sc[:n_plant]))
         bad = ~finite | (plant_max > static.divergence_threshold)
-        keep = diverged | bad
+        bad = _once(bad, dtype)
+        keep = _once(diverged | bad, dtype)
         low_next = tuple(jnp.where(keep, a, b) for a, b in zip(low, low_new, strict=True))
         wt_next = tuple(jnp.where(keep, w, wn) for w, wn in zip(wt, wt_new, strict=True))
         proj_next = jnp.where(keep, 0.0, proj_new)  # unused once diverged (the step restarts from y0)

@@ -16,6 +16,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
+from fatjax import trig
+
 KINDS = ("circle", "square", "hold")
 
 
@@ -45,7 +47,8 @@ class Desired(NamedTuple):
 
 def _circle(p: TrajectoryParams, t: Array) -> Desired:
     w = 2.0 * jnp.pi / p.period
-    s, c = jnp.sin(w * t)[..., None], jnp.cos(w * t)[..., None]
+    s, c = trig.sincos(w * t)
+    s, c = s[..., None], c[..., None]
     r = p.radius
     return Desired(
         pos=p.center + r * jnp.concatenate([s, -c], -1),

@@ -1,0 +1,35 @@
+"""`fatjax bench [--json FILE] [--quick]`: the rollout's speed against scipy and numpy baselines."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="measure the rollout against scipy and numpy baselines (several minutes; --quick: about one)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write every number to FILE (JSON)")
+    p.add_argument("--quick", action="store_true", help="fewer repeats and shorter horizons (said in the output)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from fatjax.bench import report
+    from fatjax.bench import run as run_bench
+    from fatjax.cli import UsageError
+    from fatjax.simulate import json_safe
+
+    if args.json is not None and args.json.parent and not args.json.parent.exists():
+        raise UsageError(f"--json: directory {str(args.json.parent)!r} does not exist")
+    try:
+        import scipy  # noqa: F401 - the solve_ivp baseline
+    except ImportError:
+        raise UsageError("bench: the solve_ivp baseline needs scipy; install it with pip install -e '.[bench]'") from None
+    res = run_bench(quick=args.quick, log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(report(res))
+    if args.json is not None:
+        args.json.write_text(json.dumps(json_safe(res), indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,116 @@
+"""Performance regression guards that are not timings (issue 6): one trace for repeated calls of
+the same shapes, and the optimised rollout equal to the straightforward one to 1e-12."""
+
+import dataclasses
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fatjax import build, load_config
+from fatjax.rollout import rollout, rollout_reference
+
+R = sys.modules["fatjax.rollout"]  # the module (fatjax.rollout is also the function's name)
+
+CASES = {
+    # reading B, payload window, sigma-modification, another wall: the wall is reached
+    "proposed-exact": {
+        "proposed.reference": "exact", "proposed.sigma_xi": 0.3, "proposed.sigma_f": 0.05,
+        "proposed.Kp": [900.0, 1400.0], "payload.mass": 2.5, "payload.t_on": 0.12, "payload.t_off": 0.31,
+        "wall.position": 0.9, "wall.stiffness": 8000.0,
+    },
+    # the standard law, recorded every 20 steps (the recording path of the scan)
+    "standard-recorded": {
+        "controller.kind": "standard", "standard.sigma": 0.02, "standard.Lam": [12.0, 8.0],
+        "payload.mass": 3.0, "payload.t_on": 0.2, "payload.t_off": 0.3, "wall.position": 0.88,
+    },
+    # an adaptation rate of 1e300 (gamma_f = 1e-300, set below past the config's checks):
+    # weights and currents blow up in the first steps; both paths must flag the same step
+    "proposed-weights-overflow": {"simulation.duration": 0.01},
+}
+
+
+def _scale_close(fast, ref, rtol, name):
+    fast, ref = np.asarray(fast, float), np.asarray(ref, float)
+    scale = max(float(np.max(np.abs(ref))), 1e-300)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=rtol * scale, err_msg=name)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_optimised_rollout_equals_straightforward(case):
+    over = {"simulation.duration": 0.3, **CASES[case]}
+    params, static = build(load_config("configs/circle.toml", over), save_every=20 if case == "standard-recorded" else 0)
+    if case == "proposed-weights-overflow":
+        gains = params.controller.gains._replace(gamma_f=jnp.asarray(1e-300))
+        params = params._replace(controller=params.controller._replace(gains=gains))
+    fast, ref = rollout(params, static), rollout_reference(params, static)
+    for name in fast.metrics._fields:
+        a, b = float(getattr(fast.metrics, name)), float(getattr(ref.metrics, name))
+        if np.isfinite(b):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=name)
+        else:
+            assert a == b, name
+    _scale_close(fast.final_state, ref.final_state, 1e-12, "final_state")
+    if static.save_every:
+        for name in fast.trajectory._fields:
+            _scale_close(getattr(fast.trajectory, name), getattr(ref.trajectory, name), 1e-12, name)
+    if case == "proposed-weights-overflow":
+        assert bool(fast.metrics.diverged) and 0.0 <= float(fast.metrics.divergence_time) < 0.01
+        assert np.all(np.isfinite(np.asarray(fast.final_state)))
+    else:
+        assert float(fast.metrics.peak_force) > 0  # the case reaches its wall
+        assert not bool(fast.metrics.diverged)
+
+
+def test_rollout_traces_once_per_shape(monkeypatch, short_cfg):
+    traces = []
+    real = R._rollout_fast
+
+    def counted(params, static):
+        traces.append(static)
+        return real(params, static)
+
+    monkeypatch.setattr(R, "_rollout_fast", counted)
+    params, static = build(short_cfg(**{"simulation.duration": 0.004}), save_every=0)  # a Static no other test uses
+    a = rollout(params, static).metrics.mse_task
+    gains = params.controller.gains._replace(Kp=params.controller.gains.Kp * 1.1, gamma_f=params.controller.gains.gamma_f * 2.0)
+    b = rollout(params._replace(controller=params.controller._replace(gains=gains)), static).metrics.mse_task
+    assert len(traces) == 1
+    assert float(a) != float(b)  # the second call did run, with the new values
+
+
+def test_vmapped_batch_traces_once(short_cfg):
+    params, static = build(short_cfg(**{"simulation.duration": 0.003}), save_every=0)
+    traces = []
+
+    def one(mass):
+        traces.append(1)
+        pl = params.plant.payload._replace(mass=mass, t_on=jnp.asarray(0.0), t_off=jnp.asarray(0.002))
+        return rollout(params._replace(plant=params.plant._replace(payload=pl)), static).metrics.mse_task
+
+    batch = jax.jit(jax.vmap(one))
+    first = batch(jnp.array([0.0, 1.0, 2.0, 3.0]))
+    second = batch(jnp.array([4.0, 0.5, 1.5, 2.5]))
+    jax.block_until_ready(second)
+    assert len(traces) == 1 and batch._cache_size() == 1
+    assert not np.allclose(np.asarray(first), np.asarray(second))
+
+
+def test_gradient_traces_once(short_cfg):
+    # Lowering only (tracing is what a recompile needs); compiling reverse mode twice would be slow.
+    params, static = build(short_cfg(**{"simulation.duration": 0.002}), save_every=0)
+    static = dataclasses.replace(static, n_steps=7)
+    traces = []
+
+    def loss(kp):
+        traces.append(1)
+        p = params._replace(controller=params.controller._replace(gains=params.controller.gains._replace(Kp=kp)))
+        return rollout(p, static).metrics.mse_task
+
+    grad = jax.jit(jax.grad(loss))
+    kp = params.controller.gains.Kp
+    grad.lower(kp)
+    grad.lower(kp * 1.3)
+    assert len(traces) == 1
