@@ -77,6 +77,26 @@ def machine() -> dict[str, Any]:
     }
 
 
+def cpu_ticks() -> list[int] | None:
+    """The machine-wide `cpu` line of /proc/stat (user nice system idle iowait irq softirq steal ...), or None."""
+    try:
+        with open("/proc/stat") as f:
+            first = f.readline().split()
+        return [int(v) for v in first[1:]] if first and first[0] == "cpu" else None
+    except (OSError, ValueError):
+        return None
+
+
+def steal_fraction(start: list[int] | None, end: list[int] | None) -> float | None:
+    """Share of all CPU time between two cpu_ticks() that the hypervisor gave to other guests
+    (a virtual machine's steal time: it stretches wall-clock times but not process CPU time)."""
+    if start is None or end is None or len(start) < 8 or len(end) < 8:
+        return None
+    delta = [b - a for a, b in zip(start[:8], end[:8], strict=True)]
+    total = sum(delta)
+    return delta[7] / total if total > 0 else None
+
+
 def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any]:
     """Median wall and process-CPU seconds of fn() over `repeats` runs after `warmup` runs."""
     import jax
@@ -380,6 +400,7 @@ def run(quick: bool = False, log: Callable[[str], None] | None = None) -> dict[s
     say = log or (lambda s: None)
     r = 2 if quick else 5
     res: dict[str, Any] = {"quick": quick, "machine": machine()}
+    ticks0 = cpu_ticks()
     say("compile ...")
     res["compile"] = {k: bench_compile(k) for k in ("proposed", "standard")}
     say("single rollouts ...")
@@ -402,6 +423,13 @@ def run(quick: bool = False, log: Callable[[str], None] | None = None) -> dict[s
     say("baselines (scipy, numpy) ...")
     res["baselines"] = bench_baselines(0.2 if quick else 2.0, 1 if quick else 3)
     res["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    res["machine"]["steal_fraction"] = steal_fraction(ticks0, cpu_ticks())
+    try:
+        import resource
+
+        res["machine"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    except (ImportError, OSError):
+        res["machine"]["peak_rss_mb"] = None
     res["ratios"] = ratios(res)
     return res
 
@@ -461,6 +489,9 @@ def report(res: dict[str, Any]) -> str:
         f"machine: {m['cpu']}, {m['cores']} cores usable, jax {m['jax']} on {m['platform']} ({', '.join(m['devices'])})",
         f"load average (1/5/15 min) at start {la0 and ' '.join(f'{x:.1f}' for x in la0)}, at end {la1 and ' '.join(f'{x:.1f}' for x in la1)}"
         " -- wall times on a shared machine include waiting for a core",
+        "steal time during the run (CPU time the hypervisor gave to other guests): "
+        + ("n/a" if m.get("steal_fraction") is None else f"{100 * m['steal_fraction']:.1f}% -- it stretches wall times, not CPU times"),
+        "peak resident memory of this process over the whole run: " + ("n/a" if m.get("peak_rss_mb") is None else f"{m['peak_rss_mb']:.0f} MB"),
         "",
         "compile (trace + lower + compile, fresh jit, 20,000-step rollout)",
     ]

@@ -6,7 +6,7 @@ reported by `fatjax bench`, not asserted)."""
 import subprocess
 import sys
 
-from fatjax.bench import TARGETS, loop_kernels, ratios
+from fatjax.bench import TARGETS, loop_kernels, ratios, steal_fraction
 
 HLO = """HloModule m
 
@@ -78,3 +78,10 @@ def test_bench_bad_json_directory_is_a_one_line_error(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "--json" in proc.stderr and "Traceback" not in proc.stderr
     assert proc.stdout == ""
+
+
+def test_steal_fraction():
+    start = [100, 0, 50, 800, 0, 0, 0, 50, 0, 0]
+    end = [200, 0, 100, 1500, 0, 0, 0, 150, 0, 0]  # +100 user, +50 system, +700 idle, +100 steal
+    assert abs(steal_fraction(start, end) - 100 / 950) < 1e-12
+    assert steal_fraction(None, end) is None and steal_fraction(start, start) is None
