@@ -442,8 +442,9 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
     rk4_wall, rk4_cpu = base["numpy_rk4"]["wall_s"] * scale, base["numpy_rk4"]["cpu_s"] * scale
     single = res["single"]["proposed"]["fast"]
     b1024 = next(b for b in res["batch"]["proposed"] if b["batch"] == 1024)
-    rollouts_per_s = b1024["scenario_steps_per_s"] / 20000.0
-    rollouts_per_cpu_s = b1024["scenario_steps_per_cpu_s"] / 20000.0
+    steps_2s = res["single"]["proposed"]["n_steps"]  # steps of one 2 s rollout (20,000 at dt = 1e-4 s)
+    rollouts_per_s = b1024["scenario_steps_per_s"] / steps_2s
+    rollouts_per_cpu_s = b1024["scenario_steps_per_cpu_s"] / steps_2s
     g = res["gradient"]["proposed"]
     flops = res["flops_per_step"]["proposed"]["fast"]["requested"]
     out = {
@@ -454,13 +455,13 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
         "single_fast_vs_reference": res["single"]["proposed"]["reference"]["wall_s"] / single["wall_s"],
         "batch1024_vs_scipy": rollouts_per_s * scipy_wall,
         "batch1024_vs_scipy_cpu": rollouts_per_cpu_s * scipy_cpu,
-        "batch1024_sharded_vs_scipy": (res["sharded"]["scenario_steps_per_s"] / 20000.0 * scipy_wall
+        "batch1024_sharded_vs_scipy": (res["sharded"]["scenario_steps_per_s"] / steps_2s * scipy_wall
                                        if "scenario_steps_per_s" in res.get("sharded", {}) else None),
         "reverse_over_forward": g["reverse"]["over_forward_wall"],
         "reverse_over_forward_cpu": g["reverse"]["over_forward_cpu"],
         "forward_mode_over_forward": g["forward_mode"]["over_forward_wall"],
         "compile_s": res["compile"]["proposed"]["compile_s"],
-        "achieved_gflops_single": None if flops is None else flops * 20000 / single["wall_s"] / 1e9,
+        "achieved_gflops_single": None if flops is None else flops * steps_2s / single["wall_s"] / 1e9,
     }
     out["meets"] = {
         "single_vs_scipy": out["single_vs_scipy"] >= TARGETS["single_vs_scipy"],
@@ -512,7 +513,7 @@ def report(res: dict[str, Any]) -> str:
                          f" {d['kernels_per_step']} kernels in the loop body")
     ag = rt["achieved_gflops_single"]
     if ag is not None:
-        floor_ms = res["flops_per_step"]["proposed"]["fast"]["requested"] * 20000 / (m["peak_gflops_f64_rough"] * 1e9) * 1e3
+        floor_ms = res["flops_per_step"]["proposed"]["fast"]["requested"] * res["single"]["proposed"]["n_steps"] / (m["peak_gflops_f64_rough"] * 1e9) * 1e3
         lines.append(f"  achieved (proposed, fast, one rollout, requested flops): {ag:.3f} GFLOP/s of a rough peak {m['peak_gflops_f64_rough']:.0f} GFLOP/s"
                      f" ({m['peak_assumption']}); at peak the rollout would take {floor_ms:.2f} ms")
     lines.append("batch throughput (vmap over payload mass 0..4 kg), scenario-steps/s")
@@ -563,7 +564,8 @@ def report(res: dict[str, Any]) -> str:
         f"  compile                    {rt['compile_s']:9.2f} s   target < 5 s: {mark('compile_s')}",
     ]
     if res["quick"]:
-        lines.append("(--quick: fewer repeats; B=64 on 0.2 s and B=1024 on 0.02 s horizons; gradients B=2 on 0.05 s; baselines on 0.2 s)")
+        lines.append("(--quick: fewer repeats; B=64 on 0.2 s and B=1024 on 0.02 s horizons; gradients B=2 on 0.05 s; baselines on 0.2 s,"
+                     " before the wall contact, scaled x10: scipy's step count depends on the state, so the quick ratios are rough)")
     else:
         lines.append("(B=1024 on a 0.2 s horizon (2,000 steps); gradients B=8 on 0.5 s (5,000 steps))")
     return "\n".join(lines)

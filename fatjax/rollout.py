@@ -305,8 +305,8 @@ def _once(flag: Array, dtype: Any) -> Array:
     XLA's fusion duplicates cheap elementwise producers into each consumer, element by
     element; it does not duplicate a reduction. Under vmap the step's final selects
     (every state entry and weight: where(keep, old, new)) otherwise recomputed the whole
-    finiteness test per entry, a quarter of a B = 1024 step (measured with perf, see
-    fatjax.bench); with one scenario it costs nothing.
+    finiteness test per entry, a quarter of a B = 1024 step (measured with perf);
+    with one scenario it costs nothing.
     """
     return jnp.max(jnp.stack([flag.astype(dtype), jnp.zeros((), dtype)])) > 0.5
 
@@ -574,7 +574,10 @@ freezes at the last finite value, `metrics.diverged` is True and
 
 Values come from the fast formulation (_rollout_fast); derivatives (jax.grad, jvp,
 jacfwd) from the straightforward one (rollout_reference), which agrees with it to
-rounding (a test checks 1e-12) and differentiates more cheaply.
+rounding (a test checks 1e-12) and differentiates more cheaply. Under differentiation
+the values returned alongside the derivatives (jax.value_and_grad, jax.jvp) are the
+straightforward formulation's too, so they can differ from a plain call in the last
+bits.
 """
 
 rollout_reference = jax.jit(_rollout_reference, static_argnames="static")

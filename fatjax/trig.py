@@ -13,7 +13,9 @@ scalar loops around it. So `sincos` has two implementations:
   multiply-adds and selects, which vectorise. Cody-Waite reduction by pi/2 in three parts
   (exact quadrant for |x| < 2**19 pi/2, about 8e5 rad) and fdlibm's minimax polynomials
   on [-pi/4, pi/4]: absolute error within 1.2e-16 of libm's (tests/test_trig.py), so a
-  batched scenario and the same scenario alone agree to rounding, not bit for bit.
+  batched scenario and the same scenario alone agree to rounding, not bit for bit
+  (one visible difference: sin(-0) is +0 here). Beyond |x| = 2**19 pi/2 it returns NaN rather than a silently wrong value (an arm
+  angle or basis phase that large means the run has diverged).
 
 float32 and other dtypes use jnp.sin / jnp.cos throughout. Derivatives (custom_jvp) are
 the exact identities sin' = cos, cos' = -sin, whichever implementation gave the values.
@@ -31,6 +33,7 @@ _PIO2_1 = 1.57079632673412561417e00
 _PIO2_2 = 6.07710050630396597660e-11
 _PIO2_3 = 2.02226624871116645580e-21
 _TWO_OVER_PI = 6.36619772367581382433e-01
+_LIMIT = 2.0**19 * 1.57079632679489661923  # |x| (rad) up to which the quadrant and reduction are exact
 
 # fdlibm k_sin.c / k_cos.c minimax coefficients on |r| <= pi/4.
 _S = (-1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04,
@@ -47,6 +50,9 @@ def _horner(z: Array, coefs: tuple[float, ...]) -> Array:
 
 
 def _sincos(x: Array) -> tuple[Array, Array]:
+    # Beyond the exact-reduction range the result would be silently wrong: NaN instead
+    # (NaN propagates through every step below; a rollout flags it as divergence).
+    x = jnp.where(jnp.abs(x) > _LIMIT, jnp.nan, x)
     j = jnp.round(x * _TWO_OVER_PI)
     r = ((x - j * _PIO2_1) - j * _PIO2_2) - j * _PIO2_3
     z = r * r
@@ -65,7 +71,8 @@ def _sincos(x: Array) -> tuple[Array, Array]:
 
 
 def polynomial_sincos(x: Array) -> tuple[Array, Array]:
-    """(sin x, cos x) by the float64 polynomial kernels alone (what a batch uses), x float64 (rad)."""
+    """(sin x, cos x) by the float64 polynomial kernels alone (what a batch uses), x float64 (rad);
+    NaN for |x| > 2**19 pi/2."""
     return _sincos(x)
 
 

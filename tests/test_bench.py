@@ -42,12 +42,13 @@ def test_loop_kernels_counts_the_loop_body_kernels():
     assert loop_kernels("HloModule m\n") is None
 
 
-def _fake(scipy_wall: float, single_wall: float, b1024_rate: float, sharded_rate: float | None, rev: float, compile_s: float) -> dict:
+def _fake(scipy_wall: float, single_wall: float, b1024_rate: float, sharded_rate: float | None, rev: float, compile_s: float,
+          baseline_duration: float = 2.0) -> dict:
     t = {"wall_s": 1.0, "cpu_s": 1.0}
     res = {
-        "baselines": {"duration_s": 2.0, "scipy_rk45": {"wall_s": scipy_wall, "cpu_s": scipy_wall},
+        "baselines": {"duration_s": baseline_duration, "scipy_rk45": {"wall_s": scipy_wall, "cpu_s": scipy_wall},
                       "numpy_rk4": {"wall_s": 2.0, "cpu_s": 2.0}},
-        "single": {"proposed": {"fast": {"wall_s": single_wall, "cpu_s": single_wall}, "reference": {"wall_s": 2 * single_wall}}},
+        "single": {"proposed": {"n_steps": 20000, "fast": {"wall_s": single_wall, "cpu_s": single_wall}, "reference": {"wall_s": 2 * single_wall}}},
         "batch": {"proposed": [{"batch": 1024, "scenario_steps_per_s": b1024_rate, "scenario_steps_per_cpu_s": b1024_rate}]},
         "gradient": {"proposed": {"reverse": {**t, "over_forward_wall": rev, "over_forward_cpu": rev},
                                   "forward_mode": {**t, "over_forward_wall": 5.0}}},
@@ -70,14 +71,20 @@ def test_ratios_arithmetic_and_targets():
     assert abs(r2["batch1024_sharded_vs_scipy"] - 1024.0) < 1e-9 and r2["meets"]["batch1024_vs_scipy"]
     assert not r2["meets"]["single_vs_scipy"] and not r2["meets"]["reverse_over_forward"] and not r2["meets"]["compile_s"]
     assert TARGETS["compile_s"] == 5.0
+    # --quick: baselines on 0.2 s are scaled to 2 s (x10) before the ratios
+    r3 = ratios(_fake(0.5, 0.05, 20000 * 1024 / 5.0 / 2, None, 3.0, 4.9, baseline_duration=0.2))
+    assert abs(r3["single_vs_scipy"] - 100.0) < 1e-9 and abs(r3["batch1024_vs_scipy"] - 512.0) < 1e-9
 
 
-def test_bench_bad_json_directory_is_a_one_line_error(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "fatjax.cli", "bench", "--quick", "--json", str(tmp_path / "no" / "such" / "b.json")],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
-    assert proc.stderr.count("\n") == 1 and "--json" in proc.stderr and "Traceback" not in proc.stderr
-    assert proc.stdout == ""
+def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    for target, words in ((tmp_path / "no" / "such" / "b.json", "does not exist"), (tmp_path, "is a directory"),
+                          (tmp_path / "a_file" / "b.json", "does not exist")):
+        proc = subprocess.run([sys.executable, "-m", "fatjax.cli", "bench", "--quick", "--json", str(target)],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr
+        assert proc.stderr.count("\n") == 1 and "--json" in proc.stderr and words in proc.stderr and "Traceback" not in proc.stderr
+        assert proc.stdout == ""
 
 
 def test_steal_fraction():

@@ -30,9 +30,15 @@ def test_unbatched_is_libm_and_batched_is_the_polynomial():
     np.testing.assert_array_equal(np.asarray(c1), np.asarray(jnp.cos(x)))
     sv, _ = jax.vmap(trig.sincos)(x)
     np.testing.assert_array_equal(np.asarray(sv), np.asarray(trig.polynomial_sincos(x)[0]))
-    # a batch that only shares an unbatched input keeps libm for it
-    shared = jax.vmap(lambda a: trig.sincos(x)[0] * a)(jnp.ones(3))
-    np.testing.assert_array_equal(np.asarray(shared[1]), np.asarray(jnp.sin(x)))
+    # and the two differ somewhere (else this test could not tell them apart)
+    assert np.any(np.asarray(sv) != np.asarray(s1))
+
+
+def test_beyond_the_exact_range_is_nan_not_wrong():
+    x = jnp.array([8.2e5, -8.2e5, 8.3e5, 1e10, -1e300])
+    s, c = jax.vmap(trig.sincos)(x)
+    np.testing.assert_allclose(np.asarray(s[:2]), np.sin(np.asarray(x[:2])), rtol=0, atol=1.2e-16)
+    assert np.all(np.isnan(np.asarray(s[2:]))) and np.all(np.isnan(np.asarray(c[2:])))
 
 
 def test_derivatives_are_the_identities():

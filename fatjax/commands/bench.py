@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -21,8 +22,15 @@ def run(args: argparse.Namespace) -> int:
     from fatjax.cli import UsageError
     from fatjax.simulate import json_safe
 
-    if args.json is not None and args.json.parent and not args.json.parent.exists():
-        raise UsageError(f"--json: directory {str(args.json.parent)!r} does not exist")
+    if args.json is not None:
+        # Checked before the run (minutes), not when writing at its end.
+        parent = args.json.parent
+        if args.json.is_dir() or str(args.json) in ("", "."):
+            raise UsageError(f"--json: {str(args.json)!r} is a directory; give a file name")
+        if not parent.is_dir():
+            raise UsageError(f"--json: directory {str(parent)!r} does not exist")
+        if not os.access(parent, os.W_OK) or (args.json.exists() and not os.access(args.json, os.W_OK)):
+            raise UsageError(f"--json: {str(args.json)!r} is not writable")
     try:
         import scipy  # noqa: F401 - the solve_ivp baseline
     except ImportError:
@@ -30,6 +38,9 @@ def run(args: argparse.Namespace) -> int:
     res = run_bench(quick=args.quick, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(report(res))
     if args.json is not None:
-        args.json.write_text(json.dumps(json_safe(res), indent=2) + "\n")
+        try:
+            args.json.write_text(json.dumps(json_safe(res), indent=2) + "\n")
+        except OSError as err:
+            raise UsageError(f"--json: cannot write {str(args.json)!r}: {err.strerror or err}") from None
         print(f"wrote {args.json}")
     return 0
