@@ -76,15 +76,22 @@ def test_ratios_arithmetic_and_targets():
     assert abs(r3["single_vs_scipy"] - 100.0) < 1e-9 and abs(r3["batch1024_vs_scipy"] - 512.0) < 1e-9
 
 
-def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path):
+def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path, capsys):
+    from fatjax.cli import main
+
     (tmp_path / "a_file").write_text("x")
     for target, words in ((tmp_path / "no" / "such" / "b.json", "does not exist"), (tmp_path, "is a directory"),
                           (tmp_path / "a_file" / "b.json", "does not exist")):
-        proc = subprocess.run([sys.executable, "-m", "fatjax.cli", "bench", "--quick", "--json", str(target)],
-                              capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2, proc.stderr
-        assert proc.stderr.count("\n") == 1 and "--json" in proc.stderr and words in proc.stderr and "Traceback" not in proc.stderr
-        assert proc.stdout == ""
+        assert main(["bench", "--quick", "--json", str(target)]) == 2  # returns before any measurement
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and "--json" in err and words in err and out == ""
+
+
+def test_python_dash_m_gives_the_one_line_error_too(tmp_path):
+    # `python -m fatjax.cli` runs cli.py as __main__; its errors must still be the one-line kind.
+    proc = subprocess.run([sys.executable, "-m", "fatjax.cli", "bench", "--json", str(tmp_path / "no" / "b.json")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
 
 
 def test_steal_fraction():
