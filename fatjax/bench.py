@@ -58,7 +58,7 @@ def machine() -> dict[str, Any]:
                     flags = val
     except OSError:
         pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = usable_cores()
     # float64 flops per cycle per core: 2 FMA units x vector width x 2.
     width = 8 if "avx512f" in flags.split() else 4 if "avx2" in flags.split() else 2
     peak = cores * (mhz or 2000.0) * 1e-3 * width * 2 * 2
@@ -95,6 +95,19 @@ def steal_fraction(start: list[int] | None, end: list[int] | None) -> float | No
     delta = [b - a for a, b in zip(start[:8], end[:8], strict=True)]
     total = sum(delta)
     return delta[7] / total if total > 0 else None
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _json_subprocess(code: str, env: dict[str, str]) -> dict[str, Any]:
+    """Run `python -c code` (a worker printing one JSON line last) and return that JSON, or {"error": last stderr line}."""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=1800)
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any]:
@@ -256,11 +269,7 @@ def _float32_worker(repeats: int) -> None:
 
 def bench_float32(repeats: int) -> dict[str, Any]:
     code = f"from fatjax.bench import _float32_worker; _float32_worker({repeats})"
-    env = {**os.environ, "JAX_ENABLE_X64": "0"}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=1800)
-    if proc.returncode != 0:
-        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return _json_subprocess(code, {**os.environ, "JAX_ENABLE_X64": "0"})
 
 
 def bench_batch(kind: str, batch: int, duration: float, repeats: int) -> dict[str, Any]:
@@ -305,14 +314,10 @@ def _sharded_worker(batch: int, duration: float, repeats: int) -> None:
 def bench_sharded(batch: int, duration: float, repeats: int) -> dict[str, Any]:
     """B scenarios over one CPU device per usable core (a fresh process: the device count is
     fixed when JAX starts)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     code = f"from fatjax.bench import _sharded_worker; _sharded_worker({batch}, {duration}, {repeats})"
-    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={cores}").strip()
-    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=1800)
-    if proc.returncode != 0:
-        return {"batch": batch, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={usable_cores()}").strip()
+    res = _json_subprocess(code, {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
+    return {"batch": batch, **res} if "error" in res else res
 
 
 def bench_gradient(kind: str, batch: int, duration: float, repeats: int) -> dict[str, Any]:

@@ -182,8 +182,9 @@ def _split_key(dotted: str) -> tuple[str, str]:
     return table, key
 
 
-def _suggest(name: str, options: Iterable[str]) -> str:
-    close = difflib.get_close_matches(name, list(options), n=1, cutoff=0.5)
+def _suggest(name: Any, options: Iterable[str]) -> str:
+    """'; did you mean X?' for the closest of `options` to `name`, or ''."""
+    close = difflib.get_close_matches(str(name), list(options), n=1, cutoff=0.5)
     return f"; did you mean {close[0]!r}?" if close else ""
 
 

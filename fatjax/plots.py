@@ -14,7 +14,8 @@ import numpy as np  # noqa: E402
 Traj = Mapping[str, np.ndarray]
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def save_figure(fig: plt.Figure, path: Path) -> Path:
+    """tight_layout, write `path` as PNG at 110 dpi, close the figure; returns path (every figure of fatjax goes through here)."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -42,7 +43,7 @@ def path_figure(runs: Sequence[tuple[str, Traj]], wall_x: float, title: str, pat
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title(title)
     ax.legend(fontsize=7, loc="best")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def time_figure(
@@ -63,7 +64,7 @@ def time_figure(
         ax.legend(fontsize=7, loc="best")
     axs[-1, 0].set_xlabel("t [s]")
     axs[0, 0].set_title(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def simulation_figures(traj: Traj, wall_x: float, name: str, out: Path, controller: str = "proposed") -> list[Path]:

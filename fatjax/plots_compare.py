@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from fatjax.plots import Traj, _save, _shade_payload, path_figure, plt, time_figure
+from fatjax.plots import Traj, _shade_payload, path_figure, plt, save_figure, time_figure
 
 Runs = Sequence[tuple[str, Traj]]
 
@@ -27,7 +27,7 @@ def norm_figure(runs: Runs, pairs: Sequence[tuple[str, str, str]], title: str, p
         ax.legend(fontsize=7, loc="best")
     axs[-1, 0].set_xlabel("t [s]")
     axs[0, 0].set_title(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def comparison_figures(runs: Runs, wall_x: float, name: str, title: str, out: str | Path) -> list[Path]:
@@ -70,4 +70,4 @@ def summary_figure(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
     ax.set_title("mse_task per case, paper vs ours\n(the standard controller is a reconstruction, SPEC 4)")
     ax.grid(alpha=0.3, axis="y", which="both")
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -273,10 +273,7 @@ def format_table(rows: list[Row]) -> str:
 
 def plot(rows: list[Row], path: Path) -> Path:
     """Four panels against n: weights (paper's and ours), controller flops, step flops, times."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from fatjax.plots import plt, save_figure
 
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
     colors = {"proposed": "tab:blue", "standard": "tab:red"}
@@ -300,11 +297,8 @@ def plot(rows: list[Row], path: Path) -> Path:
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     axes[3].set_yscale("log")
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def save(rows: list[Row], out: Path, meta: dict[str, Any]) -> list[Path]:

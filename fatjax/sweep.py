@@ -436,10 +436,7 @@ def _safe_name(col: str) -> str:
 
 def write_plots(result: SweepResult, out: Path) -> list[Path]:
     """Histograms of mse_task and peak_voltage; mse_task against each sampled column (non-diverged only)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from fatjax.plots import plt, save_figure
 
     name = Path(result.config.source).stem
     files = []
@@ -455,11 +452,7 @@ def write_plots(result: SweepResult, out: Path) -> list[Path]:
         ax.set_ylabel("scenarios")
         ax.set_title(f"{metric} over {result.spec.samples} scenarios — {name}")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        path = out / f"hist_{metric}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        files.append(path)
+        files.append(save_figure(fig, out / f"hist_{metric}.png"))
     for col, x in value_columns(result.values).items():
         fig, ax = plt.subplots(figsize=(6, 4))
         for kind, m in result.metrics.items():
@@ -470,11 +463,7 @@ def write_plots(result: SweepResult, out: Path) -> list[Path]:
         ax.set_title(f"mse_task against {col} — {name}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        path = out / f"mse_task_vs_{_safe_name(col)}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        files.append(path)
+        files.append(save_figure(fig, out / f"mse_task_vs_{_safe_name(col)}.png"))
     return files
 
 

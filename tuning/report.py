@@ -46,7 +46,7 @@ def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
 
 def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     """Write every output of a run into `out`; returns the report dict."""
-    from fatjax.plots import plt
+    from fatjax.plots import plt, save_figure
 
     out = Path(out)
     pb, spec = result.problem, result.problem.spec
@@ -90,9 +90,7 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     ax.set_title(f"Gain tuning — {spec.controller} controller")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "loss_curve.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "loss_curve.png")
     return report
 
 

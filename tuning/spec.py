@@ -33,12 +33,11 @@
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from collections.abc import Mapping
 from typing import Any
 
-from fatjax.config import Config, ConfigError
+from fatjax.config import Config, ConfigError, _suggest
 
 TUNABLE = {
     "proposed": ("Kp", "Kd", "Kc", "gamma_xi", "gamma_f", "sigma_xi", "sigma_f", "lyapunov_q"),
@@ -109,11 +108,6 @@ class TuneSpec:
         """What two tuning jobs must share to be compared fairly."""
         keys = ("iterations", "batch", "train_samples", "validation_samples", "seed", "validation_seed", "learning_rate", "schedule")
         return {k: getattr(self, k) for k in keys}
-
-
-def _suggest(name: str, options: Any) -> str:
-    close = difflib.get_close_matches(str(name), list(options), n=1, cutoff=0.5)
-    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 def _num(x: Any) -> bool:

@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         # Checked before the run (minutes), not when writing at its end.
         parent = args.json.parent
-        if args.json.is_dir() or str(args.json) in ("", "."):
+        if args.json.is_dir():  # also "" and ".", which Path reads as the current directory
             raise UsageError(f"--json: {str(args.json)!r} is a directory; give a file name")
         if not parent.is_dir():
             raise UsageError(f"--json: directory {str(parent)!r} does not exist")
