@@ -12,8 +12,10 @@ perturbing them is plant/model mismatch.
 The scenario axis is processed in chunks of C scenarios (C a multiple of LANES times
 the device count; the last chunk is padded by repeating one of its scenarios and the
 padding dropped, so every chunk has the same shape and compiles once) and sharded over
-all devices of a one-axis mesh ("batch") with jax.sharding. Results do not depend on C
-or on the number of devices (bit for bit on one machine's CPU; see chunk_size).
+all devices of a one-axis mesh ("batch") with jax.sharding. For a given per-device width a
+scenario's result does not depend on where it falls in the batch (bit for bit); a different C
+or device count compiles different vectorised code and changes metrics in the last bits
+(about 1e-14 relative; see chunk_size).
 """
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ def check_keys(keys: Iterable[str], controller_kind: str) -> None:
     is an error: it would silently do nothing.
     """
     for key in keys:
+        if not isinstance(key, str):
+            raise ConfigError(f"scenarios: keys must be dotted config keys (strings), got {key!r}")
         if key not in BATCHABLE:
             why = "is not a config key" if not _in_schema(key) else "cannot vary per scenario (static or shared)"
             raise ConfigError(f"{key}: {why}{_suggest(key, BATCHABLE)}")
@@ -160,15 +164,19 @@ def batch_function() -> Callable:
 
 
 def chunk_size(n_scenarios: int, chunk: int | None, n_devices: int) -> int:
-    """Scenarios per compiled call: `chunk` (default: all, at most DEFAULT_MAX_CHUNK) rounded up
-    so that each device gets a multiple of LANES scenarios (just one when n_scenarios is 1).
+    """Scenarios per compiled call: `chunk` (default: all, at most DEFAULT_MAX_CHUNK; never more than
+    n_scenarios) rounded up so that each device gets a multiple of LANES scenarios (just one when
+    n_scenarios is 1).
 
-    Equal per-device widths that are multiples of the SIMD width send every scenario down the
-    same vectorised code, so results are bit-identical whatever the chunk size or device count.
+    Per-device widths that are multiples of the SIMD width send every lane of a chunk down the
+    same vectorised code, so a scenario's result does not depend on its position in the batch.
+    Different widths are different XLA programs: results then agree to about 1e-14 relative,
+    not bit for bit (tests/test_sweep.py::test_chunk_size_changes_results_only_in_the_last_bits).
     """
     c = min(n_scenarios, DEFAULT_MAX_CHUNK) if chunk is None else chunk
     if not isinstance(c, (int, np.integer)) or isinstance(c, bool) or c < 1:
         raise ConfigError(f"chunk: must be a positive number of scenarios, got {chunk!r}")
+    c = min(int(c), n_scenarios)  # never a chunk (compiled shape, memory) wider than the batch
     per_device = math.ceil(int(c) / n_devices)
     if n_scenarios > 1:
         per_device = LANES * math.ceil(per_device / LANES)
@@ -192,10 +200,20 @@ def scenario_arrays(params: Params, scenarios: Mapping[str, Any]) -> tuple[dict[
     """Per-key numpy arrays in the leaves' dtypes, each (B,) or (B,) + leaf shape, and B.
 
     Raises ConfigError naming the key on a ragged batch or a wrongly shaped value."""
+    if not isinstance(scenarios, Mapping):
+        raise ConfigError(f"scenarios: expected a mapping {{dotted key: values}}, got {type(scenarios).__name__}")
     out, size = {}, None
     for key, value in scenarios.items():
         leaf = _leaf(params, key)
-        a = np.asarray(value, dtype=np.dtype(leaf.dtype))
+        try:
+            raw = np.asarray(value)
+            if raw.dtype.kind not in "biuf":  # strings, objects (ragged lists), complex
+                raise TypeError(raw.dtype)
+            a = np.asarray(raw, dtype=np.dtype(leaf.dtype))
+        except (ValueError, TypeError, OverflowError):
+            shown = repr(value)
+            shown = shown if len(shown) <= 60 else shown[:57] + "..."
+            raise ConfigError(f"{key}: scenario values must be numbers, one per scenario (or one vector each, all the same length); got {shown}") from None
         if a.ndim == 0 or a.shape[1:] not in ((), tuple(leaf.shape)):
             raise ConfigError(f"{key}: scenario values have shape {a.shape}; expected (B,) or (B, {', '.join(map(str, leaf.shape))})")
         if size is not None and a.shape[0] != size:
@@ -261,6 +279,70 @@ def check_values(scenarios: Mapping[str, np.ndarray]) -> None:
             raise ConfigError(f"{key}: scenario {i} has {a[i].tolist()!r}; values must be {rule}")
 
 
+INFEASIBLE = "infeasible"
+"""Extra key of simulate_batch's result: True for a scenario that cannot be run as given."""
+
+
+def infeasible_scenarios(config: Config, scenarios: Mapping[str, np.ndarray], size: int) -> tuple[np.ndarray, dict[str, int]]:
+    """Scenarios that cannot be run as given, before running them: (bool (B,), {reason: count}).
+
+    A scenario is infeasible when its trajectory.start cannot be reached by its arm
+    (robot.link_lengths, elbow up: the inverse kinematics would silently clip it) or lies within
+    simulation.singularity_margin of a singular pose; when its arm cannot follow the desired
+    path h_d (leaves the workspace or comes within the margin); or when its payload.t_off is
+    before its payload.t_on. The same rules the config applies to a single run (config.py).
+    """
+    from fatjax.config import desired_path
+
+    bad = np.zeros(size, bool)
+    reasons: dict[str, int] = {}
+
+    def per_scenario(key: str, width: int) -> np.ndarray:
+        if key in scenarios:
+            a = np.asarray(scenarios[key], float).reshape(size, -1)
+            return np.broadcast_to(a, (size, width)) if a.shape[1] == 1 else a
+        return np.broadcast_to(np.asarray(config.get(key), float).reshape(1, -1), (size, width))
+
+    def flag(mask: np.ndarray, reason: str) -> None:
+        new = mask & ~bad
+        if new.any():
+            reasons[reason] = reasons.get(reason, 0) + int(new.sum())
+        bad[:] |= mask
+
+    if "payload.t_on" in scenarios or "payload.t_off" in scenarios:
+        t_on, t_off = per_scenario("payload.t_on", 1)[:, 0], per_scenario("payload.t_off", 1)[:, 0]
+        flag(t_off < t_on, "payload.t_off before payload.t_on")
+    if "trajectory.start" not in scenarios and "robot.link_lengths" not in scenarios:
+        return bad, reasons
+    n = config.n_links
+    lengths = per_scenario("robot.link_lengths", n)
+    margin = config["simulation"]["singularity_margin"]
+    phi = config["trajectory"]["orientation"]
+
+    def reach(points: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (B, P, 2), lengths (B, n) -> (unreachable (B,), too close to singular (B,)) for each scenario's arm."""
+        if n == 3:
+            points = points - lengths[:, None, 2:3] * np.array([math.cos(phi), math.sin(phi)])
+        l1, l2 = lengths[:, None, 0], lengths[:, None, 1]
+        c2 = (np.sum(points**2, axis=-1) - l1**2 - l2**2) / (2 * l1 * l2)
+        out = np.abs(c2) > 1.0
+        s2 = np.sqrt(np.clip(1.0 - c2**2, 0.0, None))
+        return out.any(axis=1), (~out & (s2 < margin)).any(axis=1)
+
+    start = per_scenario("trajectory.start", 2)[:, None, :]
+    unreachable, singular = reach(start, lengths)
+    flag(unreachable, "trajectory.start out of the arm's reach")
+    flag(singular, "trajectory.start within simulation.singularity_margin of a singular pose")
+    if "robot.link_lengths" in scenarios:
+        path = desired_path(config, 401)[None, :, :]
+        for lo in range(0, size, 4096):  # bounded temporaries
+            part = lengths[lo : lo + 4096]
+            u, g = reach(np.broadcast_to(path, (part.shape[0], *path.shape[1:])), part)
+            flag(np.pad(u, (lo, size - lo - u.size)), "h_d out of the arm's reach")
+            flag(np.pad(g, (lo, size - lo - g.size)), "h_d within simulation.singularity_margin of a singular pose")
+    return bad, reasons
+
+
 def simulate_batch(
     config: Config,
     scenarios: Mapping[str, Any],
@@ -273,15 +355,31 @@ def simulate_batch(
     scenario is a scalar (broadcast over a vector key's entries) or a full vector.
     Diverged scenarios have diverged True and divergence_time the time (s); their
     other metrics are those of the state frozen at divergence (finite, not meaningful).
-    Raises ConfigError (one line naming the key) on bad keys, shapes or values.
+    The result also has "infeasible" (bool (B,)): scenarios that cannot be run as given
+    (see infeasible_scenarios: an unreachable start, a path the arm cannot follow,
+    payload.t_off before payload.t_on); their metrics are NaN, never a clipped run's numbers.
+    Raises ConfigError (one line naming the key) on bad keys, shapes or values, and
+    when the batch will not fit in memory (naming chunk).
     """
+    from fatjax.memory import check_batch
     from fatjax.simulate import use_precision
 
+    if not isinstance(scenarios, Mapping):
+        raise ConfigError(f"scenarios: expected a mapping {{dotted key: values}}, got {type(scenarios).__name__}")
     use_precision(config)
     params, static = build(config, save_every=0)
     check_keys(scenarios, static.controller)
-    values, _ = scenario_arrays(params, scenarios)
+    values, size = scenario_arrays(params, scenarios)
     check_values(values)
-    m = batched_metrics(params, static, values, chunk, progress)
-    return {name: np.asarray(getattr(m, name), bool if name == "diverged" else float) for name in METRIC_NAMES}
+    c = chunk_size(size, chunk, len(jax.devices()))
+    check_batch(config, size, c, sum(int(np.prod(v.shape[1:])) for v in values.values()), keys=("scenarios", "chunk"))
+    bad, _ = infeasible_scenarios(config, values, size)
+    m = batched_metrics(params, static, values, c, progress)
+    out = {name: np.asarray(getattr(m, name), bool if name == "diverged" else float) for name in METRIC_NAMES}
+    for name in METRIC_NAMES:
+        if name != "diverged":
+            out[name][bad] = np.nan
+    out["diverged"][bad] = False
+    out[INFEASIBLE] = bad
+    return out
 

@@ -1,80 +1,81 @@
-"""`fatjax bench`: the rollout's speed, measured against scipy and numpy baselines in the same run.
+"""`fatjax bench`: speed at equal accuracy, against the solvers a user would pick instead.
 
-Everything runs in one process (float32 in a subprocess, since jax_enable_x64 is
-global), after warm-up; times are medians over repeats of wall-clock time, with the
-process CPU time beside them (on a shared machine the wall clock also counts time the
-process waited for a core; the load average is reported for that reason).
+Every solver integrates the same closed-loop vector field (fatjax.rollout.closed_loop,
+through fatjax.peers) on one case: the paper's circle with the 4 kg payload on
+[0.8, 1.5) s, proposed controller, paper gains, 2 s, float64, one process.
 
-Measured: compile time; one 20,000-step rollout of the proposed controller on the
-paper's circle (float64, float32); batch throughput in scenario-steps per second for
-B = 1, 64, 1024 (vmap over the payload mass; the largest B also on a GPU when one is
-present); the gradient of the batch objective (mean mse_task over the batch, w.r.t.
-the gains) in reverse mode (checkpointed) and forward mode (jax.jacfwd) as multiples of
-the forward pass, with XLA's temp-buffer sizes; the same for the standard controller;
-the baselines on the same ODE: scipy.integrate.solve_ivp (RK45, rtol 1e-6, numpy
-right-hand side) and a plain numpy RK4 loop at the same dt
-(fatjax.baselines.numpy_reference); flops per step from XLA's cost analysis and the
-achieved flop rate against a rough machine peak.
+1. A converged reference: diffrax Dopri8 at rtol 1e-11 (the payload switch times as
+   jump times) and fatjax's own scheme on a very fine graded grid; their agreement is
+   printed, and errors are relative to the Dopri8 values.
+2. Accuracy of fatjax at the defaults (and of every shipped config at its defaults, against
+   its own fine-grid reference), relative error of mse_task and mse_current.
+3. A work-precision table and figure: fatjax on graded and uniform grids, diffrax Tsit5 with
+   a PID controller at rtol 1e-4, 1e-6, 1e-8, scipy solve_ivp RK45, DOP853 and LSODA.
+4. Batches (vmap over payload masses 0-4 kg): fatjax at B = 1024 against diffrax's vmap at
+   its best batch size; the gradient of the mean mse_task over 8 payload masses w.r.t. Kp
+   (fatjax and diffrax's default adjoint) and fatjax's forward pass of the same batch.
+5. The shipped tuning job (`fatjax-tune configs/tune_proposed.toml`) end to end in a fresh
+   process, twice: the second run finds its compiled programs in JAX's persistent cache.
+
+Times are medians over repeats of wall-clock time, with the process CPU time beside them
+(on a shared machine the wall clock also counts waiting for a core: the load average and
+the steal time of the run are printed). Ratios are taken within this one run.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 TARGETS = {
-    "single_vs_scipy": 100.0,  # one 20,000-step rollout at least 100x faster than scipy
-    "batch1024_vs_scipy": 1000.0,  # B = 1024: 1024 rollouts in the time scipy does one
-    "reverse_over_forward": 3.0,  # reverse-mode gradient at most 3x the forward pass
-    "compile_s": 5.0,  # compile under 5 s
+    "single_vs_diffrax": 10.0,  # one rollout, vs diffrax Tsit5 rtol 1e-4, at equal or better accuracy
+    "single_vs_scipy": 500.0,  # vs scipy RK45 rtol 1e-6
+    "batch_vs_diffrax": 10.0,  # per rollout in a B = 1024 batch, vs diffrax's vmap at its best B
+    "grad_vs_diffrax": 10.0,  # gradient per scenario, vs diffrax's default adjoint
+    "grad_over_forward": 3.0,  # gradient at most 3x fatjax's own forward pass of the same batch
+    "tune_job_s": 20.0,  # the shipped tuning job, wall incl. compilation
+    "tune_grad_compile_s": 10.0,  # its gradient's compilation
+    "accuracy": 1e-4,  # relative error of mse_task and mse_current at the defaults
 }
-PROPOSED_GAINS = ("Kp", "Kd", "Kc", "gamma_xi", "gamma_f")
-STANDARD_GAINS = ("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf")
+CASE = "circle_payload.toml"
+METRICS = ("mse_task", "mse_current")
+# The fine grid of the own reference: 50x finer in the flat parts, 10x at the anchors.
+FINE = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
+SHIPPED = [("circle.toml", "proposed"), ("circle.toml", "standard"), ("circle_payload.toml", "proposed"),
+           ("circle_payload.toml", "standard"), ("square.toml", "proposed"), ("square.toml", "standard"),
+           ("square_payload.toml", "proposed"), ("square_payload.toml", "standard"), ("circle_3link.toml", "proposed")]
 
 
 # ----------------------------------------------------------------------------- helpers
 def machine() -> dict[str, Any]:
-    """CPU model, logical cores usable, load average, rough float64 peak (GFLOP/s), versions."""
+    """CPU model, cores usable, load average, versions, devices."""
     import jax
 
-    model, mhz, flags = platform.processor() or "unknown", None, ""
+    model = platform.processor() or "unknown"
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 key, _, val = line.partition(":")
-                key, val = key.strip(), val.strip()
-                if key == "model name" and model in ("unknown", "", "x86_64"):
-                    model = val
-                elif key == "cpu MHz" and mhz is None:
-                    mhz = float(val)
-                elif key == "flags" and not flags:
-                    flags = val
+                if key.strip() == "model name":
+                    model = val.strip()
+                    break
     except OSError:
         pass
-    cores = usable_cores()
-    # float64 flops per cycle per core: 2 FMA units x vector width x 2.
-    width = 8 if "avx512f" in flags.split() else 4 if "avx2" in flags.split() else 2
-    peak = cores * (mhz or 2000.0) * 1e-3 * width * 2 * 2
     devices = jax.devices()
-    return {
-        "cpu": model,
-        "cores": cores,
-        "cpu_mhz": mhz,
-        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "peak_gflops_f64_rough": peak,
-        "peak_assumption": f"{cores} cores x {mhz or 2000.0:.0f} MHz x {width * 4} flops/cycle (2 FMA units, {width}-wide float64)",
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "devices": [str(d) for d in devices],
-        "platform": devices[0].platform,
-    }
+    return {"cpu": model, "cores": usable_cores(), "load_average": _loadavg(), "python": platform.python_version(),
+            "jax": jax.__version__, "devices": [str(d) for d in devices], "platform": devices[0].platform}
+
+
+def _loadavg() -> list[float] | None:
+    return list(os.getloadavg()) if hasattr(os, "getloadavg") else None
 
 
 def cpu_ticks() -> list[int] | None:
@@ -102,302 +103,267 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _json_subprocess(code: str, env: dict[str, str]) -> dict[str, Any]:
-    """Run `python -c code` (a worker printing one JSON line last) and return that JSON, or {"error": last stderr line}."""
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=1800)
-    if proc.returncode != 0:
-        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
 def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any]:
-    """Median wall and process-CPU seconds of fn() over `repeats` runs after `warmup` runs."""
+    """Median wall and process-CPU seconds of fn() over `repeats` runs after `warmup` runs;
+    'value' holds the last result."""
     import jax
 
+    out = None
     for _ in range(warmup):
-        jax.block_until_ready(fn())
+        out = jax.block_until_ready(fn())
     walls, cpus = [], []
     for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()
-        jax.block_until_ready(fn())
+        out = jax.block_until_ready(fn())
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
-    return {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "walls": walls, "repeats": repeats}
+    return {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "repeats": repeats, "value": out}
 
 
-def _config(kind: str, duration: float):
+def _configs_dir() -> Path:
+    return Path(__file__).resolve().parent.parent / "configs"
+
+
+def _load(name: str, over: dict[str, Any] | None = None):
     from fatjax.config import load_config
 
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    path = os.path.join(here, "configs", "circle.toml")
-    over: dict[str, Any] = {"controller.kind": kind, "simulation.duration": duration}
-    return load_config(path if os.path.exists(path) else None, over)
+    return load_config(_configs_dir() / name, over or {})
 
 
-def _problem(kind: str, duration: float):
+def _problem(over: dict[str, Any] | None = None, name: str = CASE):
     from fatjax.config import build
 
-    return build(_config(kind, duration), save_every=0)
+    return build(_load(name, over), save_every=0)
 
 
-def _with_payload(params, mass, duration: float):
-    """Params with a payload of `mass` kg on [0.4 T, 0.75 T) (so it acts on any horizon)."""
-    import jax.numpy as jnp
-
-    pl = params.plant.payload._replace(mass=mass, t_on=jnp.asarray(0.4 * duration), t_off=jnp.asarray(0.75 * duration))
-    return params._replace(plant=params.plant._replace(payload=pl))
+def rel_errors(values: dict[str, float], ref: dict[str, float]) -> dict[str, float]:
+    """|value / ref - 1| per metric."""
+    return {k: abs(float(values[k]) / float(ref[k]) - 1.0) for k in METRICS}
 
 
-def _memory(compiled) -> dict[str, int | None]:
-    try:
-        ma = compiled.memory_analysis()
-        return {"temp_bytes": int(ma.temp_size_in_bytes), "argument_bytes": int(ma.argument_size_in_bytes), "output_bytes": int(ma.output_size_in_bytes)}
-    except Exception:  # noqa: BLE001 - not every backend reports it
-        return {"temp_bytes": None, "argument_bytes": None, "output_bytes": None}
-
-
-def _flops(compiled) -> float | None:
-    try:
-        ca = compiled.cost_analysis()
-        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-        return float(ca.get("flops", 0.0))
-    except Exception:  # noqa: BLE001
-        return None
+def _metrics_of(m: Any) -> dict[str, float]:
+    return {k: float(getattr(m, k)) for k in METRICS}
 
 
 # ----------------------------------------------------------------------------- measurements
-def bench_compile(kind: str) -> dict[str, Any]:
-    """Seconds to trace, lower and compile a fresh jit of the 20,000-step rollout."""
+def reference(quick: bool) -> dict[str, Any]:
+    """The converged values: diffrax Dopri8 rtol 1e-11 and the own fine grid."""
     import jax
 
-    from fatjax.rollout import _rollout
-
-    params, static = _problem(kind, 2.0)
-    fresh = jax.jit(_rollout, static_argnames="static")
-    t0 = time.perf_counter()
-    fresh.lower(params, static).compile()
-    return {"compile_s": time.perf_counter() - t0, "n_steps": static.n_steps}
-
-
-def bench_single(kind: str, repeats: int) -> dict[str, Any]:
-    """One 20,000-step rollout (2 s of the circle at dt = 1e-4 s), fast and straightforward paths."""
-    from fatjax.rollout import rollout, rollout_reference
-
-    params, static = _problem(kind, 2.0)
-    fast = rollout.lower(params, static).compile()
-    ref = rollout_reference.lower(params, static).compile()
-    out = {"n_steps": static.n_steps, "fast": timed(lambda: fast(params), repeats), "reference": timed(lambda: ref(params), max(1, repeats // 2))}
-    out["mse_task"] = float(fast(params).metrics.mse_task)
-    return out
-
-
-def loop_kernels(hlo_text: str) -> int | None:
-    """Kernels (fusions, copies, library calls: everything but parameters, tuples, constants and
-    bitcasts) in the body of the largest while loop of a compiled module's HLO text."""
-    import re
-
-    comps: dict[str, list[str]] = {}
-    cur = None
-    for line in hlo_text.splitlines():
-        m = re.match(r"^(?:ENTRY )?%(\S+) ", line)
-        if m and line.rstrip().endswith("{"):
-            cur = m.group(1)
-            comps[cur] = []
-        elif line.startswith("}"):
-            cur = None
-        elif cur is not None:
-            comps[cur].append(line)
-    bodies = {b for lines in comps.values() for line in lines for b in re.findall(r"while\(.*body=%([\w.\-]+)", line)}
-    skip = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
-    counts = []
-    for b in bodies:
-        n = 0
-        for line in comps.get(b, []):
-            m = re.search(r"= [^=]*? ([a-z][\w\-]*)\(", line)
-            if m and m.group(1) not in skip:
-                n += 1
-        counts.append(n)
-    return max(counts) if counts else None
-
-
-def flops_per_step(kind: str) -> dict[str, Any]:
-    """XLA's flop counts of one step, both formulations: a rollout of 1 step minus one of 0 steps
-    (a scan's cost analysis counts its body once, whatever the trip count).
-
-    "requested": the lowered program (what the code asks for, before XLA's fusion);
-    "compiled": after fusion, which recomputes cheap values inside each kernel that uses them.
-    The requested count is the floor the timings are compared with.
-    """
-    import dataclasses
-
-    from fatjax.rollout import rollout, rollout_reference
-
-    params, static = _problem(kind, 2.0)
-    out: dict[str, Any] = {}
-    for name, fn in (("fast", rollout), ("reference", rollout_reference)):
-        req, comp, trans = [], [], []
-        for n in (0, 1):
-            lowered = fn.lower(params, dataclasses.replace(static, n_steps=n))
-            ca = lowered.cost_analysis()
-            ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-            req.append(float(ca.get("flops", 0.0)))
-            trans.append(float(ca.get("transcendentals", 0.0)))
-            comp.append(_flops(lowered.compile()))
-        out[name] = {
-            "requested": req[1] - req[0],
-            "transcendentals": trans[1] - trans[0],
-            "compiled": None if None in comp else comp[1] - comp[0],
-            "kernels_per_step": loop_kernels(fn.lower(params, static).compile().as_text()),
-        }
-    return out
-
-
-def _float32_worker(repeats: int) -> None:
-    """Subprocess body: the proposed 20,000-step rollout in float32 (x64 off); prints JSON."""
-    import jax
-
-    jax.config.update("jax_enable_x64", False)
+    from fatjax.peers import diffrax_solve
     from fatjax.rollout import rollout
 
-    params, static = _problem("proposed", 2.0)
-    c = rollout.lower(params, static).compile()
-    res = timed(lambda: c(params), repeats)
-    res["dtype"] = str(params.plant.arm.link_lengths.dtype)
-    res["mse_task"] = float(c(params).metrics.mse_task)
-    print(json.dumps(res))
+    params, static = _problem(FINE)
+    own = _metrics_of(rollout(params, static).metrics)
+    out: dict[str, Any] = {"own_fine": own, "own_fine_steps": static.n_steps}
+    params, static = _problem()
+    rtol, atol = (1e-9, 1e-11) if quick else (1e-11, 1e-13)
+    m, steps = jax.jit(lambda p: diffrax_solve(p, static, rtol, atol, "dopri8"))(params)
+    out["dopri8"] = {k: float(v) for k, v in m.items()}
+    out["dopri8_rtol"], out["dopri8_steps"] = rtol, int(steps)
+    out["agreement"] = rel_errors(own, out["dopri8"])
+    return out
 
 
-def bench_float32(repeats: int) -> dict[str, Any]:
-    code = f"from fatjax.bench import _float32_worker; _float32_worker({repeats})"
-    return _json_subprocess(code, {**os.environ, "JAX_ENABLE_X64": "0"})
+def shipped_accuracy() -> list[dict[str, Any]]:
+    """Each shipped config at its defaults against its own fine-grid run."""
+    from fatjax.config import build
+    from fatjax.rollout import rollout
+
+    rows = []
+    for name, kind in SHIPPED:
+        over = {"controller.kind": kind}
+        params, static = build(_load(name, over), save_every=0)
+        default = _metrics_of(rollout(params, static).metrics)
+        fine = _metrics_of(rollout(*build(_load(name, {**over, **FINE}), save_every=0)).metrics)
+        rows.append({"config": name, "controller": kind, "steps": static.n_steps, "grid": static.grid.describe(),
+                     "errors": rel_errors(default, fine)})
+    return rows
 
 
-def bench_batch(kind: str, batch: int, duration: float, repeats: int) -> dict[str, Any]:
-    """vmap of the rollout over `batch` payload masses in [0, 4] kg; scenario-steps per second."""
+def fatjax_points(ref: dict[str, float], repeats: int) -> list[dict[str, Any]]:
+    """One rollout (save_every 0) of fatjax on its default grid and on other grids."""
+    from fatjax.rollout import rollout
+
+    settings = [
+        ("fatjax graded (default)", {}),
+        ("fatjax graded dt_max 2.5e-4", {"simulation.dt_max": 2.5e-4}),
+        ("fatjax graded dt_max 5e-4", {"simulation.dt_max": 5e-4}),
+        ("fatjax graded growth 1.1", {"simulation.growth": 1.1}),
+        ("fatjax uniform dt 1e-4", {"simulation.dt": 1e-4}),
+        ("fatjax uniform dt 2e-4", {"simulation.dt": 2e-4}),
+        ("fatjax uniform dt 5e-4", {"simulation.dt": 5e-4}),
+    ]
+    rows = []
+    for label, over in settings:
+        params, static = _problem(over)
+        t = timed(lambda p=params, s=static: rollout(p, s).metrics, repeats)
+        rows.append({"method": label, "family": "fatjax graded" if "graded" in label else "fatjax uniform", "steps": static.n_steps,
+                     "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(_metrics_of(t["value"]), ref)})
+    return rows
+
+
+def diffrax_points(ref: dict[str, float], repeats: int, rtols: tuple[float, ...]) -> list[dict[str, Any]]:
+    """diffrax Tsit5 + PIDController (atol = 1e-3 rtol), jit-compiled, one rollout."""
+    import jax
+
+    from fatjax.peers import diffrax_solve
+
+    params, static = _problem()
+    rows = []
+    for rtol in rtols:
+        fn = jax.jit(lambda p, r=rtol: diffrax_solve(p, static, r, 1e-3 * r, "tsit5"))
+        t = timed(lambda f=fn: f(params), repeats)
+        m, steps = t["value"]
+        rows.append({"method": f"diffrax Tsit5 rtol {rtol:g}", "family": "diffrax Tsit5", "rtol": rtol, "steps": int(steps),
+                     "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors({k: float(v) for k, v in m.items()}, ref)})
+    return rows
+
+
+def scipy_points(ref: dict[str, float], repeats: int, methods: tuple[tuple[str, float], ...]) -> list[dict[str, Any]]:
+    """scipy solve_ivp on the same (jit-compiled) field, split at the payload switches."""
+    from fatjax.peers import scipy_solve
+
+    params, static = _problem()
+    rows = []
+    for method, rtol in methods:
+        t = timed(lambda m=method, r=rtol: scipy_solve(params, static, m, r, 1e-3 * r), repeats, warmup=0 if repeats > 1 else 0)
+        m, nfev = t["value"]
+        rows.append({"method": f"scipy {method} rtol {rtol:g}", "family": f"scipy {method}", "rtol": rtol, "nfev": nfev,
+                     "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(m, ref)})
+    return rows
+
+
+def _payload_batch(params, batch: int):
+    """`params` repeated `batch` times along a leading axis, with payload masses 0..4 kg."""
     import jax
     import jax.numpy as jnp
 
+    pb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch,) + jnp.shape(a)), params)
+    pl = pb.plant.payload._replace(mass=jnp.linspace(0.0, 4.0, batch))
+    return pb._replace(plant=pb.plant._replace(payload=pl))
+
+
+def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...]) -> dict[str, Any]:
+    """Per-rollout time in vmapped batches over payload masses 0..4 kg."""
+    import jax
+
+    from fatjax.peers import diffrax_solve
     from fatjax.rollout import rollout
 
-    params, static = _problem(kind, duration)
-    masses = jnp.linspace(0.0, 4.0, batch)
-    fn = jax.jit(jax.vmap(lambda m: rollout(_with_payload(params, m, duration), static).metrics.mse_task))
+    params, static = _problem()
+    pb = _payload_batch(params, fatjax_batch)
+    fj = jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task))
     t0 = time.perf_counter()
-    c = fn.lower(masses).compile()
+    jax.block_until_ready(fj(pb))
     compile_s = time.perf_counter() - t0
-    res = timed(lambda: c(masses), repeats)
-    steps = batch * static.n_steps
-    res.update(batch=batch, duration_s=duration, n_steps=static.n_steps, compile_s=compile_s,
-               scenario_steps_per_s=steps / res["wall_s"], scenario_steps_per_cpu_s=steps / res["cpu_s"], memory=_memory(c))
-    return res
+    t = timed(lambda: fj(pb), repeats, warmup=0)
+    out: dict[str, Any] = {"fatjax": {"batch": fatjax_batch, "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": compile_s,
+                                      "per_rollout_s": t["wall_s"] / fatjax_batch, "per_rollout_cpu_s": t["cpu_s"] / fatjax_batch}}
+    rows = []
+    for b in diffrax_batches:
+        db = _payload_batch(params, b)
+        fd = jax.jit(jax.vmap(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5")[0]["mse_task"]))
+        td = timed(lambda f=fd, x=db: f(x), max(1, repeats - 1))
+        rows.append({"batch": b, "wall_s": td["wall_s"], "cpu_s": td["cpu_s"], "per_rollout_s": td["wall_s"] / b,
+                     "per_rollout_cpu_s": td["cpu_s"] / b})
+    out["diffrax"] = rows
+    out["diffrax_best"] = min(rows, key=lambda r: r["per_rollout_s"])
+    return out
 
 
-def _sharded_worker(batch: int, duration: float, repeats: int) -> None:
-    """Subprocess body: fatjax.batched_metrics (the path of `fatjax sweep`) on `batch` payload
-    scenarios, sharded over the host devices that XLA_FLAGS made (one per core); prints JSON."""
-    import jax
-    import numpy as np
-
-    jax.config.update("jax_enable_x64", True)
-    from fatjax.batch import batched_metrics
-
-    params, static = _problem("proposed", duration)
-    scen = {"payload.mass": np.linspace(0.0, 4.0, batch), "payload.t_on": np.full(batch, 0.4 * duration),
-            "payload.t_off": np.full(batch, 0.75 * duration)}
-    res = timed(lambda: batched_metrics(params, static, scen, chunk=batch).mse_task, repeats)
-    steps = batch * static.n_steps
-    res.update(batch=batch, duration_s=duration, n_steps=static.n_steps, devices=len(jax.devices()),
-               scenario_steps_per_s=steps / res["wall_s"], scenario_steps_per_cpu_s=steps / res["cpu_s"])
-    print(json.dumps(res))
-
-
-def bench_sharded(batch: int, duration: float, repeats: int) -> dict[str, Any]:
-    """B scenarios over one CPU device per usable core (a fresh process: the device count is
-    fixed when JAX starts)."""
-    code = f"from fatjax.bench import _sharded_worker; _sharded_worker({batch}, {duration}, {repeats})"
-    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={usable_cores()}").strip()
-    res = _json_subprocess(code, {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
-    return {"batch": batch, **res} if "error" in res else res
-
-
-def bench_gradient(kind: str, batch: int, duration: float, repeats: int) -> dict[str, Any]:
-    """The batch objective J = mean over `batch` payload masses of mse_task, and dJ/d(gains)
-    by reverse mode (jax.grad through the checkpointed scan) and forward mode (jax.jacfwd)."""
+def gradients(repeats: int, batch: int) -> dict[str, Any]:
+    """d(mean mse_task over `batch` payload masses)/d(Kp): fatjax reverse mode, fatjax's forward
+    pass of the same batch, diffrax's default adjoint (Tsit5 rtol 1e-4)."""
     import jax
     import jax.numpy as jnp
 
-    from fatjax.rollout import rollout, rollout_reference
+    from fatjax.peers import diffrax_solve
+    from fatjax.rollout import rollout
 
-    params, static = _problem(kind, duration)
-    names = PROPOSED_GAINS if kind == "proposed" else STANDARD_GAINS
-    gains0 = {k: getattr(params.controller.gains, k) for k in names}
-    masses = jnp.linspace(0.0, 4.0, batch)
+    params, static = _problem()
+    pb = _payload_batch(params, batch)
 
-    def objective(fn: Callable) -> Callable:
-        def obj(g: dict) -> jax.Array:
-            p = params._replace(controller=params.controller._replace(gains=params.controller.gains._replace(**g)))
-            return jnp.mean(jax.vmap(lambda m: fn(_with_payload(p, m, duration), static).metrics.mse_task)(masses))
+    def with_kp(p, kp):
+        g = p.controller.gains._replace(Kp=jnp.broadcast_to(kp, p.controller.gains.Kp.shape))
+        return p._replace(controller=p.controller._replace(gains=g))
 
-        return obj
+    def obj_fatjax(kp):
+        return jnp.mean(jax.vmap(lambda p: rollout(with_kp(p, kp), static).metrics.mse_task)(pb))
 
-    variants = {
-        "forward": jax.jit(objective(rollout)),
-        "forward_reference": jax.jit(objective(rollout_reference)),
-        "reverse": jax.jit(jax.grad(objective(rollout))),
-        "forward_mode": jax.jit(jax.jacfwd(objective(rollout))),
-    }
-    out: dict[str, Any] = {"batch": batch, "duration_s": duration, "n_steps": static.n_steps, "n_gains_scalars": sum(int(v.size) for v in gains0.values())}
-    for name, fn in variants.items():
+    def obj_diffrax(kp):
+        return jnp.mean(jax.vmap(lambda p: diffrax_solve(with_kp(p, kp), static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])(pb))
+
+    kp0 = params.controller.gains.Kp[0]
+    out: dict[str, Any] = {"batch": batch}
+    for name, fn in (("fatjax_forward", jax.jit(obj_fatjax)), ("fatjax_grad", jax.jit(jax.grad(obj_fatjax))),
+                     ("diffrax_grad", jax.jit(jax.grad(obj_diffrax)))):
         t0 = time.perf_counter()
-        c = fn.lower(gains0).compile()
-        compile_s = time.perf_counter() - t0
-        res = timed(lambda c=c: c(gains0), repeats)
-        res.update(compile_s=compile_s, memory=_memory(c))
-        out[name] = res
-    fwd = out["forward"]
-    for name in ("reverse", "forward_mode", "forward_reference"):
-        out[name]["over_forward_wall"] = out[name]["wall_s"] / fwd["wall_s"]
-        out[name]["over_forward_cpu"] = out[name]["cpu_s"] / fwd["cpu_s"]
+        first = float(jax.block_until_ready(fn(kp0)))
+        comp = time.perf_counter() - t0
+        t = timed(lambda f=fn: f(kp0), repeats, warmup=0)
+        out[name] = {"wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": comp, "value": first,
+                     "per_scenario_s": t["wall_s"] / batch, "per_scenario_cpu_s": t["cpu_s"] / batch}
     return out
 
 
-def bench_baselines(duration: float, repeats: int) -> dict[str, Any]:
-    """scipy solve_ivp (RK45, rtol 1e-6, atol 1e-9) and numpy RK4 at dt on the proposed circle."""
-    from fatjax.baselines.numpy_reference import simulate_rk4, simulate_solve_ivp
+def tuning_job(config: str = "tune_proposed.toml") -> dict[str, Any]:
+    """`fatjax-tune CONFIG --out TMP` in fresh processes, twice, sharing a persistent
+    compilation cache in a fresh folder (the first run fills it, the second reads it)."""
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "FATJAX_CACHE_DIR": os.path.join(tmp, "cache")}
+        for i in range(2):
+            cmd = [sys.executable, "-m", "tuning.cli", str(_configs_dir() / config), "--out", os.path.join(tmp, f"run{i}")]
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800, cwd=str(_configs_dir().parent))
+            wall = time.perf_counter() - t0
+            row: dict[str, Any] = {"wall_s": wall, "returncode": proc.returncode}
+            for line in (proc.stderr + proc.stdout).splitlines():
+                if "compiled" in line and "gradient" in line:
+                    row["compile_line"] = line.strip()
+                    nums = [float(w.rstrip("s,")) for w in line.replace("(", " ").split() if _is_float(w.rstrip("s,"))]
+                    if nums:
+                        row["grad_compile_s"] = nums[0]
+            if proc.returncode != 0:
+                row["error"] = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+            runs.append(row)
+    return {"config": config, "cold": runs[0], "warm": runs[1]}
 
-    cfg = _config("proposed", duration).to_dict()
-    out: dict[str, Any] = {"duration_s": duration}
-    for name, fn in (("scipy_rk45", lambda: simulate_solve_ivp(cfg, rtol=1e-6)), ("numpy_rk4", lambda: simulate_rk4(cfg))):
-        walls, cpus, res = [], [], None
-        for _ in range(repeats):
-            c0, t0 = time.process_time(), time.perf_counter()
-            res = fn()
-            walls.append(time.perf_counter() - t0)
-            cpus.append(time.process_time() - c0)
-        out[name] = {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "walls": walls, "repeats": repeats,
-                     "mse_task": res["mse_task"], **({"nfev": res["nfev"]} if "nfev" in res else {})}
-    return out
+
+def _is_float(w: str) -> bool:
+    try:
+        float(w)
+        return True
+    except ValueError:
+        return False
 
 
-def bench_gpu(kind: str, duration: float, repeats: int) -> dict[str, Any] | None:
-    """On a GPU: scenario-steps/s for growing B up to 65,536 (the largest that fits); None without one."""
+def bench_gpu(repeats: int) -> dict[str, Any] | None:
+    """On a GPU: scenario-steps/s for B up to 65,536 (as far as memory goes); None without one."""
     import jax
+
+    from fatjax.rollout import rollout
 
     if not any(d.platform == "gpu" for d in jax.devices()):
         return None
+    params, static = _problem()
     rows = []
-    for batch in (1024, 4096, 16384, 65536):
+    for b in (1024, 4096, 16384, 65536):
         try:
-            rows.append(bench_batch(kind, batch, duration, repeats))
+            fn = jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task))
+            pb = _payload_batch(params, b)
+            t = timed(lambda f=fn, x=pb: f(x), repeats)
+            rows.append({"batch": b, "wall_s": t["wall_s"], "scenario_steps_per_s": b * static.n_steps / t["wall_s"]})
         except Exception as err:  # noqa: BLE001 - out of memory ends the sweep
-            rows.append({"batch": batch, "error": str(err).splitlines()[0][:200]})
+            rows.append({"batch": b, "error": str(err).splitlines()[0][:200]})
             break
     return {"rows": rows}
 
 
 # ----------------------------------------------------------------------------- the run
-def run(quick: bool = False, log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """All measurements; `quick` uses fewer repeats and shorter horizons (said in the output)."""
+def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """All measurements; `quick`: fewer repeats, fewer peers, smaller batches (said in the output)."""
     import jax
 
     if not jax.config.jax_enable_x64:
@@ -406,28 +372,28 @@ def run(quick: bool = False, log: Callable[[str], None] | None = None) -> dict[s
     r = 2 if quick else 5
     res: dict[str, Any] = {"quick": quick, "machine": machine()}
     ticks0 = cpu_ticks()
-    say("compile ...")
-    res["compile"] = {k: bench_compile(k) for k in ("proposed", "standard")}
-    say("single rollouts ...")
-    res["single"] = {k: bench_single(k, r) for k in ("proposed", "standard")}
-    say("float32 (subprocess) ...")
-    res["float32"] = bench_float32(r)
-    say("flops per step ...")
-    res["flops_per_step"] = {k: flops_per_step(k) for k in ("proposed", "standard")}
+    say("converged reference (diffrax Dopri8, own fine grid) ...")
+    res["reference"] = reference(quick)
+    ref = res["reference"]["dopri8"]
+    if not quick:
+        say("accuracy of every shipped config at its defaults ...")
+        res["shipped"] = shipped_accuracy()
+    say("fatjax on several grids ...")
+    points = fatjax_points(ref, r)
+    say("diffrax Tsit5 ...")
+    points += diffrax_points(ref, r, (1e-4, 1e-6) if quick else (1e-4, 1e-6, 1e-8))
+    say("scipy solve_ivp (seconds each) ...")
+    points += scipy_points(ref, 1, (("RK45", 1e-6),) if quick else (("RK45", 1e-6), ("DOP853", 1e-8), ("LSODA", 1e-6)))
+    res["points"] = points
     say("batches ...")
-    plan = [(1, 2.0), (64, 0.2 if quick else 2.0), (1024, 0.02 if quick else 0.2)]
-    res["batch"] = {"proposed": [bench_batch("proposed", b, d, max(1, r - 1)) for b, d in plan],
-                    "standard": [bench_batch("standard", 64, 0.2 if quick else 2.0, max(1, r - 1))]}
-    say("batch sharded over one CPU device per core (subprocess) ...")
-    res["sharded"] = bench_sharded(1024, 0.02 if quick else 0.2, max(1, r - 1))
+    res["batch"] = batches(max(1, r - 2), 256 if quick else 1024, (16,) if quick else (16, 64))
     say("gradients ...")
-    gb, gd = (2, 0.05) if quick else (8, 0.5)
-    res["gradient"] = {k: bench_gradient(k, gb, gd, max(1, r - 1)) for k in ("proposed", "standard")}
-    say("gpu ...")
-    res["gpu"] = bench_gpu("proposed", 0.2, 2)
-    say("baselines (scipy, numpy) ...")
-    res["baselines"] = bench_baselines(0.2 if quick else 2.0, 1 if quick else 3)
-    res["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    res["gradient"] = gradients(max(1, r - 2), 8)
+    res["gpu"] = bench_gpu(2)
+    if tune and not quick:
+        say("the shipped tuning job, twice in fresh processes ...")
+        res["tuning"] = tuning_job()
+    res["machine"]["load_average_end"] = _loadavg()
     res["machine"]["steal_fraction"] = steal_fraction(ticks0, cpu_ticks())
     try:
         import resource
@@ -439,138 +405,162 @@ def run(quick: bool = False, log: Callable[[str], None] | None = None) -> dict[s
     return res
 
 
+def _point(res: dict[str, Any], method: str) -> dict[str, Any]:
+    return next(p for p in res["points"] if p["method"] == method)
+
+
 def ratios(res: dict[str, Any]) -> dict[str, Any]:
-    """The issue's target ratios (wall-clock medians; CPU-time versions beside them)."""
-    base = res["baselines"]
-    scale = 2.0 / base["duration_s"]  # baselines on a shorter horizon (quick): per 2 s of simulated time
-    scipy_wall, scipy_cpu = base["scipy_rk45"]["wall_s"] * scale, base["scipy_rk45"]["cpu_s"] * scale
-    rk4_wall, rk4_cpu = base["numpy_rk4"]["wall_s"] * scale, base["numpy_rk4"]["cpu_s"] * scale
-    single = res["single"]["proposed"]["fast"]
-    b1024 = next(b for b in res["batch"]["proposed"] if b["batch"] == 1024)
-    steps_2s = res["single"]["proposed"]["n_steps"]  # steps of one 2 s rollout (20,000 at dt = 1e-4 s)
-    rollouts_per_s = b1024["scenario_steps_per_s"] / steps_2s
-    rollouts_per_cpu_s = b1024["scenario_steps_per_cpu_s"] / steps_2s
-    g = res["gradient"]["proposed"]
-    flops = res["flops_per_step"]["proposed"]["fast"]["requested"]
-    out = {
-        "single_vs_scipy": scipy_wall / single["wall_s"],
-        "single_vs_scipy_cpu": scipy_cpu / single["cpu_s"],
-        "single_vs_numpy_rk4": rk4_wall / single["wall_s"],
-        "single_vs_numpy_rk4_cpu": rk4_cpu / single["cpu_s"],
-        "single_fast_vs_reference": res["single"]["proposed"]["reference"]["wall_s"] / single["wall_s"],
-        "batch1024_vs_scipy": rollouts_per_s * scipy_wall,
-        "batch1024_vs_scipy_cpu": rollouts_per_cpu_s * scipy_cpu,
-        "batch1024_sharded_vs_scipy": (res["sharded"]["scenario_steps_per_s"] / steps_2s * scipy_wall
-                                       if "scenario_steps_per_s" in res.get("sharded", {}) else None),
-        "reverse_over_forward": g["reverse"]["over_forward_wall"],
-        "reverse_over_forward_cpu": g["reverse"]["over_forward_cpu"],
-        "forward_mode_over_forward": g["forward_mode"]["over_forward_wall"],
-        "compile_s": res["compile"]["proposed"]["compile_s"],
-        "achieved_gflops_single": None if flops is None else flops * steps_2s / single["wall_s"] / 1e9,
+    """The target ratios of this run, each with whether it is met."""
+    ours = _point(res, "fatjax graded (default)")
+    dfx = _point(res, "diffrax Tsit5 rtol 0.0001")
+    sp = _point(res, "scipy RK45 rtol 1e-06")
+    worst_ours = max(ours["errors"].values())
+    out: dict[str, Any] = {
+        "accuracy_default": worst_ours,
+        "as_accurate_as_diffrax": all(ours["errors"][k] <= max(dfx["errors"][k], 1e-12) for k in METRICS),
+        "single_vs_diffrax": dfx["wall_s"] / ours["wall_s"],
+        "single_vs_diffrax_cpu": dfx["cpu_s"] / ours["cpu_s"],
+        "single_vs_scipy": sp["wall_s"] / ours["wall_s"],
+        "single_vs_scipy_cpu": sp["cpu_s"] / ours["cpu_s"],
     }
-    out["meets"] = {
-        "single_vs_scipy": out["single_vs_scipy"] >= TARGETS["single_vs_scipy"],
-        "batch1024_vs_scipy": max(out["batch1024_vs_scipy"], out["batch1024_sharded_vs_scipy"] or 0.0) >= TARGETS["batch1024_vs_scipy"],
-        "reverse_over_forward": out["reverse_over_forward"] <= TARGETS["reverse_over_forward"],
-        "compile_s": out["compile_s"] < TARGETS["compile_s"],
+    b = res["batch"]
+    out["batch_vs_diffrax"] = b["diffrax_best"]["per_rollout_s"] / b["fatjax"]["per_rollout_s"]
+    out["batch_vs_diffrax_cpu"] = b["diffrax_best"]["per_rollout_cpu_s"] / b["fatjax"]["per_rollout_cpu_s"]
+    g = res["gradient"]
+    out["grad_vs_diffrax"] = g["diffrax_grad"]["wall_s"] / g["fatjax_grad"]["wall_s"]
+    out["grad_vs_diffrax_cpu"] = g["diffrax_grad"]["cpu_s"] / g["fatjax_grad"]["cpu_s"]
+    out["grad_over_forward"] = g["fatjax_grad"]["wall_s"] / g["fatjax_forward"]["wall_s"]
+    out["grad_over_forward_cpu"] = g["fatjax_grad"]["cpu_s"] / g["fatjax_forward"]["cpu_s"]
+    tune = res.get("tuning")
+    out["tune_job_s"] = None if not tune or tune["cold"].get("error") else tune["cold"]["wall_s"]
+    out["tune_job_warm_s"] = None if not tune or tune["warm"].get("error") else tune["warm"]["wall_s"]
+    out["tune_grad_compile_s"] = None if not tune else tune["cold"].get("grad_compile_s")
+    equal = out["as_accurate_as_diffrax"]
+    out["met"] = {
+        "accuracy": worst_ours <= TARGETS["accuracy"],
+        "single_vs_diffrax": equal and out["single_vs_diffrax"] >= TARGETS["single_vs_diffrax"],
+        "single_vs_scipy": equal and out["single_vs_scipy"] >= TARGETS["single_vs_scipy"],
+        "batch_vs_diffrax": equal and out["batch_vs_diffrax"] >= TARGETS["batch_vs_diffrax"],
+        "grad_vs_diffrax": out["grad_vs_diffrax"] >= TARGETS["grad_vs_diffrax"],
+        "grad_over_forward": out["grad_over_forward"] <= TARGETS["grad_over_forward"],
+        "tune_job_s": None if out["tune_job_s"] is None else out["tune_job_s"] <= TARGETS["tune_job_s"],
+        "tune_grad_compile_s": None if out["tune_grad_compile_s"] is None else out["tune_grad_compile_s"] <= TARGETS["tune_grad_compile_s"],
     }
     return out
 
 
 # ----------------------------------------------------------------------------- report
-def _fmt_t(d: dict[str, Any]) -> str:
-    return f"{d['wall_s']:8.3f} s  (cpu {d['cpu_s']:.3f} s, n={d['repeats']})"
+def _t(wall: float, cpu: float) -> str:
+    return f"{_ms(wall)} (cpu {_ms(cpu)})"
 
 
-def _mb(x: int | None) -> str:
-    return "n/a" if x is None else f"{x / 1e6:.1f} MB"
+def _ms(s: float) -> str:
+    return f"{s * 1e3:8.1f} ms" if s < 10 else f"{s:8.2f} s "
+
+
+def _mark(ok: bool | None) -> str:
+    return "not run" if ok is None else "met" if ok else "NOT met"
 
 
 def report(res: dict[str, Any]) -> str:
-    """The human-readable table."""
-    m, rt = res["machine"], res["ratios"]
-    la0, la1 = m.get("load_average"), m.get("load_average_end")
-    lines = [
-        f"fatjax bench{' --quick' if res['quick'] else ''}: medians of wall-clock time (process CPU time beside it)",
-        f"machine: {m['cpu']}, {m['cores']} cores usable, jax {m['jax']} on {m['platform']} ({', '.join(m['devices'])})",
-        f"load average (1/5/15 min) at start {la0 and ' '.join(f'{x:.1f}' for x in la0)}, at end {la1 and ' '.join(f'{x:.1f}' for x in la1)}"
-        " -- wall times on a shared machine include waiting for a core",
-        "steal time during the run (CPU time the hypervisor gave to other guests): "
-        + ("n/a" if m.get("steal_fraction") is None else f"{100 * m['steal_fraction']:.1f}% -- it stretches wall times, not CPU times"),
-        "peak resident memory of this process over the whole run: " + ("n/a" if m.get("peak_rss_mb") is None else f"{m['peak_rss_mb']:.0f} MB"),
-        "",
-        "compile (trace + lower + compile, fresh jit, 20,000-step rollout)",
-    ]
-    for k, c in res["compile"].items():
-        lines.append(f"  {k:<9} {c['compile_s']:7.2f} s")
-    lines.append("one 20,000-step rollout, circle, dt 1e-4 s (2 s simulated)")
-    for k, s in res["single"].items():
-        lines.append(f"  {k:<9} float64 fast       {_fmt_t(s['fast'])}")
-        lines.append(f"  {k:<9} float64 reference  {_fmt_t(s['reference'])}   (the straightforward formulation)")
-    f32 = res["float32"]
-    lines.append(f"  proposed  float32 fast       {_fmt_t(f32)}" if "wall_s" in f32 else f"  proposed  float32: failed: {f32.get('error')}")
-    lines.append("flops per step (XLA cost analysis; requested = lowered program, compiled = after fusion's recomputation)")
-    for k, f in res["flops_per_step"].items():
-        for name in ("fast", "reference"):
-            d = f[name]
-            comp = "n/a" if d["compiled"] is None else f"{d['compiled']:.0f}"
-            lines.append(f"  {k:<9} {name:<9} requested {d['requested']:6.0f} + {d['transcendentals']:.0f} transcendentals, compiled {comp};"
-                         f" {d['kernels_per_step']} kernels in the loop body")
-    ag = rt["achieved_gflops_single"]
-    if ag is not None:
-        floor_ms = res["flops_per_step"]["proposed"]["fast"]["requested"] * res["single"]["proposed"]["n_steps"] / (m["peak_gflops_f64_rough"] * 1e9) * 1e3
-        lines.append(f"  achieved (proposed, fast, one rollout, requested flops): {ag:.3f} GFLOP/s of a rough peak {m['peak_gflops_f64_rough']:.0f} GFLOP/s"
-                     f" ({m['peak_assumption']}); at peak the rollout would take {floor_ms:.2f} ms")
-    lines.append("batch throughput (vmap over payload mass 0..4 kg), scenario-steps/s")
-    for k, rows in res["batch"].items():
-        for b in rows:
-            lines.append(f"  {k:<9} B={b['batch']:<5} {b['n_steps']:>6} steps  {b['scenario_steps_per_s']:10.3g} /s wall"
-                         f"  {b['scenario_steps_per_cpu_s']:10.3g} /s cpu   ({_fmt_t(b)}, compile {b['compile_s']:.1f} s)")
-    sh = res.get("sharded")
-    if sh is not None:
-        if "error" in sh:
-            lines.append(f"  proposed  B={sh['batch']} sharded: failed: {sh['error']}")
-        else:
-            lines.append(f"  proposed  B={sh['batch']:<5} {sh['n_steps']:>6} steps  {sh['scenario_steps_per_s']:10.3g} /s wall"
-                         f"  {sh['scenario_steps_per_cpu_s']:10.3g} /s cpu   ({_fmt_t(sh)}; fatjax.batched_metrics over {sh['devices']} CPU devices)")
-    if res["gpu"] is None:
-        lines.append("  GPU: none present on this machine (no GPU line)")
-    else:
-        for b in res["gpu"]["rows"]:
-            lines.append(f"  GPU B={b['batch']}: " + (f"{b['scenario_steps_per_s']:.3g} scenario-steps/s" if "error" not in b else f"failed: {b['error']}"))
-    lines.append("gradient of the batch objective (mean mse_task over B payload masses) w.r.t. the gains")
-    for k, g in res["gradient"].items():
-        lines.append(f"  {k:<9} B={g['batch']}, {g['n_steps']} steps, {g['n_gains_scalars']} gain scalars")
-        for name, label in (("forward", "forward (value)"), ("reverse", "reverse (grad)"), ("forward_mode", "forward mode (jacfwd)"), ("forward_reference", "forward, reference path")):
-            d = g[name]
-            extra = "" if name == "forward" else f"  = {d['over_forward_wall']:.2f}x forward (cpu {d['over_forward_cpu']:.2f}x)"
-            lines.append(f"    {label:<24}{_fmt_t(d)}{extra}   temp {_mb(d['memory']['temp_bytes'])}, compile {d['compile_s']:.1f} s")
-    base = res["baselines"]
-    scale = 2.0 / base["duration_s"]
-    scale_note = "" if scale == 1.0 else f" over {base['duration_s']} s simulated; the ratios scale them by {scale:g} to 2 s"
-    lines.append(f"baselines, proposed circle, same ODE{scale_note}")
-    lines.append(f"  scipy solve_ivp RK45 rtol 1e-6   {_fmt_t(base['scipy_rk45'])}  nfev {base['scipy_rk45'].get('nfev')}")
-    lines.append(f"  numpy RK4 dt 1e-4                {_fmt_t(base['numpy_rk4'])}")
-    lines.append("ratios (target)")
-    ok = rt["meets"]
-
-    def mark(key: str) -> str:
-        return "met" if ok[key] else "NOT met"
-
-    lines += [
-        f"  one rollout vs scipy       {rt['single_vs_scipy']:9.1f}x  (cpu {rt['single_vs_scipy_cpu']:.1f}x)   target >= 100x: {mark('single_vs_scipy')}",
-        f"  one rollout vs numpy RK4   {rt['single_vs_numpy_rk4']:9.1f}x  (cpu {rt['single_vs_numpy_rk4_cpu']:.1f}x)",
-        f"  fast vs reference path     {rt['single_fast_vs_reference']:9.2f}x",
-        f"  B=1024 vs scipy per rollout {rt['batch1024_vs_scipy']:8.1f}x  (cpu {rt['batch1024_vs_scipy_cpu']:.1f}x)   target >= 1000x: {mark('batch1024_vs_scipy')}",
-        ("" if rt["batch1024_sharded_vs_scipy"] is None else
-         f"  B=1024 sharded vs scipy    {rt['batch1024_sharded_vs_scipy']:9.1f}x  (one CPU device per core; the target counts the better of the two)\n") +
-        f"  reverse grad / forward     {rt['reverse_over_forward']:9.2f}x  (cpu {rt['reverse_over_forward_cpu']:.2f}x)   target <= 3x: {mark('reverse_over_forward')}",
-        f"  forward-mode / forward     {rt['forward_mode_over_forward']:9.2f}x",
-        f"  compile                    {rt['compile_s']:9.2f} s   target < 5 s: {mark('compile_s')}",
-    ]
-    if res["quick"]:
-        lines.append("(--quick: fewer repeats; B=64 on 0.2 s and B=1024 on 0.02 s horizons; gradients B=2 on 0.05 s; baselines on 0.2 s,"
-                     " before the wall contact, scaled x10: scipy's step count depends on the state, so the quick ratios are rough)")
-    else:
-        lines.append("(B=1024 on a 0.2 s horizon (2,000 steps); gradients B=8 on 0.5 s (5,000 steps))")
+    m = res["machine"]
+    lines = ["fatjax bench: one rollout of the paper's circle with the 4 kg payload (proposed controller, 2 s, float64),",
+             "every solver on the same closed-loop vector field; medians of wall-clock time, process CPU time beside it",
+             f"machine: {m['cpu']}, {m['cores']} cores usable, jax {m['jax']} on {m['platform']}"]
+    if m.get("load_average"):
+        la0, la1 = m["load_average"], m.get("load_average_end") or m["load_average"]
+        lines.append(f"load average (1/5/15 min) at start {' '.join(f'{x:.1f}' for x in la0)}, at end {' '.join(f'{x:.1f}' for x in la1)}")
+    if m.get("steal_fraction") is not None:
+        lines.append(f"steal time during the run: {100 * m['steal_fraction']:.1f}% (it stretches wall times, not CPU times)")
+    if res.get("quick"):
+        lines.append("QUICK MODE: fewer repeats, peers and batch sizes; Dopri8 at rtol 1e-9; no tuning job; the targets need a full run")
+    rf = res["reference"]
+    d8 = rf["dopri8"]
+    lines += ["", "converged reference",
+              f"  diffrax Dopri8 rtol {rf['dopri8_rtol']:g} ({rf['dopri8_steps']} steps): mse_task {d8['mse_task']:.12g}, mse_current {d8['mse_current']:.12g}",
+              f"  fatjax fine graded grid ({rf['own_fine_steps']} steps):   mse_task {rf['own_fine']['mse_task']:.12g}, mse_current {rf['own_fine']['mse_current']:.12g}",
+              f"  agreement: mse_task {rf['agreement']['mse_task']:.1e}, mse_current {rf['agreement']['mse_current']:.1e} (relative); errors below are against Dopri8"]
+    if res.get("shipped"):
+        lines += ["", "accuracy of each shipped config at its defaults (relative error against its own fine-grid run; target 1e-4)"]
+        for row in res["shipped"]:
+            e = row["errors"]
+            ok = max(e.values()) <= TARGETS["accuracy"]
+            lines.append(f"  {row['config']:<20} {row['controller']:<9} {row['steps']:>6} steps  mse_task {e['mse_task']:.1e}  "
+                         f"mse_current {e['mse_current']:.1e}  {_mark(ok)}")
+    lines += ["", "work-precision: one rollout (relative errors of mse_task and mse_current)"]
+    for p in res["points"]:
+        n = f"{p['steps']:>6} steps" if "steps" in p else f"{p['nfev']:>6} f-evals"
+        lines.append(f"  {p['method']:<30} {n}  {_t(p['wall_s'], p['cpu_s'])}   task {p['errors']['mse_task']:.1e}  current {p['errors']['mse_current']:.1e}")
+    b = res["batch"]
+    lines += ["", "batches (vmap over payload masses 0-4 kg), per rollout",
+              f"  fatjax  B={b['fatjax']['batch']:<5} {_t(b['fatjax']['per_rollout_s'], b['fatjax']['per_rollout_cpu_s'])}"
+              f"   (whole batch {b['fatjax']['wall_s']:.2f} s, first call incl. compile {b['fatjax']['first_call_s']:.1f} s)"]
+    for row in b["diffrax"]:
+        lines.append(f"  diffrax B={row['batch']:<4} {_t(row['per_rollout_s'], row['per_rollout_cpu_s'])}   (Tsit5 rtol 1e-4)")
+    g = res["gradient"]
+    lines += ["", f"gradient of the mean mse_task over {g['batch']} payload masses w.r.t. Kp, per scenario"]
+    for key, label in (("fatjax_forward", "fatjax forward (value only)"), ("fatjax_grad", "fatjax reverse mode"),
+                       ("diffrax_grad", "diffrax default adjoint")):
+        x = g[key]
+        lines.append(f"  {label:<28} {_t(x['per_scenario_s'], x['per_scenario_cpu_s'])}   first call incl. compile {x['first_call_s']:.1f} s")
+    if res.get("gpu"):
+        lines += ["", "GPU batch sweep"] + [f"  B={row['batch']:<6} " + (f"{row['scenario_steps_per_s']:.3g} scenario-steps/s" if "error" not in row else row["error"])
+                                            for row in res["gpu"]["rows"]]
+    tune = res.get("tuning")
+    if tune:
+        lines += ["", f"the shipped tuning job (fatjax-tune configs/{tune['config']}), fresh processes sharing a new compilation cache"]
+        for key in ("cold", "warm"):
+            x = tune[key]
+            extra = f"   {x['compile_line']}" if x.get("compile_line") else ""
+            lines.append(f"  {key:<5} {x['wall_s']:7.1f} s wall" + (f"  FAILED: {x['error']}" if x.get("error") else "") + extra)
+    rt = res["ratios"]
+    met = rt["met"]
+    lines += ["", "targets (at equal or better accuracy than diffrax Tsit5 rtol 1e-4: "
+              + ("yes" if rt["as_accurate_as_diffrax"] else "NO, so the speed targets count as not met") + ")",
+              f"  accuracy at the defaults       {rt['accuracy_default']:9.1e}    target <= 1e-4: {_mark(met['accuracy'])}",
+              f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  (cpu {rt['single_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['single_vs_diffrax'])}",
+              f"  one rollout vs scipy RK45      {rt['single_vs_scipy']:9.1f}x  (cpu {rt['single_vs_scipy_cpu']:.1f}x)  target >= 500x: {_mark(met['single_vs_scipy'])}",
+              f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
+              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}",
+              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"]
+    if rt["tune_job_s"] is not None:
+        lines.append(f"  tuning job, cold              {rt['tune_job_s']:9.1f} s   (warm {rt['tune_job_warm_s']:.1f} s)  target <= 20 s: {_mark(met['tune_job_s'])}")
+    if rt["tune_grad_compile_s"] is not None:
+        lines.append(f"  tuning gradient compile       {rt['tune_grad_compile_s']:9.1f} s   target <= 10 s: {_mark(met['tune_grad_compile_s'])}")
     return "\n".join(lines)
+
+
+def figure(res: dict[str, Any], path: str | Path) -> Path:
+    """The work-precision diagram: relative error of mse_current and of mse_task against wall time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fatjax.io import atomic_savefig
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    families: dict[str, list[dict[str, Any]]] = {}
+    for p in res["points"]:
+        families.setdefault(p["family"], []).append(p)
+    for ax, key in zip(axes, ("mse_current", "mse_task"), strict=True):
+        for fam, pts in families.items():
+            pts = sorted(pts, key=lambda p: p["wall_s"])
+            xs, ys = [p["wall_s"] for p in pts], [max(p["errors"][key], 1e-16) for p in pts]
+            style = "o-" if fam.startswith("fatjax") else "s--"
+            ax.plot(xs, ys, style, label=fam)
+        d = _point(res, "fatjax graded (default)")
+        ax.plot([d["wall_s"]], [max(d["errors"][key], 1e-16)], "k*", markersize=14, label="fatjax default")
+        ax.axhline(TARGETS["accuracy"], color="grey", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("wall time of one rollout (s)")
+        ax.set_ylabel(f"relative error of {key}")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("work-precision, paper's circle with 4 kg payload, 2 s (fatjax bench)", fontsize=10)
+    fig.tight_layout()
+    out = atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+    return Path(out)
+

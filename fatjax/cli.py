@@ -1,7 +1,8 @@
 """The `fatjax` command line. Each subcommand lives in fatjax/commands/<name>.py and
 provides `add_parser(subparsers)` and `run(args) -> int`.
 
-Errors in the user's input print one line `fatjax: error: ...` and exit with status 2.
+Errors in the user's input print one line `fatjax: error: ...` and exit with status 2;
+Ctrl-C prints `fatjax: interrupted` and exits with status 130 (see fatjax.interrupt).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from fatjax.config import ConfigError
+from fatjax.interrupt import entry_point, interrupted
 
 SUBCOMMANDS = ["simulate", "sweep", "scaling", "reproduce", "bench"]
 
@@ -41,11 +43,11 @@ def run_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int
     except (ConfigError, UsageError) as err:
         sys.stderr.write(f"{parser.prog}: error: {err}\n")
         return 2
-    except KeyboardInterrupt:
-        sys.stderr.write(f"{parser.prog}: interrupted\n")
-        return 130
+    except KeyboardInterrupt:  # from a real command line: one line, then os._exit(130) (fatjax.interrupt)
+        return interrupted(parser.prog)
 
 
+@entry_point("fatjax")
 def main(argv: Sequence[str] | None = None) -> int:
     return run_main(make_parser(), argv)
 

@@ -42,12 +42,32 @@ def _v(default: list[float], check: str = "positive", length: str = "n", doc: st
     return Field("vec", default, check, length=length, doc=doc)
 
 
+# Graded grid defaults (fatjax.grid): the largest step is a share of the integrator's stability
+# limit of the fastest closed-loop mode, never above the cap. The shares are measured, per
+# controller, as the largest that keeps mse_task and mse_current of the paper's circle with the
+# payload within 1e-4 (relative) of a converged run (tests/test_grid.py checks the shipped
+# configs; `fatjax bench` prints the errors): the standard controller's mse_current is 20x
+# smaller than the proposed one's and its current loop faster, so it needs the smaller share.
+# The proposed share leaves a margin below 0.8, where sigma-modification (proposed.sigma_f =
+# 0.05) already made the paper's circle unstable: the stability estimate is approximate.
+DT_MAX_SHARE = {"proposed": 0.6, "standard": 0.3}
+DT_MAX_CAP = 1e-3
+
 SCHEMA: dict[str, dict[str, Field]] = {
     "simulation": {
         "duration": _f(2.0, "positive", "s, simulated time T"),
-        "dt": _f(1e-4, "positive", "s, fixed RK4 step"),
+        "grid": Field("str", "graded", choices=("graded", "uniform"),
+                      doc="step schedule: graded (fine after t = 0 and each payload switch, growing to dt_max) or uniform "
+                          "(every step dt); setting dt without grid means uniform"),
+        "dt": Field("float", None, "positive", doc="s, the step of a uniform grid (only with grid = uniform)"),
+        "dt_max": Field("float", None, "positive", doc="s, graded grid: the largest step; default a share of the integrator's "
+                        "stability limit of the fastest closed-loop mode (the check simulation.dt gets) - "
+                        + ", ".join(f"{k} {v:g}" for k, v in DT_MAX_SHARE.items()) + f" - at most {DT_MAX_CAP:g} s"),
+        "dt_min": _f(1e-6, "positive", "s, graded grid: the first step after t = 0 and after each payload switch"),
+        "growth": _f(1.05, "positive", "graded grid: ratio of consecutive steps while they grow, 1 < growth <= 2"),
         "integrator": Field("str", "rk4", choices=("rk4", "euler"), doc="fixed-step method"),
-        "save_every": Field("int", 10, "positive", doc="steps between recorded trajectory samples"),
+        "save_every": Field("int", 10, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "
+                            "non-uniform as the steps; a remainder of steps at the end is not recorded)"),
         "divergence_threshold": _f(1e6, "positive", "|q|, |q'| or |I| beyond this counts as divergence"),
         "singularity_margin": _f(0.1, "positive", "minimum |sin q2| along h_d (distance from a singular pose)"),
         "precision": Field("str", "float64", choices=("float64", "float32"), doc="JAX float width"),
@@ -166,6 +186,8 @@ class Config:
     def with_values(self, values: Mapping[str, Any]) -> Config:
         """A new validated Config with dotted keys replaced ({"proposed.Kp": [900.0, 900.0]})."""
         raw = {t: dict(v) for t, v in self.tables.items()}
+        sim = {key: v for dotted, v in values.items() for table, key in [_split_key(dotted)] if table == "simulation"}
+        _layer_simulation(raw.setdefault("simulation", {}), sim)
         for dotted, value in values.items():
             table, key = _split_key(dotted)
             raw.setdefault(table, {})[key] = value
@@ -242,7 +264,10 @@ def _check_value(key: str, f: Field, value: Any, n: int) -> Any:
         )
         if not ok:
             raise ConfigError(f"{key}: expected an array of at least two [x, y] points, got {value!r}")
-        return [[float(x) for x in p] for p in value]
+        value = [[float(x) for x in p] for p in value]
+        if not all(math.isfinite(x) for p in value for x in p):
+            raise ConfigError(f"{key}: entries must be finite, got {value!r}")
+        return value
     else:  # pragma: no cover - schema bug
         raise AssertionError(f.kind)
     if f.check == "positive" and not all(x > 0 for x in vals):
@@ -277,10 +302,15 @@ def validate(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
         raise ConfigError(f"robot.link_lengths: expected an array of link lengths, got {lengths!r}")
     tables: dict[str, Any] = {}
     for table, fields in SCHEMA.items():
-        body = raw.get(table, {})
+        body = dict(raw.get(table, {}))
+        if table == "simulation":
+            body = _resolve_grid(body)
         out = {}
         for key, f in fields.items():
             value = body.get(key, f.default)
+            if value is None and f.default is None:
+                out[key] = None
+                continue
             default_vec = f.kind == "vec" and key not in body
             if default_vec and n == 3 and f"{table}.{key}" in DEFAULTS_3LINK:
                 value = list(DEFAULTS_3LINK[f"{table}.{key}"])
@@ -298,6 +328,30 @@ def validate(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
     cfg = Config(MappingProxyType(tables), source)
     _check_physics(cfg)
     return cfg
+
+
+def _resolve_grid(sim: dict[str, Any]) -> dict[str, Any]:
+    """simulation.grid from what is set: dt alone means a uniform grid (configs that predate the
+    graded grid keep their meaning); a uniform grid without dt takes 1e-4 s."""
+    dt_set = sim.get("dt") is not None
+    if "grid" not in sim:
+        sim["grid"] = "uniform" if dt_set else "graded"
+    if sim["grid"] == "uniform" and not dt_set:
+        sim["dt"] = 1e-4
+    if sim["grid"] == "graded" and dt_set:
+        raise ConfigError(
+            "simulation.dt: sets a uniform step, but simulation.grid = \"graded\" takes its steps from dt_min, dt_max "
+            "and growth (remove dt, or set grid = \"uniform\")"
+        )
+    return sim
+
+
+def _layer_simulation(base: dict[str, Any], top: Mapping[str, Any]) -> None:
+    """A later layer that sets dt alone (or grid alone) replaces the earlier layer's grid choice."""
+    if "dt" in top and "grid" not in top:
+        base.pop("grid", None)
+    if top.get("grid") == "graded" and "dt" not in top:
+        base.pop("dt", None)
 
 
 def _resize(default: list[float], length: int) -> list[float]:
@@ -344,21 +398,31 @@ def _check_physics(cfg: Config) -> None:
     sim, pay = cfg["simulation"], cfg["payload"]
     if pay["t_off"] < pay["t_on"]:
         raise ConfigError(f"payload.t_off: {pay['t_off']} is before payload.t_on {pay['t_on']}")
-    dt, duration = sim["dt"], sim["duration"]
-    if dt > duration:
-        raise ConfigError(f"simulation.dt: {dt} exceeds simulation.duration {duration}")
-    n_steps = round(duration / dt)
-    if abs(n_steps * dt - duration) > 1e-9 * duration:
-        raise ConfigError(f"simulation.dt: duration {duration} is not a whole number of steps of {dt}")
-    if n_steps % sim["save_every"]:
-        raise ConfigError(f"simulation.save_every: {sim['save_every']} does not divide the {n_steps} steps")
+    duration = sim["duration"]
+    if sim["grid"] == "uniform":
+        dt, dt_key = sim["dt"], "simulation.dt"
+        if dt > duration:
+            raise ConfigError(f"simulation.dt: {dt} exceeds simulation.duration {duration}")
+        n_steps = round(duration / dt)
+        if abs(n_steps * dt - duration) > 1e-9 * duration:
+            raise ConfigError(f"simulation.dt: duration {duration} is not a whole number of steps of {dt}")
+    else:
+        dt, dt_key = graded_dt_max(cfg), "simulation.dt_max"
+        if dt > duration:
+            raise ConfigError(f"simulation.dt_max: {dt} exceeds simulation.duration {duration}")
+        if sim["dt_min"] > dt:
+            raise ConfigError(f"simulation.dt_min: {sim['dt_min']} exceeds simulation.dt_max {dt}")
+        if not 1.0 < sim["growth"] <= 2.0:
+            raise ConfigError(f"simulation.growth: must lie in (1, 2] (the ratio of consecutive steps), got {sim['growth']}")
+        if sim["dt_min"] < 1e-9 * duration:
+            raise ConfigError(f"simulation.dt_min: {sim['dt_min']} s is below 1e-9 of simulation.duration (no accuracy to gain there)")
     from fatjax.integrator import STABILITY_LIMIT
 
     lam, what = fastest_mode(cfg)
     limit = STABILITY_LIMIT[sim["integrator"]]
     if lam * dt >= limit:
         raise ConfigError(
-            f"simulation.dt: {dt} s is beyond the {sim['integrator']} stability limit {limit / lam:.3g} s "
+            f"{dt_key}: {dt} s is beyond the {sim['integrator']} stability limit {limit / lam:.3g} s "
             f"of the fastest mode ({what}, about {lam:.4g} 1/s)"
         )
     lc, ll = cfg["robot"]["link_com"], cfg["robot"]["link_lengths"]
@@ -366,6 +430,31 @@ def _check_physics(cfg: Config) -> None:
         if c > length:
             raise ConfigError(f"robot.link_com: entry {i + 1} ({c} m) lies beyond its link ({length} m)")
     _check_workspace(cfg)
+
+
+def time_grid(cfg: Config):
+    """The rollout's static fatjax.grid.TimeGrid from [simulation] (graded: anchored at t = 0 and
+    at the payload switch times inside (0, T), whatever the payload mass, so a batch over
+    masses shares one grid)."""
+    from fatjax.grid import TimeGrid
+
+    sim, pay = cfg["simulation"], cfg["payload"]
+    if sim["grid"] == "uniform":
+        return TimeGrid.uniform(sim["dt"], sim["duration"])
+    anchors = tuple(sorted({0.0, *(t for t in (pay["t_on"], pay["t_off"]) if 0.0 < t < sim["duration"])}))
+    return TimeGrid(duration=sim["duration"], dt_max=graded_dt_max(cfg), dt_min=sim["dt_min"], growth=sim["growth"], anchors=anchors)
+
+
+def graded_dt_max(cfg: Config) -> float:
+    """simulation.dt_max, or its default: DT_MAX_SHARE of the stability limit, at most DT_MAX_CAP s."""
+    sim = cfg["simulation"]
+    if sim["dt_max"] is not None:
+        return sim["dt_max"]
+    from fatjax.integrator import STABILITY_LIMIT
+
+    lam, _ = fastest_mode(cfg)
+    share = DT_MAX_SHARE[cfg["controller"]["kind"]]
+    return min(DT_MAX_CAP, share * STABILITY_LIMIT[sim["integrator"]] / lam, sim["duration"])
 
 
 def desired_path(cfg: Config, samples: int = 2001) -> np.ndarray:
@@ -440,6 +529,8 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
 
 
 def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> None:
+    if isinstance(top.get("simulation"), Mapping) and isinstance(base.get("simulation"), dict):
+        _layer_simulation(base["simulation"], top["simulation"])
     for table, body in top.items():
         if isinstance(body, Mapping) and isinstance(base.get(table), dict):
             base[table].update(body)
@@ -459,10 +550,12 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] | Mappi
         if not isinstance(body, Mapping):
             raise ConfigError(f"{table}: expected a [table], got {body!r}")
     if overrides:
-        items = overrides.items() if isinstance(overrides, Mapping) else (parse_override(o) for o in overrides)
+        items = list(overrides.items() if isinstance(overrides, Mapping) else (parse_override(o) for o in overrides))
+        layer: dict[str, dict[str, Any]] = {}
         for dotted, value in items:
             table, key = _split_key(dotted)
-            raw.setdefault(table, {})[key] = value
+            layer.setdefault(table, {})[key] = value
+        _merge(raw, layer)
     return validate(raw, str(path) if path is not None else "<defaults>")
 
 
@@ -476,6 +569,9 @@ def build(cfg: Config, save_every: int | None = None):
     """
     import jax.numpy as jnp
 
+    from fatjax.simulate import use_precision
+
+    use_precision(cfg)  # simulation.precision sets JAX's float width before any array is made
     from fatjax.arm import ArmParams
     from fatjax.contact import WallParams
     from fatjax.controllers import ControllerParams, ModelParams, ProposedGains, StandardGains
@@ -515,8 +611,7 @@ def build(cfg: Config, save_every: int | None = None):
         basis_terms=cfg[kind]["basis_terms"],
         trajectory=cfg["trajectory"]["kind"],
         integrator=sim["integrator"],
-        dt=sim["dt"],
-        n_steps=round(sim["duration"] / sim["dt"]),
+        grid=time_grid(cfg),
         save_every=sim["save_every"] if save_every is None else save_every,
         divergence_threshold=sim["divergence_threshold"],
     )

@@ -175,6 +175,16 @@ def lane_sum(x: Any) -> Any:
     return jnp.sum(x)
 
 
+def lane_max_abs(v: Any) -> Any:
+    """max |v_i| over the lanes of an (n,) vector (Lanes or array)."""
+    if not isinstance(v, Lanes):
+        return jnp.max(jnp.abs(v))
+    acc = jnp.abs(v.xs[0])
+    for x in v.xs[1:]:
+        acc = jnp.maximum(acc, jnp.abs(x))
+    return acc
+
+
 def zeros_like(x: Any) -> Any:
     """Zeros shaped like x (a Lanes of zeros for a Lanes)."""
     if isinstance(x, Lanes):

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from fatjax.controllers.base import ControlOutput, Measurement
+from fatjax.lanes import lane_max_abs, lane_sum
 
 INTEGRALS = ("mse_task", "mse_desired", "mse_reference", "mse_current", "voltage_sq", "energy")
 
@@ -41,18 +42,26 @@ class Metrics(NamedTuple):
 METRIC_NAMES = Metrics._fields
 
 
+def integrand_values(meas: Measurement, out: ControlOutput, hd: Array) -> list[Array]:
+    """Time derivatives of the INTEGRALS as six 0-d arrays; the (n,) vectors may be arrays
+    or fatjax.lanes.Lanes (the fast rollout's scalar form), summed lane by lane."""
+
+    def half_sq(v: Array) -> Array:
+        return 0.5 * lane_sum(v * v)
+
+    return [
+        half_sq(meas.h - out.target),
+        half_sq(meas.h - hd),
+        half_sq(meas.h - out.reference),
+        half_sq(meas.current - out.current_ref),
+        lane_sum(out.voltage * out.voltage),
+        lane_sum(out.voltage * meas.current),
+    ]
+
+
 def integrands(meas: Measurement, out: ControlOutput, hd: Array) -> Array:
     """Time derivatives of the INTEGRALS, shape (6,)."""
-    return jnp.stack(
-        [
-            0.5 * jnp.sum((meas.h - out.target) ** 2),
-            0.5 * jnp.sum((meas.h - hd) ** 2),
-            0.5 * jnp.sum((meas.h - out.reference) ** 2),
-            0.5 * jnp.sum((meas.current - out.current_ref) ** 2),
-            jnp.sum(out.voltage**2),
-            jnp.dot(out.voltage, meas.current),
-        ]
-    )
+    return jnp.stack(integrand_values(meas, out, hd))
 
 
 class Peaks(NamedTuple):
@@ -69,15 +78,20 @@ def initial_peaks(dtype: jnp.dtype) -> Array:
     return jnp.array([0.0, 0.0, jnp.inf, 0.0, jnp.inf], dtype)
 
 
-def update_peaks(peaks: Array, t: Array, meas: Measurement, out: ControlOutput, bad: Array) -> Array:
-    """Fold one step-start sample into the (5,) peaks vector; `bad`: this step diverged."""
-    p = Peaks(*peaks)
+def peak_inputs(meas: Measurement, out: ControlOutput) -> tuple[Array, Array, Array]:
+    """The step-start scalars the peaks fold in: max |u_i| (V), max |F_ext| (N), F_ext[0] (N)."""
+    return lane_max_abs(out.voltage), lane_max_abs(meas.force), meas.force[0]
+
+
+def update_peaks(peaks: Array, t: Array, vmax: Array, fmax: Array, force0: Array, bad: Array) -> Array:
+    """Fold one step-start sample (peak_inputs) into the (5,) peaks vector; `bad`: this step diverged."""
+    p = Peaks(*(peaks[i] for i in range(5)))
     was_diverged = p.diverged > 0
     live = ~was_diverged
-    touching = jnp.abs(meas.force[0]) > 0.0
+    touching = jnp.abs(force0) > 0.0
     new = Peaks(
-        jnp.where(live, jnp.maximum(p.peak_voltage, jnp.max(jnp.abs(out.voltage))), p.peak_voltage),
-        jnp.where(live, jnp.maximum(p.peak_force, jnp.max(jnp.abs(meas.force))), p.peak_force),
+        jnp.where(live, jnp.maximum(p.peak_voltage, vmax), p.peak_voltage),
+        jnp.where(live, jnp.maximum(p.peak_force, fmax), p.peak_force),
         jnp.where(live & touching & jnp.isinf(p.first_contact_time), t, p.first_contact_time),
         jnp.where(bad | was_diverged, 1.0, 0.0),
         jnp.where(bad & live, t, p.divergence_time),

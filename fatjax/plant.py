@@ -1,8 +1,9 @@
 """The electrically driven arm in contact with the wall: eqs 1, 2, 44 and the payload window.
 
-State x = (q, q', I), each (n,). The payload adds `mass` kg to the last link on the
-step-index window [round(t_on/dt), round(t_off/dt)), so switches fall on step
-boundaries and no RK4 step straddles a jump (SPEC 1).
+State x = (q, q', I), each (n,). The payload adds `mass` kg to the last link during
+the steps whose midpoint lies in [t_on, t_off), so the mass is constant within a step
+and no RK4 step straddles a jump (SPEC 1); on a uniform grid these are the steps
+[round(t_on/dt), round(t_off/dt)), and a graded grid has nodes at t_on and t_off.
 """
 
 from __future__ import annotations
@@ -43,9 +44,10 @@ class PlantState(NamedTuple):
     current: Array
 
 
-def payload_steps(p: PayloadParams, dt: float) -> tuple[Array, Array]:
-    """First and one-past-last step index of the payload window."""
-    return jnp.round(p.t_on / dt), jnp.round(p.t_off / dt)
+def payload_on(p: PayloadParams, t: Array, h: Array) -> Array:
+    """Whether the step [t, t + h] (s) carries the payload: its midpoint lies in [t_on, t_off)."""
+    mid = t + 0.5 * h
+    return (mid >= p.t_on) & (mid < p.t_off)
 
 
 def link_masses(p: PlantParams, payload_on: Array) -> Array:

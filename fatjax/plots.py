@@ -15,11 +15,16 @@ Traj = Mapping[str, np.ndarray]
 
 
 def save_figure(fig: plt.Figure, path: Path) -> Path:
-    """tight_layout, write `path` as PNG at 110 dpi, close the figure; returns path (every figure of fatjax goes through here)."""
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    """tight_layout, write `path` as PNG at 110 dpi (atomically: fatjax.io), close the figure; returns path
+    (every figure of fatjax goes through here)."""
+    from fatjax.io import atomic_savefig
+
+    try:
+        fig.tight_layout()
+        atomic_savefig(fig, path, dpi=110, format="png")
+    finally:
+        plt.close(fig)
+    return Path(path)
 
 
 def _shade_payload(ax: plt.Axes, traj: Traj) -> None:
@@ -67,18 +72,29 @@ def time_figure(
     return save_figure(fig, path)
 
 
+def simulation_figure_names(name: str, controller: str = "proposed") -> list[str]:
+    """The file names simulation_figures writes (checked before a run: fatjax.io.check_output_dir)."""
+    return [f"{name}_{controller}_{p}.png" for p in _figure_parts(controller)]
+
+
+def _figure_parts(controller: str) -> list[str]:
+    return ["path", "force", "current", "voltage", *(["xi"] if controller == "proposed" else []), "f"]
+
+
 def simulation_figures(traj: Traj, wall_x: float, name: str, out: Path, controller: str = "proposed") -> list[Path]:
-    """The six figures of one run (Figs 1-6 of the paper); `name` goes into titles and file names."""
+    """The six figures of one run (Figs 1-6 of the paper); `name` goes into titles and file names
+    (simulation_figure_names)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = [(controller, traj)]
+    f = {p: out / n for p, n in zip(_figure_parts(controller), simulation_figure_names(name, controller), strict=True)}
     files = [
-        path_figure(runs, wall_x, f"Task-space tracking — {name}, {controller}", out / f"{name}_{controller}_path.png"),
-        time_figure(runs, [("force", "$F_{ext}$")], "force [N], axis", f"Contact force — {name}, {controller}", out / f"{name}_{controller}_force.png", axes=1),
-        time_figure(runs, [("current", "$I$"), ("current_ref", "$I_d$")], "current [A], motor", f"Current tracking — {name}, {controller}", out / f"{name}_{controller}_current.png"),
-        time_figure(runs, [("voltage", "$u$")], "voltage [V], motor", f"Motor voltages — {name}, {controller}", out / f"{name}_{controller}_voltage.png"),
+        path_figure(runs, wall_x, f"Task-space tracking — {name}, {controller}", f["path"]),
+        time_figure(runs, [("force", "$F_{ext}$")], "force [N], axis", f"Contact force — {name}, {controller}", f["force"], axes=1),
+        time_figure(runs, [("current", "$I$"), ("current_ref", "$I_d$")], "current [A], motor", f"Current tracking — {name}, {controller}", f["current"]),
+        time_figure(runs, [("voltage", "$u$")], "voltage [V], motor", f"Motor voltages — {name}, {controller}", f["voltage"]),
     ]
     if controller == "proposed":
-        files.append(time_figure(runs, [("xi_true", r"true $\Xi$"), ("xi_hat", r"estimate $\hat\Xi$")], r"$\Xi$ [m/s$^2$], axis", f"Lumped uncertainty Xi — {name}, {controller}", out / f"{name}_{controller}_xi.png"))
-    files.append(time_figure(runs, [("f_true", "true $f$"), ("f_hat", r"estimate $\hat f$")], "f [V], motor", f"Current-loop term f — {name}, {controller}", out / f"{name}_{controller}_f.png"))
+        files.append(time_figure(runs, [("xi_true", r"true $\Xi$"), ("xi_hat", r"estimate $\hat\Xi$")], r"$\Xi$ [m/s$^2$], axis", f"Lumped uncertainty Xi — {name}, {controller}", f["xi"]))
+    files.append(time_figure(runs, [("f_true", "true $f$"), ("f_hat", r"estimate $\hat f$")], "f [V], motor", f"Current-loop term f — {name}, {controller}", f["f"]))
     return files

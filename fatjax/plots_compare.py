@@ -30,6 +30,14 @@ def norm_figure(runs: Runs, pairs: Sequence[tuple[str, str, str]], title: str, p
     return save_figure(fig, path)
 
 
+COMPARISON_PARTS = ("path", "errors", "force", "voltage")
+
+
+def comparison_figure_names(name: str) -> list[str]:
+    """The file names comparison_figures writes for scenario `name`."""
+    return [f"{name}_compare_{p}.png" for p in COMPARISON_PARTS]
+
+
 def comparison_figures(runs: Runs, wall_x: float, name: str, title: str, out: str | Path) -> list[Path]:
     """Both controllers on scenario `name` (`title` is its printed name): path, tracking and current
     errors, contact force, voltages. Files out/<name>_compare_*.png."""

@@ -161,6 +161,10 @@ def run_cases(cases: Sequence[Case], save_every: int | None = None, stream: Text
     Cases that share a Static (same controller and trajectory kind, e.g. circle and
     circle_payload: the payload is a parameter) reuse one compiled rollout.
     """
+    from fatjax.memory import check_trajectory
+
+    for case in cases:  # before the first run: every case's trajectory must fit
+        check_trajectory(case.config, save_every)
     if cases:
         use_precision(cases[0].config)
     results = []
@@ -476,13 +480,33 @@ def format_markdown(report: Mapping[str, Any]) -> str:
 
 
 def write_report(report: Mapping[str, Any], out: str | Path) -> list[Path]:
-    """Write out/report.md and out/report.json (non-finite floats become null); returns the paths."""
-    out = Path(out)
+    """Write out/report.md and out/report.json (non-finite floats become null; each atomically); returns the paths."""
+    from fatjax.io import atomic_write_text, check_output_dir
+
+    out = check_output_dir(out, "out", REPORT_FILES)
     out.mkdir(parents=True, exist_ok=True)
     md, js = out / "report.md", out / "report.json"
-    md.write_text(format_markdown(report))
-    js.write_text(json.dumps(json_safe(dict(report)), indent=2, default=str) + "\n")
+    atomic_write_text(md, format_markdown(report))
+    atomic_write_text(js, json.dumps(json_safe(dict(report)), indent=2, default=str) + "\n")
     return [md, js]
+
+
+REPORT_FILES = ("report.md", "report.json")
+
+
+def output_names(cases: Sequence[Case], figures: bool = True) -> list[str]:
+    """Every file name reproduce writes into its directory (checked before the cases run)."""
+    from fatjax.plots import simulation_figure_names
+    from fatjax.plots_compare import comparison_figure_names
+
+    names = list(REPORT_FILES)
+    if figures:
+        for c in cases:
+            names += simulation_figure_names(c.scenario, c.controller)
+        by_scenario = [c.scenario for c in cases]
+        names += [n for s in dict.fromkeys(by_scenario) if by_scenario.count(s) > 1 for n in comparison_figure_names(s)]
+        names.append("summary_mse_task.png")
+    return names
 
 
 def make_figures(results: Sequence[CaseResult], out: str | Path, stream: TextIO | None = sys.stderr) -> list[Path]:
@@ -517,10 +541,17 @@ def reproduce(
     figures: bool = True,
     repeats: int = 5,
     stream: TextIO | None = sys.stderr,
+    out_key: str = "out",
 ) -> dict[str, Any]:
-    """Run the 8 cases, measure the costs, write report.md, report.json and the figures into `out`."""
+    """Run the 8 cases, measure the costs, write report.md, report.json and the figures into `out`.
+
+    Every input, `out` and the memory of the trajectories are checked before the first case runs
+    (ConfigError naming the key or "out")."""
+    from fatjax.io import check_output_dir
+
     t0 = time.perf_counter()
     cases = load_cases(config_dir, overrides)
+    check_output_dir(out, out_key, output_names(cases, figures))
     results = run_cases(cases, save_every=None if figures else 0, stream=stream)
     costs = measure_costs(cases, repeats=repeats, stream=stream)
     files = make_figures(results, out, stream) if figures else []

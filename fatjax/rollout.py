@@ -23,13 +23,14 @@ from jax.flatten_util import ravel_pytree
 
 from fatjax import plant as plant_mod
 from fatjax.basis import fourier_basis
-from fatjax.controllers import ControllerInputs, ControllerParams, ControlOutput, Measurement, Reference, make_controller
+from fatjax.controllers import ControllerInputs, ControllerParams, Measurement, Reference, make_controller
 from fatjax.controllers.proposed import LinearForm
 from fatjax.controllers.proposed import linear_form as proposed_linear_form
 from fatjax.controllers.standard import linear_form as standard_linear_form
+from fatjax.grid import TimeGrid
 from fatjax.integrator import INTEGRATORS
-from fatjax.lanes import Lanes, as_array, as_arrays, lane_sum
-from fatjax.metrics import Metrics, Peaks, finalize, initial_peaks, integrands, update_peaks
+from fatjax.lanes import Lanes, as_array, as_arrays, lane_max_abs
+from fatjax.metrics import INTEGRALS, Metrics, finalize, initial_peaks, integrand_values, integrands, peak_inputs, update_peaks
 from fatjax.plant import PlantParams
 from fatjax.trajectory import Desired, TrajectoryParams, desired, task_start
 
@@ -40,9 +41,11 @@ class Static:
 
     n_links; controller ("proposed" | "standard"); reference (proposed reading,
     "filtered" | "exact"); basis_terms (beta); trajectory kind; integrator ("rk4" | "euler");
-    dt (s); n_steps; save_every: record a trajectory sample every this many steps
-    (0: none, the cheapest for optimisation); divergence_threshold: a plant state entry
-    beyond it (or any non-finite state) counts as divergence.
+    grid: the static step schedule (fatjax.grid.TimeGrid; uniform or graded);
+    save_every: record a trajectory sample every this many steps (0: none, the cheapest
+    for optimisation; a grid whose step count it does not divide runs the remainder
+    unrecorded at the end); divergence_threshold: a plant state entry beyond it (or any
+    non-finite state) counts as divergence.
     """
 
     n_links: int = 2
@@ -51,14 +54,27 @@ class Static:
     basis_terms: int = 11
     trajectory: str = "circle"
     integrator: str = "rk4"
-    dt: float = 1e-4
-    n_steps: int = 20000
+    grid: TimeGrid = TimeGrid()
     save_every: int = 0
     divergence_threshold: float = 1e6
 
     @property
     def duration(self) -> float:
-        return self.dt * self.n_steps
+        """s, the simulated time (the grid's end)."""
+        return self.grid.end_time
+
+    @property
+    def n_steps(self) -> int:
+        return self.grid.n_steps
+
+    @property
+    def dt(self) -> float:
+        """s, the largest step (the step of a uniform grid)."""
+        return self.grid.dt_max
+
+    def truncated(self, n_steps: int) -> Static:
+        """The same structure run for the grid's first n_steps steps only."""
+        return dataclasses.replace(self, grid=self.grid.truncated(n_steps))
 
 
 class Params(NamedTuple):
@@ -106,6 +122,12 @@ def reference_signals(params: Params, static: Static, t: Array) -> Reference:
     return Reference(t, d, z)
 
 
+def reference_at(params: Params, static: Static, t: Array) -> Reference:
+    """reference_signals at one time t (s, a scalar)."""
+    t = jnp.asarray(t, params.plant.arm.link_lengths.dtype)
+    return _select(reference_signals(params, static, jnp.reshape(t, (1,))), 0)
+
+
 def _select(ref: Reference, sl: slice | int) -> Reference:
     return jax.tree_util.tree_map(lambda a: a[sl], ref)
 
@@ -125,35 +147,62 @@ def _pack(ref: Reference) -> tuple[Array, Callable[[Array], Reference]]:
     return jnp.concatenate(cols, axis=1), unpack
 
 
-def _rollout_reference(params: Params, static: Static) -> RolloutResult:
-    """The straightforward rollout: one flat state (plant, controller, integrals) through the
-    generic integrator and the controller's step. Kept as the reference of the fast path
-    (tests/test_performance_guards.py) and for integrators without a tableau."""
-    if static.integrator not in INTEGRATORS:
-        raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
+N_INTEGRANDS = len(INTEGRALS)  # entries of metrics.integrands
+
+
+def _scan_steps(step: Callable, sample: Callable, carry0: Any, xs: Any, n_steps: int, save_every: int) -> tuple[Any, Sample | None]:
+    """Run `step` n_steps times (xs: per-step inputs with a leading n_steps axis, or None),
+    recording `sample` at every save_every-th step (0: none); a remainder of fewer than
+    save_every steps at the end runs unrecorded."""
+
+    def quiet(c: Any, x: Any) -> tuple[Any, None]:
+        return step(c, x)[0], None
+
+    def take(a0: int, a1: int) -> Any:
+        return None if xs is None else jax.tree_util.tree_map(lambda a: a[a0:a1], xs)
+
+    if save_every <= 0:
+        carry, _ = jax.lax.scan(quiet, carry0, xs, length=n_steps)
+        return carry, None
+    se = save_every
+    n_blocks = n_steps // se
+    carry, traj = carry0, None
+    if n_blocks:
+        main = take(0, n_blocks * se)
+        blocks = None if main is None else jax.tree_util.tree_map(lambda a: a.reshape((n_blocks, se) + a.shape[1:]), main)
+
+        def block(c: Any, bxs: Any) -> tuple[Any, Sample]:
+            first = None if bxs is None else jax.tree_util.tree_map(lambda a: a[0], bxs)
+            rest = None if bxs is None else jax.tree_util.tree_map(lambda a: a[1:], bxs)
+            c, (aux, *extra) = step(c, first)
+            if se > 1:
+                c, _ = jax.lax.scan(quiet, c, rest, length=se - 1)
+            return c, sample(first, aux, *extra)
+
+        carry, traj = jax.lax.scan(block, carry, blocks, length=n_blocks)
+    if n_steps - n_blocks * se:
+        carry, _ = jax.lax.scan(quiet, carry, take(n_blocks * se, n_steps), length=n_steps - n_blocks * se)
+    return carry, traj
+
+
+def closed_loop(params: Params, static: Static) -> tuple[Array, Callable[[Array, Reference, Array], tuple[Array, tuple]], Callable]:
+    """The closed-loop vector field on one flat state y = (plant, controller, integrals).
+
+    Returns (y0, field, unravel): y0 the initial state; field(y, ref, payload_on) ->
+    (y', aux) with ref the Reference at the evaluation time (reference_signals) and aux
+    = (plant state, measurement, control output, h''); unravel(y) -> (PlantState,
+    controller state, (6,) integrals). The reference rollout integrates exactly this
+    field, and so do the peers of `fatjax bench` (fatjax.peers: diffrax, scipy).
+    """
     ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
-    integrate = INTEGRATORS[static.integrator]
-    dt, n_steps, n = static.dt, static.n_steps, static.n_links
     pp, cp = params.plant, params.controller
     dtype = pp.arm.link_lengths.dtype
+    x0 = plant_mod.initial_state(pp, task_start(params.trajectory, static.n_links))
+    ref0 = reference_signals(params, static, jnp.zeros((1,), dtype))
+    c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), _select(ref0, 0)))
+    y0, unravel = ravel_pytree((x0, c0, jnp.zeros(N_INTEGRANDS, dtype)))
 
-    # Time-only signals on the half-step grid, computed once, fed to the scan as inputs.
-    t_half = jnp.arange(2 * n_steps + 1, dtype=dtype) * (0.5 * dt)
-    ref_all = reference_signals(params, static, t_half)
-    # One (n_steps, 3, F) array: few scan-input leaves keep XLA's CPU loop cheap (SPEC 7).
-    packed, unpack = _pack(ref_all)
-    stages = jnp.stack([packed[0:-1:2], packed[1::2], packed[2::2]], axis=1)
-    steps = jnp.arange(n_steps)
-    k_on, k_off = plant_mod.payload_steps(pp.payload, dt)
-
-    x0 = plant_mod.initial_state(pp, task_start(params.trajectory, n))
-    ref0 = _select(ref_all, 0)
-    c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), ref0))
-    y0, unravel = ravel_pytree((x0, c0, jnp.zeros(6, dtype)))
-    n_plant = 3 * n
-
-    def field(y: Array, stage: tuple[Array, Array]) -> tuple[Array, tuple]:
-        ref, on = unpack(stage[0]), stage[1]
+    def field(y: Array, ref: Reference, on: Array) -> tuple[Array, tuple]:
         x, cs, _ = unravel(y)
         meas = plant_mod.measure(pp, x)
         cs_dot, out = ctrl.step(cp, cs, ControllerInputs(meas, ref))
@@ -161,22 +210,53 @@ def _rollout_reference(params: Params, static: Static) -> RolloutResult:
         dy = ravel_pytree((x_dot, cs_dot, integrands(meas, out, ref.desired.pos)))[0]
         return dy, (x, meas, out, hdd)
 
+    return y0, field, unravel
+
+
+def _rollout_reference(params: Params, static: Static) -> RolloutResult:
+    """The straightforward rollout: one flat state (plant, controller, integrals) through the
+    generic integrator and the controller's step. Kept as the reference of the fast path
+    (tests/test_performance_guards.py) and for integrators without a tableau."""
+    if static.integrator not in INTEGRATORS:
+        raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
+    integrate = INTEGRATORS[static.integrator]
+    grid, n_steps, n = static.grid, static.n_steps, static.n_links
+    pp = params.plant
+    dtype = pp.arm.link_lengths.dtype
+
+    # Time-only signals at every stage time (t_k, t_k + h_k/2, t_k + h_k), computed once
+    # and fed to the scan as inputs.
+    steps = jnp.arange(n_steps)
+    t_k = grid.times(steps).astype(dtype)
+    h_k = grid.steps(steps).astype(dtype)
+    t_stage = jnp.stack([t_k, t_k + 0.5 * h_k, t_k + h_k], axis=1)  # (n_steps, 3)
+    ref_all = reference_signals(params, static, t_stage.reshape(-1))
+    # One (n_steps, 3, F) array: few scan-input leaves keep XLA's CPU loop cheap (SPEC 7).
+    packed, unpack = _pack(ref_all)
+    stages = packed.reshape(n_steps, 3, -1)
+
+    y0, closed, unravel = closed_loop(params, static)
+    n_plant = 3 * n
+
+    def field(y: Array, stage: tuple[Array, Array]) -> tuple[Array, tuple]:
+        return closed(y, unpack(stage[0]), stage[1])
+
     @functools.partial(jax.checkpoint, prevent_cse=False)
     def step(carry: tuple[Array, Array], xs: tuple) -> tuple[tuple[Array, Array], tuple]:
         y, peaks = carry
-        sig, k = xs
+        sig, t, h = xs
         r0, rh, r1 = sig[0], sig[1], sig[2]
-        on = (k >= k_on) & (k < k_off)
+        on = plant_mod.payload_on(pp.payload, t, h)
         diverged = peaks[3] > 0
         # Double where: once diverged, step from the (finite) initial state so that
         # neither values nor gradients of the discarded branch can be NaN.
         y_in = jnp.where(diverged, y0, y)
-        y_new, aux = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), dt)
+        y_new, aux = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), h)
         plant_part = y_new[:n_plant]
         bad = ~jnp.all(jnp.isfinite(y_new)) | (jnp.max(jnp.abs(plant_part)) > static.divergence_threshold)
         y_next = jnp.where(diverged | bad, y, y_new)
         _, meas, out, _ = aux
-        peaks = update_peaks(peaks, unpack(r0).t, meas, out, bad)
+        peaks = update_peaks(peaks, t, *peak_inputs(meas, out), bad)
         return (y_next, peaks), (aux, on)
 
     def sample(xs: tuple, aux: tuple, on: Array) -> Sample:
@@ -187,28 +267,9 @@ def _rollout_reference(params: Params, static: Static) -> RolloutResult:
             out.current_ref, out.voltage, out.xi_hat, plant_mod.lumped_uncertainty(pp, x, hdd), out.f_hat, on & (pp.payload.mass > 0),
         )
 
-    xs_all = (stages, steps)
+    xs_all = (stages, t_k, h_k)
     carry0 = (y0, initial_peaks(dtype))
-    if static.save_every <= 0:
-        def quiet(carry: tuple, xs: tuple) -> tuple[tuple, None]:
-            return step(carry, xs)[0], None
-
-        (y_end, peaks), _ = jax.lax.scan(quiet, carry0, xs_all)
-        traj = None
-    else:
-        se = static.save_every
-        if n_steps % se:
-            raise ValueError(f"simulation.save_every: {se} must divide the number of steps {n_steps}")
-        blocks = jax.tree_util.tree_map(lambda a: a.reshape((n_steps // se, se) + a.shape[1:]), xs_all)
-
-        def block(carry: tuple, bxs: tuple) -> tuple[tuple, Sample]:
-            first = jax.tree_util.tree_map(lambda a: a[0], bxs)
-            rest = jax.tree_util.tree_map(lambda a: a[1:], bxs)
-            carry, (aux, on) = step(carry, first)
-            carry, _ = jax.lax.scan(lambda c, xs: (step(c, xs)[0], None), carry, rest)
-            return carry, sample(first, aux, on)
-
-        (y_end, peaks), traj = jax.lax.scan(block, carry0, blocks)
+    (y_end, peaks), traj = _scan_steps(step, sample, carry0, xs_all, n_steps, static.save_every)
     integrals = unravel(y_end)[2]
     return RolloutResult(finalize(integrals, peaks, static.duration, n), traj, y_end)
 
@@ -253,22 +314,6 @@ def _combine(terms: list[tuple[float, Array]]) -> Array | None:
     return acc
 
 
-def _integrands(meas: Measurement, out: ControlOutput, hd: Array) -> Lanes:
-    """metrics.integrands, (6,), as a Lanes (summing lane by lane when the vectors are Lanes)."""
-
-    def half_sq(v: Array) -> Array:
-        return 0.5 * lane_sum(v * v)
-
-    return Lanes([
-        half_sq(meas.h - out.target),
-        half_sq(meas.h - hd),
-        half_sq(meas.h - out.reference),
-        half_sq(meas.current - out.current_ref),
-        lane_sum(out.voltage * out.voltage),
-        lane_sum(out.voltage * meas.current),
-    ])
-
-
 def _chunks(scalars: list[Array], size: int = 8) -> tuple[Array, ...]:
     """0-d arrays stacked into vectors of at most `size` (XLA:CPU leaves a concatenate of more
     than 8 operands unfused, each operand a kernel of its own, and flattens nested ones)."""
@@ -311,36 +356,11 @@ def _once(flag: Array, dtype: Any) -> Array:
     return jnp.max(jnp.stack([flag.astype(dtype), jnp.zeros((), dtype)])) > 0.5
 
 
-def _lane_max_abs(v: Array) -> Array:
-    """max |v_i| over the lanes of an (n,) vector (Lanes or array)."""
-    lanes = Lanes.of(v)
-    acc = jnp.abs(lanes[0])
-    for x in lanes.xs[1:]:
-        acc = jnp.maximum(acc, jnp.abs(x))
-    return acc
-
-
 def _all_finite(xs: list[Array]) -> Array:
     acc = jnp.isfinite(xs[0])
     for x in xs[1:]:
         acc = acc & jnp.isfinite(x)
     return acc
-
-
-def _peaks_update(peaks: Array, t: Array, vmax: Array, fmax: Array, force0: Array, bad: Array) -> Array:
-    """metrics.update_peaks from the step-start scalars max|u| (V), max|F_ext| (N) and F_ext[0] (N)."""
-    p = Peaks(*(peaks[i] for i in range(5)))
-    was_diverged = p.diverged > 0
-    live = ~was_diverged
-    touching = jnp.abs(force0) > 0.0
-    new = Peaks(
-        jnp.where(live, jnp.maximum(p.peak_voltage, vmax), p.peak_voltage),
-        jnp.where(live, jnp.maximum(p.peak_force, fmax), p.peak_force),
-        jnp.where(live & touching & jnp.isinf(p.first_contact_time), t, p.first_contact_time),
-        jnp.where(bad | was_diverged, 1.0, 0.0),
-        jnp.where(bad & live, t, p.divergence_time),
-    )
-    return jnp.stack(new)
 
 
 def _rollout_fast(params: Params, static: Static) -> RolloutResult:
@@ -370,19 +390,21 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
     tab = _TABLEAUS[static.integrator]
     form = _linear_form(static)
     ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
-    dt, n_steps, n = static.dt, static.n_steps, static.n_links
+    grid, n_steps, n = static.grid, static.n_steps, static.n_links
     pp, cp = params.plant, params.controller
     dtype = pp.arm.link_lengths.dtype
-    k_on, k_off = plant_mod.payload_steps(pp.payload, dt)
 
-    def signals(k: Array) -> tuple[Reference, Array]:
-        """Reference at the half-step times t_(k + j/2), j = 0..4, and the regressor Z there, (5, K)."""
-        t5 = (2 * k + jnp.arange(5)).astype(dtype) * (0.5 * dt)
+    def signals(k: Array) -> tuple[Reference, Array, Array]:
+        """Reference at the stage times of steps k and k + 1 (t_k, t_k + h_k/2, t_(k+1),
+        t_(k+1) + h_(k+1)/2, t_(k+2)), the regressor Z there, (5, K), and h_k (s)."""
+        kk = k + jnp.arange(3)
+        tk, hk = grid.times(kk).astype(dtype), grid.steps(kk).astype(dtype)
+        t5 = jnp.stack([tk[0], tk[0] + 0.5 * hk[0], tk[1], tk[1] + 0.5 * hk[1], tk[2]])
         ref = reference_signals(params, static, t5)
-        return ref, form.regressor(ref.z)
+        return ref, form.regressor(ref.z), hk[0]
 
     x0 = plant_mod.initial_state(pp, task_start(params.trajectory, n))
-    ref5_0, zz5_0 = signals(jnp.asarray(0))
+    ref5_0, zz5_0, _ = signals(jnp.asarray(0))
     c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), _select(ref5_0, 0)))
     low_c0, wt0_full = form.split(c0)
     tree0 = (x0, low_c0, jnp.zeros(6, dtype))
@@ -421,8 +443,8 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
         cl_dot, drive, out = form.law(cp, cl, est if lanes else as_array(est), ControllerInputs(meas, ref))
         out, drive = _barrier((out, drive))
         x_dot, hdd = plant_mod.derivative(pp, x, out.voltage, on, meas)
-        k_low = _scalars((x_dot, cl_dot, _integrands(meas, out, ref.desired.pos)))
-        extras = [_lane_max_abs(out.voltage), _lane_max_abs(meas.force), meas.force[0]] if first else []
+        k_low = _scalars((x_dot, cl_dot, Lanes(integrand_values(meas, out, ref.desired.pos))))
+        extras = list(peak_inputs(meas, out)) if first else []
         return k_low, _scalars(drive), extras, (x, meas, out, hdd)
 
     def stack8(scalars: list[Array]) -> Array:
@@ -436,11 +458,11 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
     @functools.partial(jax.checkpoint, prevent_cse=False)
     def step(carry: tuple, _: None) -> tuple[tuple, tuple]:
         k, low, wt, proj, peaks = carry
-        ref5, zz5 = signals(k)
+        ref5, zz5, dt = signals(k)
         zs, zs_next = zz5[0:3], zz5[2:5]
         gram = jnp.sum(zs[:, None, :] * zs[None, :, :], axis=-1)  # (3, 3): Z_x . Z_y
         refs = [_select(ref5, i) for i in range(3)]
-        on = (k >= k_on) & (k < k_off)
+        on = plant_mod.payload_on(pp.payload, refs[0].t, dt)
         diverged = peaks[3] > 0
         # Double where: once diverged, step from the (finite) initial state so that
         # neither values nor gradients of the discarded branch can be NaN.
@@ -457,15 +479,15 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
         k_c: list[dict[int, Array]] = []
         aux = extras = None
         for s, node in enumerate(tab.node):
-            coefs = [c * dt for c in tab.a[s]]
+            coefs = tab.a[s]  # multiples of dt (Python floats: zero terms are skipped statically)
             low_s = low_in
             for cf, kl in zip(coefs, k_low, strict=True):
                 if cf != 0.0:
-                    low_s = tuple(a + cf * b for a, b in zip(low_s, kl, strict=True))
+                    low_s = tuple(a + (cf * dt) * b for a, b in zip(low_s, kl, strict=True))
             da = _combine(list(zip(coefs, k_alpha, strict=True)))
-            alpha = None if da is None else 1.0 + da
+            alpha = None if da is None else 1.0 + dt * da
             c_s = {x: _combine([(cf, kc.get(x)) for cf, kc in zip(coefs, k_c, strict=True)]) for x in range(3)}
-            c_s = {x: v for x, v in c_s.items() if v is not None}
+            c_s = {x: dt * v for x, v in c_s.items() if v is not None}
             est = proj_in[:, node] if alpha is None else alpha * proj_in[:, node]
             for x, cx in c_s.items():
                 est = est + cx * gram[x, node]
@@ -479,7 +501,7 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
             kc[node] = drive if node not in kc else kc[node] + drive
             k_c.append(kc)
 
-        h = dt / tab.b_div
+        h = dt * (1.0 / tab.b_div)
         acc = None
         for b, kl in zip(tab.b, k_low, strict=True):
             term = kl if b == 1.0 else tuple(b * v for v in kl)
@@ -502,17 +524,17 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
 
         low_sc = _scalars(low_new)
         finite = _all_finite(low_sc) & _all_finite([proj_new[r, x] for r in range(n_r) for x in range(3)])
-        plant_max = _lane_max_abs(Lanes(low_sc[:n_plant]))
+        plant_max = lane_max_abs(Lanes(low_sc[:n_plant]))
         bad = ~finite | (plant_max > static.divergence_threshold)
         bad = _once(bad, dtype)
         keep = _once(diverged | bad, dtype)
         low_next = tuple(jnp.where(keep, a, b) for a, b in zip(low, low_new, strict=True))
         wt_next = tuple(jnp.where(keep, w, wn) for w, wn in zip(wt, wt_new, strict=True))
         proj_next = jnp.where(keep, 0.0, proj_new)  # unused once diverged (the step restarts from y0)
-        peaks = _peaks_update(peaks, refs[0].t, extras[0], extras[1], extras[2], bad)
+        peaks = update_peaks(peaks, refs[0].t, extras[0], extras[1], extras[2], bad)
         return (k + 1, low_next, wt_next, proj_next, peaks), (as_arrays(aux), on, refs[0])
 
-    def sample(aux: tuple, on: Array, r0: Reference) -> Sample:
+    def sample(_: None, aux: tuple, on: Array, r0: Reference) -> Sample:
         x, meas, out, hdd = aux
         return Sample(
             r0.t, x.q, x.qd, x.current, meas.h, meas.hd, meas.force, r0.desired.pos, out.target, out.reference,
@@ -520,24 +542,7 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
         )
 
     carry0 = (jnp.asarray(0), low0, wt0, proj0, initial_peaks(dtype))
-    if static.save_every <= 0:
-        def quiet(carry: tuple, _: None) -> tuple[tuple, None]:
-            return step(carry, None)[0], None
-
-        (_, low_end, wt_end, _, peaks), _ = jax.lax.scan(quiet, carry0, None, length=n_steps)
-        traj = None
-    else:
-        se = static.save_every
-        if n_steps % se:
-            raise ValueError(f"simulation.save_every: {se} must divide the number of steps {n_steps}")
-
-        def block(carry: tuple, _: None) -> tuple[tuple, Sample]:
-            carry, (aux, on, r0) = step(carry, None)
-            if se > 1:
-                carry, _ = jax.lax.scan(lambda c, _: (step(c, None)[0], None), carry, None, length=se - 1)
-            return carry, sample(aux, on, r0)
-
-        (_, low_end, wt_end, _, peaks), traj = jax.lax.scan(block, carry0, None, length=n_steps // se)
+    (_, low_end, wt_end, _, peaks), traj = _scan_steps(step, sample, carry0, None, n_steps, static.save_every)
     x_end, cl_end, integrals = as_arrays(tree_of(_scalars(low_end)))
     y_end = ravel_pytree((x_end, form.join(cl_end, jnp.concatenate(wt_end, axis=0)), integrals))[0]
     return RolloutResult(finalize(integrals, peaks, static.duration, n), traj, y_end)

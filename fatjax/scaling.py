@@ -1,4 +1,4 @@
-"""The paper's scaling claim, measured: adaptive weights, flops and time per step against n (issue 7).
+"""The paper's scaling claim, measured: adaptive weights, flops and time per step against n (n-link arms).
 
 The paper (Section 1) says the standard FAT law needs weight matrices of sizes
 (n^2 beta) x n (inertia), (n^2 beta) x n (Coriolis), (n beta) x n (gravity) and
@@ -302,12 +302,18 @@ def plot(rows: list[Row], path: Path) -> Path:
 
 
 def save(rows: list[Row], out: Path, meta: dict[str, Any]) -> list[Path]:
-    """Write scaling.md, scaling.json and scaling.png into `out`; returns the paths."""
+    """Write scaling.md, scaling.json and scaling.png into `out` (each atomically); returns the paths."""
+    from fatjax.io import atomic_write_text, check_output_dir
+
+    out = check_output_dir(out, "out", OUTPUT_FILES)
     out.mkdir(parents=True, exist_ok=True)
     md, js = out / "scaling.md", out / "scaling.json"
-    md.write_text(format_table(rows))
-    js.write_text(json.dumps(json_safe({"meta": meta, "rows": [r._asdict() for r in rows]}), indent=2) + "\n")
+    atomic_write_text(md, format_table(rows))
+    atomic_write_text(js, json.dumps(json_safe({"meta": meta, "rows": [r._asdict() for r in rows]}), indent=2) + "\n")
     return [md, js, plot(rows, out / "scaling.png")]
+
+
+OUTPUT_FILES = ("scaling.md", "scaling.json", "scaling.png")
 
 
 def formula_table(ns: tuple[int, ...] = (2, 3, 4, 6), beta: int = 11) -> str:
@@ -327,6 +333,6 @@ def device_name() -> str:
 
 
 __all__ = [
-    "CONTROLLERS", "SUPPORTED_N", "Row", "format_table", "formula_table", "paper_entries",
+    "CONTROLLERS", "OUTPUT_FILES", "SUPPORTED_N", "Row", "format_table", "formula_table", "paper_entries",
     "paper_matrices", "plot", "rk4_step", "run_scaling", "save", "scenario", "step_flops",
 ]

@@ -17,12 +17,15 @@ from fatjax.rollout import rollout
 
 
 def use_precision(cfg: Config) -> None:
-    """Switch JAX to float64 when the config asks for it (simulation.precision, default float64).
+    """Set JAX's float width to the config's simulation.precision (default float64).
 
-    This flips JAX's global x64 flag once; arrays built afterwards are float64.
+    This sets JAX's global x64 flag both ways (on for float64, off for float32), so a float32
+    config after a float64 run in the same process does run in float32; arrays built
+    afterwards have that width. `build` calls it, so every run path honours the config.
     """
-    if cfg["simulation"]["precision"] == "float64" and not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
+    want = cfg["simulation"]["precision"] == "float64"
+    if bool(jax.config.jax_enable_x64) != want:
+        jax.config.update("jax_enable_x64", want)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,13 +37,19 @@ class SimResult:
     config: Config
 
     def save(self, out: str | Path) -> list[Path]:
-        """Write metrics.json and trajectory.npz into directory `out`; returns the paths."""
-        out = Path(out)
+        """Write metrics.json and trajectory.npz into directory `out` (each atomically); returns the paths."""
+        from fatjax.io import atomic_savez, atomic_write_text, check_output_dir
+
+        out = check_output_dir(out, "out", OUTPUT_FILES)
         out.mkdir(parents=True, exist_ok=True)
         mpath, tpath = out / "metrics.json", out / "trajectory.npz"
-        mpath.write_text(json.dumps(json_safe(self.metrics), indent=2) + "\n")
-        np.savez_compressed(tpath, **self.trajectory)
+        atomic_write_text(mpath, json.dumps(json_safe(self.metrics), indent=2) + "\n")
+        atomic_savez(tpath, **self.trajectory)
         return [mpath, tpath]
+
+
+OUTPUT_FILES = ("metrics.json", "trajectory.npz")
+"""What SimResult.save writes into its directory."""
 
 
 def json_safe(obj: Any) -> Any:
@@ -69,6 +78,9 @@ def simulate(config: Config) -> SimResult:
     The trajectory also carries `f_true`, the true current-loop term f = L I_d' + R I + Kb q'
     (eq 20), with I_d' from a numerical derivative of the recorded I_d.
     """
+    from fatjax.memory import check_trajectory
+
+    check_trajectory(config)  # before any compile: refuse what will not fit in memory
     use_precision(config)
     params, static = build(config)
     res = rollout(params, static)

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from fatjax.batch import BATCHABLE, chunk_size, simulate_batch
+from fatjax.batch import BATCHABLE, INFEASIBLE, chunk_size, infeasible_scenarios, simulate_batch
 from fatjax.config import Config, ConfigError, _suggest, register_table
 from fatjax.controllers import KINDS
 from fatjax.metrics import METRIC_NAMES
@@ -136,6 +136,16 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
             raise ConfigError(f"{name}: {key} is a scalar, but the distribution draws {shape[0]} entries")
         out[key] = Distribution(kind, params, shape)
     return out
+
+
+def check_shapes(dists: Mapping[str, Distribution], cfg: Config, where: str = "sweep.dist") -> None:
+    """ConfigError naming `where`.key when a distribution draws a number of entries that its
+    config key (a vector of one entry per joint, or an x, y point) does not have."""
+    for key, d in dists.items():
+        leaf = np.shape(cfg.get(key))
+        if d.shape and d.shape != leaf:
+            want = f"{leaf[0]} entries" if leaf else "a scalar"
+            raise ConfigError(f"{where}.{key}: the distribution draws {d.shape[0]} entries, but {key} has {want} ({cfg.n_links}-link arm)")
 
 
 def _stream(seed: int, key: str):
@@ -262,9 +272,12 @@ def sweep_spec(cfg: Config, samples: int | None = None, seed: int | None = None,
     if "sweep" not in cfg.tables:
         raise ConfigError(f"sweep: {cfg.source} has no [sweep] table (see configs/sweep.toml)")
     spec = parse_sweep(cfg["sweep"], cfg["controller"]["kind"])
+    check_shapes(spec.dists, cfg, "sweep.dist")
     over = {k: v for k, v in (("samples", samples), ("seed", seed), ("chunk", chunk)) if v is not None}
     for k, v in over.items():
         _int(f"--{k}", v, 1 if k != "seed" else 0)
+    if seed is not None and seed >= 2**32:
+        raise ConfigError(f"--seed: must be below 2^32, got {seed}")
     return dataclasses.replace(spec, **over)
 
 
@@ -310,10 +323,12 @@ def run_sweep(cfg: Config, spec: SweepSpec, show_progress: bool = True) -> Sweep
     from fatjax.progress import Progress
     from fatjax.simulate import use_precision
 
-    use_precision(cfg)
-    values = sample(spec.dists, spec.samples, spec.seed)
+    check_shapes(spec.dists, cfg, "sweep.dist")
     n_dev = len(jax.devices())
     c = chunk_size(spec.samples, spec.chunk, n_dev)
+    check_sweep_memory(cfg, spec, c)
+    use_precision(cfg)
+    values = sample(spec.dists, spec.samples, spec.seed)
     n_chunks = math.ceil(spec.samples / c)
     metrics = {}
     for kind in spec.controllers:
@@ -322,11 +337,24 @@ def run_sweep(cfg: Config, spec: SweepSpec, show_progress: bool = True) -> Sweep
         if show_progress:
             for note in extreme_warnings(ck, vals):
                 sys.stderr.write(f"fatjax: warning: {kind}: {note}\n")
+            _, reasons = infeasible_scenarios(ck, vals, spec.samples)
+            for why, count in reasons.items():
+                sys.stderr.write(f"fatjax: warning: {kind}: {count} scenario(s) infeasible ({why}): flagged in scenarios.csv, excluded from the statistics\n")
             with Progress(n_chunks, f"sweep {kind} ({spec.samples} scenarios, chunks of {c})") as bar:
                 metrics[kind] = simulate_batch(ck, vals, c, progress=lambda done, total: bar.update(1))
         else:
             metrics[kind] = simulate_batch(ck, vals, c)
     return SweepResult(spec, values, metrics, cfg, c, n_dev)
+
+
+def check_sweep_memory(cfg: Config, spec: SweepSpec, chunk: int) -> None:
+    """ConfigError naming sweep.samples / sweep.chunk when the sweep will not fit in memory (fatjax.memory)."""
+    from fatjax.memory import check_batch
+
+    per = sum(int(np.prod(np.shape(cfg.get(k)) or (1,))) for k in spec.dists)
+    for kind in spec.controllers:
+        ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+        check_batch(ck, spec.samples, chunk, per, len(spec.controllers), keys=("sweep.samples (--samples)", "sweep.chunk (--chunk)"))
 
 
 def measure_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: int = 1) -> Iterator[dict[str, Any]]:
@@ -374,17 +402,22 @@ def value_columns(values: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def summarize(metrics: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """Per-metric statistics over the scenarios that did not diverge (and finite values only).
+    """Per-metric statistics over the scenarios that neither diverged nor were infeasible (and finite values only).
 
-    Returns {"scenarios", "diverged", "fraction_diverged", "metrics": {name: {"count", "mean",
-    "std", "p5", "p50", "p95", "max"} or None when no value qualifies}}. std is the population std.
+    Returns {"scenarios", "diverged", "fraction_diverged", "infeasible", "fraction_infeasible",
+    "metrics": {name: {"count", "mean", "std", "p5", "p50", "p95", "max"} or None when no value
+    qualifies}}. std is the population std.
     """
     div = np.asarray(metrics["diverged"], bool)
+    inf = np.asarray(metrics.get(INFEASIBLE, np.zeros_like(div)), bool)
     n = int(div.size)
-    out: dict[str, Any] = {"scenarios": n, "diverged": int(div.sum()), "fraction_diverged": float(div.mean()) if n else 0.0}
+    out: dict[str, Any] = {
+        "scenarios": n, "diverged": int(div.sum()), "fraction_diverged": float(div.mean()) if n else 0.0,
+        "infeasible": int(inf.sum()), "fraction_infeasible": float(inf.mean()) if n else 0.0,
+    }
     stats = {}
     for name in SUMMARY_METRICS:
-        v = np.asarray(metrics[name], float)[~div]
+        v = np.asarray(metrics[name], float)[~(div | inf)]
         v = v[np.isfinite(v)]
         if v.size == 0:
             stats[name] = None
@@ -406,14 +439,20 @@ def _fmt(x: Any) -> str:
 
 def write_csv(result: SweepResult, path: Path) -> Path:
     """One row per (controller, scenario): its sampled values and its metrics (floats in repr form)."""
+    import io
+
+    from fatjax.io import atomic_write_text
+
     cols = value_columns(result.values)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["controller", "scenario", *cols, *METRIC_NAMES])
-        for kind, m in result.metrics.items():
-            for i in range(result.spec.samples):
-                w.writerow([kind, i, *(_fmt(c[i]) for c in cols.values()), *(_fmt(m[name][i]) for name in METRIC_NAMES)])
-    return path
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    names = (*METRIC_NAMES, INFEASIBLE)
+    w.writerow(["controller", "scenario", *cols, *names])
+    for kind, m in result.metrics.items():
+        m = {INFEASIBLE: np.zeros(result.spec.samples, bool), **m}
+        for i in range(result.spec.samples):
+            w.writerow([kind, i, *(_fmt(c[i]) for c in cols.values()), *(_fmt(m[name][i]) for name in names)])
+    return atomic_write_text(path, fh.getvalue())
 
 
 def summary(result: SweepResult) -> dict[str, Any]:
@@ -434,6 +473,12 @@ def _safe_name(col: str) -> str:
     return col.replace("[", "_").replace("]", "").replace(".", "_")
 
 
+def _counted(m: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The scenarios the statistics and figures count: neither diverged nor infeasible."""
+    div = np.asarray(m["diverged"], bool)
+    return ~(div | np.asarray(m.get(INFEASIBLE, np.zeros_like(div)), bool))
+
+
 def write_plots(result: SweepResult, out: Path) -> list[Path]:
     """Histograms of mse_task and peak_voltage; mse_task against each sampled column (non-diverged only)."""
     from fatjax.plots import plt, save_figure
@@ -442,12 +487,12 @@ def write_plots(result: SweepResult, out: Path) -> list[Path]:
     files = []
     for metric, unit in (("mse_task", "m$^2$ s"), ("peak_voltage", "V")):
         fig, ax = plt.subplots(figsize=(6, 4))
-        ok = {k: np.asarray(m[metric])[~m["diverged"]] for k, m in result.metrics.items()}
+        ok = {k: np.asarray(m[metric])[_counted(m)] for k, m in result.metrics.items()}
         allv = np.concatenate([v[np.isfinite(v)] for v in ok.values()])
         bins = np.linspace(allv.min(), allv.max(), 31) if allv.size and allv.max() > allv.min() else 30
         for kind, v in ok.items():
-            nd = int(result.metrics[kind]["diverged"].sum())
-            ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.55, label=f"{kind} ({nd} diverged, excluded)")
+            nd = int((~_counted(result.metrics[kind])).sum())
+            ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.55, label=f"{kind} ({nd} diverged or infeasible, excluded)")
         ax.set_xlabel(f"{metric} [{unit}]")
         ax.set_ylabel("scenarios")
         ax.set_title(f"{metric} over {result.spec.samples} scenarios — {name}")
@@ -456,7 +501,7 @@ def write_plots(result: SweepResult, out: Path) -> list[Path]:
     for col, x in value_columns(result.values).items():
         fig, ax = plt.subplots(figsize=(6, 4))
         for kind, m in result.metrics.items():
-            ok = ~m["diverged"]
+            ok = _counted(m)
             ax.scatter(x[ok], m["mse_task"][ok], s=8, alpha=0.6, label=kind)
         ax.set_xlabel(col)
         ax.set_ylabel("mse_task [m$^2$ s]")
@@ -467,16 +512,27 @@ def write_plots(result: SweepResult, out: Path) -> list[Path]:
     return files
 
 
+def output_names(spec: SweepSpec, plots: bool = True) -> list[str]:
+    """The file names write_outputs writes (checked before the sweep runs: fatjax.io.check_output_dir)."""
+    names = ["scenarios.csv", "summary.json"]
+    if plots:
+        names += [f"hist_{m}.png" for m in ("mse_task", "peak_voltage")]
+        for key in sorted(spec.dists):
+            shape = spec.dists[key].shape
+            cols = [key] if not shape else [f"{key}[{i}]" for i in range(shape[0])]
+            names += [f"mse_task_vs_{_safe_name(c)}.png" for c in cols]
+    return names
+
+
 def write_outputs(result: SweepResult, out: str | Path, plots: bool = True) -> list[Path]:
     """DIR/scenarios.csv, DIR/summary.json and (plots) the figures; returns the paths."""
+    from fatjax.io import atomic_write_text, check_output_dir
     from fatjax.simulate import json_safe
 
-    out = Path(out)
+    out = check_output_dir(out, "out", output_names(result.spec, plots))
     out.mkdir(parents=True, exist_ok=True)
     files = [write_csv(result, out / "scenarios.csv")]
-    spath = out / "summary.json"
-    spath.write_text(json.dumps(json_safe(summary(result)), indent=2) + "\n")
-    files.append(spath)
+    files.append(atomic_write_text(out / "summary.json", json.dumps(json_safe(summary(result)), indent=2) + "\n"))
     if plots:
         files += write_plots(result, out)
     return files
@@ -487,7 +543,8 @@ def format_summary(summ: Mapping[str, Any], metrics: tuple[str, ...] = ("mse_tas
     lines = []
     head = f"  {'metric':<14}" + "".join(f"{h:>12}" for h in ("mean", "std", "p5", "p50", "p95", "max"))
     for kind, s in summ["controllers"].items():
-        lines.append(f"{kind}: {s['scenarios']} scenarios, {s['diverged']} diverged ({100 * s['fraction_diverged']:.1f}%, excluded from the statistics)")
+        infeasible = f", {s['infeasible']} infeasible ({100 * s['fraction_infeasible']:.1f}%)" if s.get("infeasible") else ""
+        lines.append(f"{kind}: {s['scenarios']} scenarios, {s['diverged']} diverged ({100 * s['fraction_diverged']:.1f}%){infeasible}, excluded from the statistics")
         lines.append(head)
         for name in metrics:
             st = s["metrics"].get(name)

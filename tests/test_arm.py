@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from fatjax import arm
 from fatjax.arm import ArmParams
@@ -13,6 +14,7 @@ def params(masses=(0.5, 0.7), gravity=9.81):
     )
 
 
+@pytest.mark.slow
 def test_generic_model_equals_eq43():
     p = params()
     rng = np.random.default_rng(0)

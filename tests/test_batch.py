@@ -70,6 +70,7 @@ def _assert_same(a, b, rtol, rows=slice(None)):
         np.testing.assert_allclose(np.asarray(a[name], float)[rows], np.asarray(b[name], float)[rows], rtol=rtol, atol=0, err_msg=name)
 
 
+@pytest.mark.slow
 def test_vmap_equals_a_loop_of_single_rollouts(batch):
     # The loop builds each scenario from its own config (none of these keys is in the controller's model).
     for i in range(B):
@@ -84,6 +85,7 @@ def test_vmap_equals_a_loop_of_single_rollouts(batch):
     assert len(set(batch["mse_task"].tolist())) == B
 
 
+@pytest.mark.slow
 def test_second_call_with_same_shapes_does_not_recompile(batch):
     fn = batch_function()
     size = fn._cache_size()
@@ -92,6 +94,7 @@ def test_second_call_with_same_shapes_does_not_recompile(batch):
     assert not np.allclose(out["mse_task"], batch["mse_task"], rtol=1e-9, atol=0)
 
 
+@pytest.mark.slow
 def test_unstable_scenario_is_flagged_and_the_others_unchanged(batch):
     # Kc = 1e6 V/A puts the current loop at (Kc + R)/L = 4e7 1/s, far beyond RK4's limit at dt = 1e-4 s.
     scen = {**SCEN, "proposed.Kc": [100.0, 1e6, 80.0]}
@@ -104,6 +107,7 @@ def test_unstable_scenario_is_flagged_and_the_others_unchanged(batch):
     _assert_same(out, batch, 0.0, rows=[0, 2])
 
 
+@pytest.mark.slow
 def test_chunked_equals_unchunked(batch):
     # The fixture ran SCEN's 3 scenarios in one chunk (lanes 0-2, 5 padding copies); here they
     # sit at rows 8, 9 (second chunk of 8, padded) and 5 (first chunk): bit for bit the same,
@@ -116,6 +120,7 @@ def test_chunked_equals_unchunked(batch):
     assert len(set(chunked["mse_task"].tolist())) == 10
 
 
+@pytest.mark.slow
 def test_two_forced_host_devices_equal_one(tmp_path):
     script = textwrap.dedent(
         """
@@ -211,3 +216,48 @@ def test_batchable_keys_and_chunk_rounding():
     assert chunk_size(1, None, 1) == 1 and chunk_size(1, None, 2) == 2 and chunk_size(64, 64, 1) == 64
     with pytest.raises(ConfigError, match="chunk"):
         chunk_size(5, 0, 1)
+
+
+@pytest.mark.slow
+def test_infeasible_scenarios_are_flagged_not_clipped():
+    """An unreachable trajectory.start (which the inverse kinematics would clip), a start at a
+    singular pose, link lengths whose arm cannot follow h_d, and payload.t_off before payload.t_on
+    are flagged per scenario as infeasible, with NaN metrics, and the others are unchanged; nothing is silently clipped."""
+    from fatjax.batch import infeasible_scenarios
+
+    scen = {
+        "trajectory.start": [[0.8, 0.75], [3.0, 0.0], [0.8, 0.75], [0.8, 0.75], [1.5, 0.0]],
+        "payload.t_off": [1.5, 1.5, 1.5, -0.0, 1.5],
+        "robot.link_lengths": [[0.75, 0.75], [0.75, 0.75], [0.56, 0.56], [0.75, 0.75], [0.75, 0.75]],  # reach 1.12 m: the start (1.097 m) yes, h_d (from 1.13 m) no
+    }
+    cfg = load_config(ROOT / "configs/circle.toml", {**OVERRIDES, "payload.t_on": 0.01})
+    bad, reasons = infeasible_scenarios(cfg, {k: np.asarray(v, float) for k, v in scen.items()}, 5)
+    assert bad.tolist() == [False, True, True, True, True], reasons
+    assert reasons == {"trajectory.start out of the arm's reach": 1, "h_d out of the arm's reach": 1, "payload.t_off before payload.t_on": 1,
+                       "trajectory.start within simulation.singularity_margin of a singular pose": 1}, reasons
+    m = simulate_batch(cfg, scen)
+    assert m["infeasible"].tolist() == [False, True, True, True, True]
+    assert np.isfinite(m["mse_task"][0]) and np.all(np.isnan(m["mse_task"][1:])) and not m["diverged"].any()
+    alone = simulate_batch(cfg, {k: v[:1] for k, v in scen.items()})
+    assert alone["mse_task"][0] == m["mse_task"][0] and not alone["infeasible"][0]
+
+
+def test_chunk_is_capped_at_the_number_of_scenarios():
+    """A chunk far wider than the batch compiles only the batch's width (no allocation for the whole chunk)."""
+    assert chunk_size(8, 10**8, 1) == 8 and chunk_size(3, 10**8, 1) == 8 and chunk_size(20, 10**8, 2) == 32
+    assert chunk_size(1, 10**8, 1) == 1
+
+
+def test_batch_memory_estimate_refuses_what_cannot_fit():
+    """fatjax.memory: a chunk or a batch beyond the machine's memory is a ConfigError naming the key to change."""
+    from fatjax.memory import check_batch, check_trajectory
+
+    cfg = _cfg()
+    check_batch(cfg, 10**4, 4096, 3, available=10**9)  # fits
+    with pytest.raises(ConfigError, match="^chunk: a chunk of 4096 scenarios"):
+        check_batch(cfg, 10**4, 4096, 3, available=10**6)
+    with pytest.raises(ConfigError, match=r"^sweep.samples \(--samples\): 1000000000 scenarios"):
+        check_batch(cfg, 10**9, 64, 3, keys=("sweep.samples (--samples)", "sweep.chunk (--chunk)"), available=10**9)
+    check_trajectory(cfg, available=10**8)
+    with pytest.raises(ConfigError, match="^simulation.duration: .*simulation.save_every"):
+        check_trajectory(cfg, available=10**3)

@@ -1,10 +1,12 @@
 """fatjax.bench: its HLO kernel counter, its ratio arithmetic, and the command's bad input.
 
-The measurements themselves are timings and are not tested (issue 6: targets are
+The measurements themselves are timings and are not tested (the performance targets are
 reported by `fatjax bench`, not asserted)."""
 
 import subprocess
 import sys
+
+import pytest
 
 from fatjax.bench import TARGETS, loop_kernels, ratios, steal_fraction
 
@@ -87,6 +89,7 @@ def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path, cap
         assert err.count("\n") == 1 and "--json" in err and words in err and out == ""
 
 
+@pytest.mark.slow
 def test_python_dash_m_gives_the_one_line_error_too(tmp_path):
     # `python -m fatjax.cli` runs cli.py as __main__; its errors must still be the one-line kind.
     proc = subprocess.run([sys.executable, "-m", "fatjax.cli", "bench", "--json", str(tmp_path / "no" / "b.json")],

@@ -31,6 +31,7 @@ HOLD = {
         ({"proposed.lyapunov_q": [1000.0, 1000.0, 1.0, 1.0], "proposed.gamma_xi": 1e-5}, 0.03),
     ],
 )
+@pytest.mark.slow
 def test_steady_contact_force_matches_impedance_model(over, rtol):
     cfg = load_config("configs/circle.toml", {**HOLD, **over})
     res = simulate(cfg)

@@ -1,5 +1,6 @@
 """Autodiff against central finite differences, on a short horizon away from the wall kink."""
 
+import pytest
 from fdcheck import fd_check
 
 from fatjax import build, rollout
@@ -7,6 +8,7 @@ from fatjax import build, rollout
 PROPOSED = ("Kp", "Kd", "Kc", "gamma_xi", "gamma_f")
 
 
+@pytest.mark.slow
 def test_proposed_gain_gradients(short_cfg):
     params, static = build(short_cfg(), save_every=0)
     gains = params.controller.gains

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from fatjax import arm
 from fatjax.arm import ArmParams
@@ -24,6 +25,7 @@ def _integrate(method, dt, t_end=1.0):
     return jax.lax.fori_loop(0, n, lambda _, y: method(f, y, (None, None, None), dt)[0], y0)
 
 
+@pytest.mark.slow
 def test_rk4_is_fourth_order():
     # 0.5 s of the passive double pendulum: long enough to swing, short enough that the
     # global error has not yet mixed signs across components (which blurs the order).

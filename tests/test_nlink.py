@@ -1,4 +1,4 @@
-"""n-link arms (issue 7): the generic model, the 3-link task space (x, y, phi), configs, tracking, scaling."""
+"""n-link arms: the generic model, the 3-link task space (x, y, phi), configs, tracking, scaling."""
 
 import math
 
@@ -61,7 +61,7 @@ def _lagrangian(p, q, qd):
     return kinetic - p.gravity * jnp.sum(p.link_masses * pos[:, 1])
 
 
-@pytest.mark.parametrize("n", [3, 4])
+@pytest.mark.parametrize("n", [3, pytest.param(4, marks=pytest.mark.slow)])
 def test_generic_model_equals_lagrange_by_autodiff(n):
     p = arm_params(n)
     rng = np.random.default_rng(2)
@@ -110,6 +110,7 @@ def _energy_drift(p, y, duration=1.0):
 
 
 @pytest.mark.parametrize("n", [3, 4])
+@pytest.mark.slow
 def test_passive_arm_conserves_energy(n):
     """No torque, no wall: without gravity the kinetic energy, with gravity the total energy is constant.
 
@@ -204,6 +205,7 @@ def test_three_link_config_errors(over, message):
 
 # ----------------------------------------------------------------------------- closed loop
 @pytest.mark.parametrize("kind", ["proposed", "standard"])
+@pytest.mark.slow
 def test_both_controllers_track_the_three_link_circle(kind):
     """1 s of the 3-link circle with the wall contact (0.27 to 0.73 s): no divergence, small errors."""
     cfg = load_config("configs/circle_3link.toml", {"controller.kind": kind, "simulation.duration": 1.0, "simulation.save_every": 50})
@@ -242,6 +244,7 @@ def test_paper_matrix_sizes_and_weight_counts():
             assert stored == ctrl.num_weights
 
 
+@pytest.mark.slow
 def test_controller_flops_grow_with_n_and_standard_costs_more():
     flops = {}
     for n in (2, 3):
@@ -263,9 +266,8 @@ def test_controller_flops_grow_with_n_and_standard_costs_more():
 
 
 def _one_step(static):
-    import dataclasses
 
-    return dataclasses.replace(static, n_steps=1)
+    return static.truncated(1)
 
 
 def test_format_table_ratios():

@@ -1,7 +1,6 @@
-"""Performance regression guards that are not timings (issue 6): one trace for repeated calls of
+"""Performance regression guards that are not timings: one trace for repeated calls of
 the same shapes, and the optimised rollout equal to the straightforward one to 1e-12."""
 
-import dataclasses
 import sys
 
 import jax
@@ -38,7 +37,7 @@ def _scale_close(fast, ref, rtol, name):
     np.testing.assert_allclose(fast, ref, rtol=0, atol=rtol * scale, err_msg=name)
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", [c if c == "proposed-exact" else pytest.param(c, marks=pytest.mark.slow) for c in CASES])
 def test_optimised_rollout_equals_straightforward(case):
     over = {"simulation.duration": 0.3, **CASES[case]}
     params, static = build(load_config("configs/circle.toml", over), save_every=20 if case == "standard-recorded" else 0)
@@ -81,6 +80,7 @@ def test_rollout_traces_once_per_shape(monkeypatch, short_cfg):
     assert float(a) != float(b)  # the second call did run, with the new values
 
 
+@pytest.mark.slow
 def test_vmapped_batch_traces_once(short_cfg):
     params, static = build(short_cfg(**{"simulation.duration": 0.003}), save_every=0)
     traces = []
@@ -101,7 +101,7 @@ def test_vmapped_batch_traces_once(short_cfg):
 def test_gradient_traces_once(short_cfg):
     # Lowering only (tracing is what a recompile needs); compiling reverse mode twice would be slow.
     params, static = build(short_cfg(**{"simulation.duration": 0.002}), save_every=0)
-    static = dataclasses.replace(static, n_steps=7)
+    static = static.truncated(7)
     traces = []
 
     def loss(kp):

@@ -31,9 +31,11 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# One case in the fast tier; the others are marked slow (full run only).
+@pytest.mark.parametrize("case", [c if c == "proposed-filtered" else pytest.param(c, marks=pytest.mark.slow) for c in CASES])
 def test_matches_independent_numpy_reference(case):
-    over = {"simulation.duration": 0.5, **CASES[case]}
+    # Matched settings: the numpy reference steps a uniform grid.
+    over = {"simulation.duration": 0.5, "simulation.dt": 1e-4, **CASES[case]}
     cfg = load_config("configs/circle.toml", over)
     params, static = build(cfg, save_every=0)
     ours = rollout(params, static).metrics

@@ -71,6 +71,7 @@ def test_configs_are_the_papers_cases():
             assert dict(cfg[table]) == dict(base[table]), (name, table)
 
 
+@pytest.mark.slow
 def test_payload_window_is_exactly_the_step_window():
     """The plant's mass changes on the step-index window [round(t_on/dt), round(t_off/dt)):
     a run with the payload matches the payload-free run bit for bit up to the state that starts
@@ -101,6 +102,7 @@ def test_payload_window_is_exactly_the_step_window():
     assert np.any(with_load[k_off + 1] != kept[k_off + 1])
 
 
+@pytest.mark.slow
 def test_both_controllers_stay_bounded_on_all_cases(results):
     """No divergence on any of the 8 cases (no state beyond simulation.divergence_threshold, no
     NaN), and physically bounded signals: the contact force stays below ke times the depth h_d
@@ -122,6 +124,7 @@ def test_both_controllers_stay_bounded_on_all_cases(results):
         assert m["peak_voltage"] < 1000.0, r.case.label
 
 
+@pytest.mark.slow
 def test_report_beside_the_paper(results):
     report = build_report(results)
     rows = report["cases"]
@@ -150,6 +153,7 @@ def test_report_beside_the_paper(results):
         assert f"{row['ours']['mse_task']:.4g}" in md
 
 
+@pytest.mark.slow
 def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
     """The command end to end on the fixture's circle results, given synthetic trajectories (runner
     and timing stubbed): report files, one PNG per figure, the table on stdout."""
@@ -173,6 +177,7 @@ def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
     assert (tmp_path / "report.md").read_text().startswith("# Reproduction")
 
 
+@pytest.mark.slow
 def test_measure_costs(results):
     """Cost per step of both controllers (the circle's rollouts are already compiled by the fixture)."""
     costs = measure_costs(load_cases(scenarios=["circle"]), repeats=2, controller_evals=200, stream=None)

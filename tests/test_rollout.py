@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from fatjax import build, rollout
 from fatjax.rollout import _rollout
@@ -11,6 +12,7 @@ def _metrics_close(a, b, rtol):
         np.testing.assert_allclose(np.asarray(getattr(a, name), float), np.asarray(getattr(b, name), float), rtol=rtol, err_msg=name)
 
 
+@pytest.mark.slow
 def test_jit_equals_eager(short_cfg):
     cfg = short_cfg(**{"simulation.duration": 0.002})
     for kind in ("proposed", "standard"):
@@ -33,6 +35,7 @@ def test_second_call_does_not_recompile(short_cfg):
     assert rollout._cache_size() == size
 
 
+@pytest.mark.slow
 def test_recording_does_not_change_the_result(short_cfg):
     params, static = build(short_cfg(), save_every=0)
     quiet = rollout(params, static)
@@ -42,6 +45,7 @@ def test_recording_does_not_change_the_result(short_cfg):
     np.testing.assert_allclose(rec.trajectory.t[1] - rec.trajectory.t[0], 10 * static.dt)
 
 
+@pytest.mark.slow
 def test_divergence_is_flagged_without_nan(short_cfg):
     params, static = build(short_cfg(**{"simulation.duration": 0.05}), save_every=10)
     # A negative current-loop gain makes (Kc + R)/L < 0: the currents grow at ~ 2e4 1/s.
@@ -68,6 +72,7 @@ def test_healthy_rollout_is_not_flagged(short_cfg):
     assert np.isinf(float(m.divergence_time))
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop(short_cfg):
     params, static = build(short_cfg(), save_every=0)
     kps = jnp.array([[900.0, 900.0], [1200.0, 1200.0], [1500.0, 1400.0]])

@@ -3,12 +3,14 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from fatjax import load_config, simulate
 
 PAPER_MSE_TASK = 0.001534  # Section 5, Fig 1
 
 
+@pytest.mark.slow
 def test_circle_reproduces_the_paper():
     res = simulate(load_config("configs/circle.toml"))
     m = res.metrics
@@ -21,6 +23,7 @@ def test_circle_reproduces_the_paper():
     assert tr["h"].shape == (2000, 2) and np.all(np.isfinite(tr["f_true"]))
 
 
+@pytest.mark.slow
 def test_simulate_cli_writes_outputs(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "fatjax.cli", "simulate", "configs/circle.toml", "--set", "simulation.duration=0.4", "--out", str(tmp_path)],
@@ -37,3 +40,40 @@ def test_simulate_cli_writes_outputs(tmp_path):
     assert traj["t"].shape == (400,)
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert len(pngs) == 6 and all(p.startswith("circle_proposed_") for p in pngs)
+
+
+@pytest.mark.slow
+def test_precision_float32_after_float64_in_one_process():
+    """simulation.precision = "float32" is honoured after a float64 run in the same process (it used
+    to come out float64 then), and build honours it too; float64 comes back after it."""
+    import jax
+
+    from fatjax.config import build
+
+    short = {"simulation.duration": 0.05}
+    try:
+        a = simulate(load_config("configs/circle.toml", short))
+        b = simulate(load_config("configs/circle.toml", {**short, "simulation.precision": "float32"}))
+        assert a.trajectory["q"].dtype == np.float64 and b.trajectory["q"].dtype == np.float32
+        assert abs(b.metrics["mse_task"] - a.metrics["mse_task"]) < 1e-4 * a.metrics["mse_task"]
+        jax.config.update("jax_enable_x64", True)  # as after any float64 run
+        params, _ = build(load_config("configs/circle.toml", {**short, "simulation.precision": "float32"}))
+        assert params.plant.arm.link_lengths.dtype == np.float32
+        params, _ = build(load_config("configs/circle.toml", short))
+        assert params.plant.arm.link_lengths.dtype == np.float64
+    finally:
+        jax.config.update("jax_enable_x64", True)  # the suite runs in float64 (conftest)
+
+
+def test_save_is_atomic_and_checks_its_directory(tmp_path):
+    """SimResult.save writes through fatjax.io (no temporary left) and refuses a file as its directory."""
+    from fatjax.config import ConfigError
+    from fatjax.simulate import SimResult
+
+    res = SimResult({"mse_task": 1.5, "diverged": False}, {"t": np.arange(3.0)}, load_config("configs/circle.toml"))
+    files = res.save(tmp_path / "o")
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["metrics.json", "trajectory.npz"]
+    assert json.loads(files[0].read_text())["mse_task"] == 1.5 and np.load(files[1])["t"].tolist() == [0.0, 1.0, 2.0]
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ConfigError, match="^out: "):
+        res.save(tmp_path / "f")

@@ -4,6 +4,7 @@ stability on the contact-free circle, gradients against finite differences, weig
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from fdcheck import fd_check
 
 from fatjax import arm, build, load_config, rollout
@@ -36,6 +37,7 @@ def _nonadaptive_v(params, traj):
     return np.asarray(v0)
 
 
+@pytest.mark.slow
 def test_lyapunov_nonadaptive_part_decays_and_stays_bounded():
     """SPEC 4: V = s^T M_x s / 2 + e_I^T L e_I / 2 + sum_k |w~_k|^2 / (2 q_k). With
     F_d = M^ a + C^ v + g^ + F_ext - Kd s, the skew symmetry of M_x' - 2 C_x, and
@@ -78,6 +80,7 @@ def test_lyapunov_nonadaptive_part_decays_and_stays_bounded():
     assert not np.all(np.isfinite(v_bad)) or np.nanmax(v_bad[t >= 1.0]) > 0.2 * v_init
 
 
+@pytest.mark.slow
 def test_standard_gain_gradients(short_cfg):
     """d mse_task / d (Lam, Kd, Kc, qM, qC, qg, qf) by reverse mode against central differences
     (0.2 s, before contact). Forward Euler keeps the reverse-mode compile a quarter of RK4's: the

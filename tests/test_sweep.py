@@ -191,6 +191,7 @@ def _read_csv(path):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_cli_sweep_is_reproducible_and_consistent(tmp_path, capsys):
     path = _write(tmp_path, SWEEP)
     a, b = tmp_path / "a", tmp_path / "b"
@@ -224,3 +225,94 @@ def test_cli_sweep_is_reproducible_and_consistent(tmp_path, capsys):
     figs = {p.name for p in a.glob("*.png")}
     assert {"hist_mse_task.png", "hist_peak_voltage.png", "mse_task_vs_payload_mass.png", "mse_task_vs_robot_link_masses_1.png"} <= figs
     assert not list(b.glob("*.png"))
+
+
+def test_summary_excludes_and_counts_infeasible_scenarios():
+    """Infeasible scenarios (fatjax.batch.infeasible_scenarios) are counted and left out of the statistics
+    like diverged ones, never silently clipped."""
+    metrics = {name: np.array([1.0, 3.0, np.nan, 5.0]) for name in ("mse_task", "mse_desired", "mse_reference", "mse_current", "peak_voltage", "rms_voltage", "peak_force", "energy", "first_contact_time")}
+    metrics["diverged"] = np.array([False, False, False, False])
+    metrics["divergence_time"] = np.full(4, np.inf)
+    metrics["infeasible"] = np.array([False, True, True, False])
+    s = summarize(metrics)
+    assert (s["infeasible"], s["fraction_infeasible"], s["diverged"]) == (2, 0.5, 0)
+    assert s["metrics"]["mse_task"]["count"] == 2 and s["metrics"]["mse_task"]["mean"] == 3.0
+
+
+def _synthetic_result(n=6):
+    from fatjax.metrics import METRIC_NAMES
+    from fatjax.sweep import SweepResult
+
+    cfg = load_config(ROOT / "configs/sweep.toml", {"sweep.samples": n, "sweep.controllers": ["proposed"]})
+    cfg = cfg.with_values({"sweep.dist": {**cfg["sweep"]["dist"], "robot.link_masses": {"kind": "uniform", "low": [0.4, 0.4], "high": [0.6, 0.6]}}})
+    spec = sweep_spec(cfg)
+    rng = np.random.default_rng(0)
+    m = {k: rng.uniform(0.1, 1.0, n) for k in METRIC_NAMES}
+    m["diverged"] = np.zeros(n, bool)
+    m["infeasible"] = np.arange(n) == 1
+    vals = {"payload.mass": rng.uniform(0, 4, n), "wall.stiffness": rng.uniform(1e3, 2e4, n), "robot.link_masses": rng.uniform(0.4, 0.6, (n, 2))}
+    return SweepResult(spec, vals, {"proposed": m}, cfg, 8, 1)
+
+
+def test_output_names_are_what_write_outputs_writes(tmp_path):
+    """The names checked before a sweep runs (output_names) are exactly the files it writes, each
+    written atomically (no temporary left); the CSV carries the infeasible flag."""
+    from fatjax.sweep import output_names, write_outputs
+
+    res = _synthetic_result()
+    files = write_outputs(res, tmp_path / "o")
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == sorted(output_names(res.spec)) == sorted(f.name for f in files)
+    rows = _read_csv(tmp_path / "o" / "scenarios.csv")
+    assert [r["infeasible"] for r in rows] == ["False", "True", "False", "False", "False", "False"]
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["controllers"]["proposed"]["infeasible"] == 1
+
+
+@pytest.mark.slow
+def test_chunk_size_changes_results_only_in_the_last_bits():
+    """Different chunk widths compile different vectorised code, so a scenario's metrics agree to about
+    1e-14 relative across chunk sizes, not bit for bit (docs/sweeps.md says so);
+    the sampled values are the same to the bit."""
+    from fatjax.sweep import run_sweep
+
+    cfg = load_config(ROOT / "configs/sweep.toml", {"simulation.duration": 0.05, "sweep.controllers": ["standard"]})
+    a = run_sweep(cfg, sweep_spec(cfg, samples=16, chunk=8), show_progress=False)
+    b = run_sweep(cfg, sweep_spec(cfg, samples=16, chunk=16), show_progress=False)
+    assert a.chunk == 8 and b.chunk == 16
+    for k in a.values:
+        assert np.array_equal(a.values[k], b.values[k])
+    for name, v in a.metrics["standard"].items():
+        np.testing.assert_allclose(b.metrics["standard"][name], v, rtol=1e-12, atol=0, err_msg=name)
+
+
+@pytest.mark.slow
+def test_two_process_distributed_sweep_equals_one_process(tmp_path):
+    """A real two-process jax.distributed sweep on 127.0.0.1 (gloo CPU collectives): only process 0 writes,
+    and its scenarios.csv is byte-identical to one process with the same two (forced host) devices."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = _write(tmp_path, "[sweep]\nsamples = 16\nchunk = 16\ncontrollers = [\"proposed\"]\n"
+                  "[sweep.dist.\"payload.mass\"]\nkind = \"uniform\"\nlow = 0.0\nhigh = 4.0\n"
+                  "[sweep.dist.\"wall.stiffness\"]\nkind = \"uniform\"\nlow = 1000.0\nhigh = 20000.0\n")
+    common = [sys.executable, "-m", "fatjax", "sweep", str(path), "--no-plots", "--set", "simulation.duration=0.05"]
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    procs = [
+        subprocess.Popen([*common, "--out", str(tmp_path / f"p{i}"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        for i in (0, 1)
+    ]
+    one = subprocess.Popen([*common, "--out", str(tmp_path / "one")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env={**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    outs = []
+    for p in (*procs, one):
+        out, err = p.communicate(timeout=240)
+        assert p.returncode == 0, err
+        outs.append(out)
+    assert all("chunks of 16 on 2 device(s)" in o for o in outs), outs
+    assert (tmp_path / "p0" / "scenarios.csv").read_bytes() == (tmp_path / "one" / "scenarios.csv").read_bytes()
+    assert not (tmp_path / "p1").exists()  # one writer

@@ -23,7 +23,7 @@ def _chain(p, kind, t):
     return d, ddt
 
 
-@pytest.mark.parametrize("config,kind", [("configs/square.toml", "square"), ("configs/circle.toml", "circle")])
+@pytest.mark.parametrize("config,kind", [pytest.param("configs/square.toml", "square", marks=pytest.mark.slow), ("configs/circle.toml", "circle")])
 def test_derivatives_are_derivatives(config, kind):
     p = _params(config)
     t = jnp.linspace(0.0, 4.5, 4501)  # past the square's end, where it rests at its first corner

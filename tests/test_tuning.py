@@ -36,6 +36,7 @@ def problem():
     return setup(short_tune())
 
 
+@pytest.mark.slow
 def test_objective_gradient_matches_finite_differences_in_both_modes():
     """Reverse mode against central differences, then forward mode (jacfwd) against reverse."""
     from tuning.objective import make_value_and_grad
@@ -53,6 +54,7 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
         np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-9, err_msg=k)
 
 
+@pytest.mark.slow
 def test_a_few_steps_lower_the_loss(problem, tmp_path):
     res = train(problem.config, tmp_path, progress=False, problem=problem)
     losses = [r["loss"] for r in res.history if r["step"] > 0]
@@ -60,6 +62,7 @@ def test_a_few_steps_lower_the_loss(problem, tmp_path):
     assert res.history[-1]["best_val_loss"] <= res.history[0]["val_loss"]
 
 
+@pytest.mark.slow
 def test_bounds_hold_after_any_step(problem):
     spec = problem.spec
     opt = make_optimizer(spec)
@@ -74,6 +77,7 @@ def test_bounds_hold_after_any_step(problem):
             assert np.all(np.exp(np.asarray(v)) >= lo * (1 - 1e-12)) and np.all(np.exp(np.asarray(v)) <= hi * (1 + 1e-12)), k
 
 
+@pytest.mark.slow
 def test_nan_gradient_step_is_skipped(problem):
     spec = problem.spec
     opt = make_optimizer(spec)
@@ -89,6 +93,7 @@ def test_nan_gradient_step_is_skipped(problem):
         assert not np.array_equal(theta1[k], theta[k])  # the good step did move
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(problem, tmp_path):
     full = train(problem.config, tmp_path / "full", progress=False, problem=problem)
     train(problem.config, tmp_path / "cut", stop_after=2, progress=False, problem=problem)
@@ -115,6 +120,7 @@ def test_bad_tune_config(over, message):
     assert message in str(err.value)
 
 
+@pytest.mark.slow
 def test_cli_bad_tune_config_exits_2(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "tuning", "configs/tune_proposed.toml", "--out", str(tmp_path), "--set", "tune.iterations=0"],

@@ -1,6 +1,7 @@
-"""`fatjax-tune CONFIG --out DIR [--resume] [--set ...]` and `fatjax-tune compare [P S] --out DIR`.
+"""`fatjax-tune CONFIG --out DIR [--resume] [--seed N] [--set ...]`, `fatjax-tune compare [P S] --out DIR`
+and `fatjax-tune race CONFIG [--budget-s S | --budget-rollouts N] [--methods a,b] --out DIR`.
 
-Also `python -m tuning ...`. Bad input exits 2 with one line.
+Also `python -m tuning ...`. Bad input exits 2 with one line, before anything is compiled.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from pathlib import Path
 
 from fatjax.cli import UsageError, _Parser, run_main
 from fatjax.config import ConfigError, load_config
+from fatjax.interrupt import entry_point
 from fatjax.simulate import json_safe
+from tuning.spec import METHODS
 
 
 def _tune_parser() -> argparse.ArgumentParser:
@@ -21,9 +24,36 @@ def _tune_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
     p.add_argument("--out", type=Path, required=True, help="output and checkpoint directory")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--seed", type=_int_arg, default=None, help="overrides tune.seed")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
     p.set_defaults(func=run_tune)
     return p
+
+
+def _race_parser() -> argparse.ArgumentParser:
+    from tuning.race import DEFAULT_BUDGET_S
+
+    p = _Parser(prog="fatjax-tune race", description="Race adam, lbfgs, cmaes and random search from the same gains under the same budget.")
+    p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
+    p.add_argument("--out", type=Path, required=True, help="directory for race.csv, race.json, race.md, race.png")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--budget-s", type=float, default=None, help=f"seconds inside each method's iterations (default {DEFAULT_BUDGET_S:g})")
+    budget.add_argument("--budget-rollouts", type=float, default=None, help="rollout-equivalents per method (a scenario-gradient costs its measured ratio)")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--seed", type=_int_arg, default=None, help="overrides tune.seed")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
+    p.set_defaults(func=run_race_cmd)
+    return p
+
+
+def _int_arg(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+TUNE_FILES = ("best_gains.toml", "history.csv", "loss_curve.png", "report.md", "report.json", "checkpoint.ckpt")
 
 
 def _compare_parser() -> argparse.ArgumentParser:
@@ -35,35 +65,89 @@ def _compare_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(path: str, overrides: list[str]):
+def _load(path: str, overrides: list[str], seed: int | None = None):
+    """The config and its parsed [tune] table; every check that needs no compilation."""
     import tuning  # noqa: F401  (registers the [tune] validator)
+    from tuning.spec import check_seed, parse_tune
 
-    return load_config(path, overrides)
+    extra = []
+    if seed is not None:
+        extra = [f"tune.seed={check_seed(seed, '--seed')}"]
+    cfg = load_config(path, list(overrides) + extra)
+    return cfg, parse_tune(cfg)
+
+
+def _need_cma(methods: Sequence[str]) -> None:
+    import importlib.util
+
+    if "cmaes" in methods and importlib.util.find_spec("cma") is None:
+        raise UsageError("method cmaes needs pycma: pip install -e '.[tune]' (or pip install cma)")
 
 
 def run_tune(args: argparse.Namespace) -> int:
+    from fatjax.io import check_output_dir
     from tuning.report import write_outputs
-    from tuning.train import train
+    from tuning.train import check_resume, train
 
-    cfg = _load(args.config, args.overrides)
-    if args.resume and not (args.out / "checkpoint.npz").exists():
-        raise UsageError(f"--resume: no checkpoint in {args.out}")
-    result = train(cfg, args.out, resume=args.resume)
-    report = write_outputs(result, args.out)
-    print((args.out / "report.md").read_text())
-    print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {args.out}/ ({report['wall_time_s']:.0f} s)")
+    out = check_output_dir(args.out, "--out", TUNE_FILES)
+    cfg, spec = _load(args.config, args.overrides, args.seed)
+    _need_cma([spec.method])
+    if args.resume:
+        check_resume(cfg, out)  # a missing, corrupt or foreign checkpoint: one line, before compiling
+    result = train(cfg, out, resume=args.resume)
+    report = write_outputs(result, out)
+    print((out / "report.md").read_text())
+    print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
+    return 0
+
+
+def parse_methods(text: str) -> list[str]:
+    from fatjax.config import _suggest
+
+    names = [m.strip() for m in text.split(",")]
+    if not text.strip() or any(not m for m in names):
+        raise UsageError(f"--methods: expected a comma-separated list of {', '.join(METHODS)}, got {text!r}")
+    for m in names:
+        if m not in METHODS:
+            raise UsageError(f"--methods: unknown method {m!r} (known: {', '.join(METHODS)}){_suggest(m, METHODS)}")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--methods: {text!r} names a method twice")
+    return names
+
+
+def run_race_cmd(args: argparse.Namespace) -> int:
+    import math
+
+    from fatjax.io import check_output_dir
+    from tuning.race import RACE_FILES, run_race, write_race
+
+    for key, v in (("--budget-s", args.budget_s), ("--budget-rollouts", args.budget_rollouts)):
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise UsageError(f"{key}: must be a positive number, got {v!r}")
+    methods = parse_methods(args.methods)
+    out = check_output_dir(args.out, "--out", RACE_FILES)
+    cfg, _ = _load(args.config, args.overrides, args.seed)
+    _need_cma(methods)
+    race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
+    command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
+    write_race(race, out, command)
+    print((out / "race.md").read_text())
+    print(f"wrote {', '.join(RACE_FILES)} to {out}/ ({race['total_wall_s']:.0f} s)")
     return 0
 
 
 def run_compare(args: argparse.Namespace) -> int:
+    from fatjax.io import atomic_write_text, check_output_dir
     from tuning.report import write_outputs
-    from tuning.spec import parse_tune
     from tuning.train import train
 
     if len(args.configs) != 2:
         raise UsageError(f"compare: expected two configs (proposed and standard), got {len(args.configs)}")
-    cfgs = [_load(c, args.overrides) for c in args.configs]
-    specs = [parse_tune(c) for c in cfgs]
+    out = check_output_dir(args.out, "--out", ("compare.json", "compare.md"))
+    loaded = [_load(c, args.overrides) for c in args.configs]
+    cfgs, specs = [c for c, _ in loaded], [s for _, s in loaded]
+    if specs[0].controller == specs[1].controller:
+        raise UsageError(f"compare: both configs tune the {specs[0].controller} controller; they would share {out / specs[0].controller}")
     if specs[0].budget() != specs[1].budget():
         diff = [k for k in specs[0].budget() if specs[0].budget()[k] != specs[1].budget()[k]]
         raise ConfigError(f"tune.{diff[0]}: differs between the two configs; a fair comparison needs the same budget")
@@ -72,12 +156,12 @@ def run_compare(args: argparse.Namespace) -> int:
     reports = []
     for cfg, spec in zip(cfgs, specs, strict=True):
         print(f"== tuning the {spec.controller} controller ({cfg.source})", file=sys.stderr)
-        out = args.out / spec.controller
-        reports.append(write_outputs(train(cfg, out), out))
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "compare.json").write_text(json.dumps(json_safe(reports), indent=2) + "\n")
+        sub = out / spec.controller
+        reports.append(write_outputs(train(cfg, sub), sub))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "compare.json", json.dumps(json_safe(reports), indent=2) + "\n")
     text = compare_markdown(reports)
-    (args.out / "compare.md").write_text(text)
+    atomic_write_text(out / "compare.md", text)
     print(text)
     return 0
 
@@ -111,10 +195,13 @@ def compare_markdown(reports: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+@entry_point("fatjax-tune")
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = _compare_parser() if argv[:1] == ["compare"] else _tune_parser()
-    return run_main(parser, argv[1:] if argv[:1] == ["compare"] else argv)
+    sub = {"compare": _compare_parser, "race": _race_parser}
+    if argv[:1] and argv[0] in sub:
+        return run_main(sub[argv[0]](), argv[1:])
+    return run_main(_tune_parser(), argv)
 
 
 if __name__ == "__main__":

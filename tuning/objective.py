@@ -26,9 +26,9 @@ Theta = dict[str, Array]
 
 
 def initial_theta(params: Params, spec: TuneSpec) -> Theta:
-    """log of the configured gains, clipped into the bounds."""
+    """log of the configured gains (parse_tune refuses gains outside [tune.bounds]: nothing is clipped)."""
     g = params.controller.gains
-    return {k: jnp.clip(jnp.log(getattr(g, k)), math.log(spec.bounds[k][0]), math.log(spec.bounds[k][1])) for k in spec.gains}
+    return {k: jnp.log(jnp.asarray(getattr(g, k), dtype=float)) for k in spec.gains}  # strong dtype: one compile
 
 
 def project(theta: Theta, spec: TuneSpec) -> Theta:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
@@ -46,39 +47,44 @@ def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
 
 def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     """Write every output of a run into `out`; returns the report dict."""
+    from fatjax.io import atomic_write_text
     from fatjax.plots import plt, save_figure
 
     out = Path(out)
     pb, spec = result.problem, result.problem.spec
     best = {k: np.asarray(v) for k, v in gains_of(result.best_theta).items()}
     initial = {k: np.asarray(getattr(pb.params.controller.gains, k)) for k in spec.gains}
-    (out / "best_gains.toml").write_text(gains_toml(spec.controller, best))
+    atomic_write_text(out / "best_gains.toml", gains_toml(spec.controller, best))
 
-    fields = list(result.history[0].keys())
-    with open(out / "history.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=fields)
-        w.writeheader()
-        w.writerows(result.history)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(result.history[0].keys()), lineterminator="\n")
+    w.writeheader()
+    w.writerows(result.history)
+    atomic_write_text(out / "history.csv", buf.getvalue())
 
     tuned_m = evaluate_gains(result, result.best_theta)
     init_m = pb.initial_val_metrics
     s_init, s_tuned = summarize(init_m), summarize(tuned_m)
     live = ~(np.asarray(init_m.diverged) | np.asarray(tuned_m.diverged))
-    peak_ratio = np.asarray(tuned_m.peak_voltage)[live] / np.asarray(init_m.peak_voltage)[live]
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero initial peak voltage gives inf, not a crash
+        peak_ratio = np.asarray(tuned_m.peak_voltage)[live] / np.asarray(init_m.peak_voltage)[live]
+    init_mse = s_init["mse_task"]["mean"]
     report = {
         "controller": spec.controller,
+        "method": result.method,
         "config": str(pb.config.source),
         "gains": {"initial": {k: v.tolist() for k, v in initial.items()}, "tuned": {k: v.tolist() for k, v in best.items()}},
         "validation": {"samples": spec.validation_samples, "seed": spec.validation_seed, "initial": s_init, "tuned": s_tuned},
-        "mse_task_ratio": s_tuned["mse_task"]["mean"] / s_init["mse_task"]["mean"],
+        # no ratio (nan, printed "—") when the initial mean mse_task is 0 or every scenario diverged
+        "mse_task_ratio": s_tuned["mse_task"]["mean"] / init_mse if init_mse > 0 else math.nan,
         "max_peak_voltage_ratio": float(peak_ratio.max()) if peak_ratio.size else math.nan,
         "iterations": spec.iterations,
         "skipped_steps": result.skipped,
         "wall_time_s": result.wall_time,
         "budget": spec.budget(),
     }
-    (out / "report.json").write_text(json.dumps(json_safe(report), indent=2) + "\n")
-    (out / "report.md").write_text(report_markdown(report))
+    atomic_write_text(out / "report.json", json.dumps(json_safe(report), indent=2) + "\n")
+    atomic_write_text(out / "report.md", report_markdown(report))
 
     steps = [r["step"] for r in result.history if r["step"] > 0]
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
@@ -87,7 +93,7 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     ax.semilogy([s for s, _ in vs], [v for _, v in vs], "o-", label="validation loss")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
-    ax.set_title(f"Gain tuning — {spec.controller} controller")
+    ax.set_title(f"Gain tuning ({result.method}) — {spec.controller} controller")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     save_figure(fig, out / "loss_curve.png")
@@ -101,9 +107,9 @@ def _fmt(v: Any) -> str:
 def report_markdown(r: dict[str, Any]) -> str:
     v = r["validation"]
     lines = [
-        f"# Tuning report — {r['controller']} controller",
+        f"# Tuning report — {r['controller']} controller ({r.get('method', 'adam')})",
         "",
-        f"Held-out validation set: {v['samples']} scenarios (seed {v['seed']}); {r['iterations']} steps, "
+        f"Held-out validation set: {v['samples']} scenarios (seed {v['seed']}); {r['iterations']} iterations, "
         f"{r['skipped_steps']} skipped (non-finite gradient), {r['wall_time_s']:.0f} s.",
         "",
         "| metric | initial mean | tuned mean | initial p95 | tuned p95 |",

@@ -1,9 +1,10 @@
 """The [tune] table: what to tune, within which bounds, on which scenarios, for how long.
 
     [tune]
+    method = "adam"                # adam | lbfgs | cmaes | random (same objective, bounds, penalty)
     gains = ["Kp", "Kd", "Kc", "gamma_xi", "gamma_f"]   # names in [proposed] or [standard]
-    iterations = 40
-    learning_rate = 0.08
+    iterations = 40                # adam / lbfgs steps, CMA-ES generations, random batches
+    learning_rate = 0.08           # adam's keys: learning_rate, schedule, clip_norm, batch
     schedule = "cosine"            # constant | cosine
     clip_norm = 1.0                # clip_by_global_norm on the log-gain gradient
     batch = 8                      # training scenarios per step (a fixed minibatch size)
@@ -24,6 +25,14 @@
     divergence_loss = 1.0          # loss of a diverged scenario (constant: no gradient)
     [tune.bounds]
     Kp = [200.0, 10000.0]          # optional per gain; default [initial / 10, initial x 10]
+    [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
+    memory_size = 10               # >= 1: curvature pairs kept
+    max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
+    [tune.cmaes]                   # pycma, candidates x scenarios in one batched call per generation
+    population = 10                # >= 2 candidates per generation; omitted: pycma's 4 + 3 ln(d)
+    sigma0 = 0.2                   # initial step size, as a fraction of each log-bound width, in (0, 1]
+    [tune.random]                  # uniform in log space within the bounds (the floor)
+    population = 16                # >= 1 candidates per iteration, evaluated in one batched call
     [tune.dist."payload.mass"]     # the scenario distribution, as in [sweep.dist]
     kind = "uniform"
     low = 0.0
@@ -44,7 +53,18 @@ TUNABLE = {
     "standard": ("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf", "sigma"),
 }
 
+METHODS = ("adam", "lbfgs", "cmaes", "random")
+
+# [tune.<method>]: key -> (default, kind, minimum); kind "int" or "float"; "float01" lies in (0, 1].
+METHOD_KEYS: dict[str, dict[str, tuple[Any, str, float]]] = {
+    "adam": {},
+    "lbfgs": {"memory_size": (10, "int", 1), "max_linesearch_steps": (20, "int", 1)},
+    "cmaes": {"population": (0, "int", 2), "sigma0": (0.2, "float01", 0.0)},
+    "random": {"population": (16, "int", 1)},
+}
+
 _DEFAULTS: dict[str, Any] = {
+    "method": "adam",
     "gains": None,
     "iterations": 40,
     "learning_rate": 0.08,
@@ -68,8 +88,9 @@ _DEFAULTS: dict[str, Any] = {
     "divergence_loss": 1.0,
     "bounds": {},
     "dist": {},
+    **{m: {} for m in METHODS},
 }
-_CHOICES = {"schedule": ("constant", "cosine"), "objective": ("mean", "cvar"), "effort": ("peak", "rms"), "mode": ("reverse", "forward")}
+_CHOICES = {"method": METHODS, "schedule": ("constant", "cosine"), "objective": ("mean", "cvar"), "effort": ("peak", "rms"), "mode": ("reverse", "forward")}
 _POS_INT = ("iterations", "batch", "train_samples", "validation_samples", "validate_every", "checkpoint_every")
 _POS_FLOAT = ("learning_rate", "clip_norm", "divergence_loss")
 _NONNEG_FLOAT = ("weight_current", "weight_effort")
@@ -80,6 +101,7 @@ class TuneSpec:
     """A validated [tune] table. bounds: {gain: (low, high)} for every tuned gain."""
 
     controller: str
+    method: str
     gains: tuple[str, ...]
     bounds: Mapping[str, tuple[float, float]]
     dists: Mapping[str, Any]
@@ -103,10 +125,15 @@ class TuneSpec:
     voltage_margin: float
     mode: str
     divergence_loss: float
+    options: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)  # {method: {key: value}}
+
+    def opts(self, method: str | None = None) -> Mapping[str, Any]:
+        """The [tune.<method>] keys, defaults filled in."""
+        return self.options.get(method or self.method, {})
 
     def budget(self) -> dict[str, Any]:
         """What two tuning jobs must share to be compared fairly."""
-        keys = ("iterations", "batch", "train_samples", "validation_samples", "seed", "validation_seed", "learning_rate", "schedule")
+        keys = ("method", "iterations", "batch", "train_samples", "validation_samples", "seed", "validation_seed", "learning_rate", "schedule")
         return {k: getattr(self, k) for k in keys}
 
 
@@ -143,10 +170,49 @@ def validate_tune_table(table: Mapping[str, Any]) -> None:
     vl = table.get("voltage_limit", "initial")
     if not (vl == "initial" or (_num(vl) and vl > 0)):
         raise ConfigError(f"tune.voltage_limit: expected a positive number of volts or \"initial\", got {vl!r}")
-    if "seed" in table and (not isinstance(table["seed"], int) or isinstance(table["seed"], bool)):
-        raise ConfigError(f"tune.seed: expected an integer, got {table['seed']!r}")
-    if "validation_seed" in table and (not isinstance(table["validation_seed"], int) or isinstance(table["validation_seed"], bool)):
-        raise ConfigError(f"tune.validation_seed: expected an integer, got {table['validation_seed']!r}")
+    for key in ("seed", "validation_seed"):
+        if key in table:
+            check_seed(table[key], f"tune.{key}")
+    for method in METHODS:
+        if method in table:
+            method_options(method, table[method])
+
+
+def check_seed(value: Any, where: str) -> int:
+    """A seed is an integer in [0, 2^32); `where` names the key or option (tune.seed, --seed)."""
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if not 0 <= value < 2**32:
+        raise ConfigError(f"{where}: must be an integer in [0, 2^32), got {value!r}")
+    return value
+
+
+def method_options(method: str, table: Any) -> dict[str, Any]:
+    """The validated [tune.<method>] table with defaults filled in."""
+    where = f"tune.{method}"
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: expected a table of {method} options, got {table!r}")
+    keys = METHOD_KEYS[method]
+    for key in table:
+        if key not in keys:
+            known = ", ".join(keys) or "none"
+            raise ConfigError(f"{where}.{key}: unknown key (known: {known}){_suggest(key, keys)}")
+    out: dict[str, Any] = {}
+    for key, (default, kind, minimum) in keys.items():
+        v = table.get(key, default)
+        if kind == "int":
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ConfigError(f"{where}.{key}: expected an integer, got {v!r}")
+            if key in table and v < minimum:
+                raise ConfigError(f"{where}.{key}: must be at least {int(minimum)}, got {v!r}")
+        else:
+            if not _num(v):
+                raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
+            if not 0.0 < v <= 1.0:
+                raise ConfigError(f"{where}.{key}: must lie in (0, 1] (a fraction of the log-bound width), got {v!r}")
+            v = float(v)
+        out[key] = v
+    return out
 
 
 def parse_tune(cfg: Config) -> TuneSpec:
@@ -190,6 +256,12 @@ def parse_tune(cfg: Config) -> TuneSpec:
             raise ConfigError(f"tune.bounds.{g}: the lower bound must be positive (gains are tuned in log space), got {lo!r}")
         if lo >= hi:
             raise ConfigError(f"tune.bounds.{g}: lower bound {lo!r} is not below upper bound {hi!r}")
+        outside = [v for v in init_vals if not (_num(v) and lo <= v <= hi)]
+        if outside:
+            raise ConfigError(
+                f"tune.bounds.{g}: the initial {kind}.{g} = {init!r} lies outside [{lo!r}, {hi!r}]; "
+                "widen the bound or change the initial gain (gains are never clipped silently)"
+            )
         bounds[g] = (lo, hi)
     if t["batch"] > t["train_samples"]:
         raise ConfigError(f"tune.batch: {t['batch']} exceeds tune.train_samples {t['train_samples']}")
@@ -200,10 +272,12 @@ def parse_tune(cfg: Config) -> TuneSpec:
 
     dists = parse_distributions(t["dist"], where="tune.dist")
     check_keys(list(dists), kind)
+    options = {m: method_options(m, t[m]) for m in METHODS}
     return TuneSpec(
         controller=kind,
         gains=tuple(gains),
         bounds=bounds,
         dists=dists,
-        **{k: t[k] for k in _DEFAULTS if k not in ("gains", "bounds", "dist")},
+        options=options,
+        **{k: t[k] for k in _DEFAULTS if k not in ("gains", "bounds", "dist", *METHODS)},
     )

@@ -1,11 +1,12 @@
-"""The optimisation loop: optax on log-gains, validation, checkpoints and exact resume."""
+"""The tuning loop for every method: validation, cost counters, one-file checkpoints, exact resume."""
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
 import json
-import os
+import math
+import pickle
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -20,7 +21,8 @@ from fatjax.config import Config, build
 from fatjax.rollout import Params, Static
 from fatjax.simulate import use_precision
 from fatjax.sweep import sample
-from tuning.objective import Theta, effort_of, gains_of, initial_theta, make_batch_loss, make_value_and_grad, project
+from tuning.methods import Method, Objective, StepInfo, make_method
+from tuning.objective import Theta, effort_of, gains_of, initial_theta, make_batch_loss, project
 from tuning.spec import TuneSpec, parse_tune
 
 
@@ -83,38 +85,42 @@ def setup(config: Config) -> Problem:
     )
 
 
-_COMPILED: dict[tuple, tuple[Callable[..., Any], Callable[..., Any]]] = {}
+_EVALUATORS: dict[tuple, Callable[..., Any]] = {}
+
+_LOSS_FIELDS = ("controller", "gains", "objective", "cvar_alpha", "weight_current", "weight_effort", "effort", "divergence_loss")
 
 
-def _spec_key(spec: TuneSpec) -> tuple:
-    """Everything the compiled loss and step depend on (the scenario data are arguments)."""
-    fields = ("controller", "gains", "objective", "cvar_alpha", "weight_current", "weight_effort", "effort",
-              "divergence_loss", "mode", "learning_rate", "schedule", "clip_norm", "iterations")
-    return tuple(getattr(spec, f) for f in fields) + (tuple(sorted(spec.bounds.items())),)
-
-
-def compiled(static: Static, spec: TuneSpec) -> tuple[Callable[..., Any], Callable[..., Any]]:
-    """(evaluate, step), jitted once per (static, spec) and reused by setup, train and resume.
-
-    evaluate(theta, params, scenarios, limits) -> (loss, (losses, metrics));
-    step(theta, opt_state, params, scenarios, limits) -> (theta, opt_state, loss, grad_norm).
-    """
-    key = (static, _spec_key(spec))
-    if key not in _COMPILED:
-        opt = make_optimizer(spec)
-        vg = make_value_and_grad(static, spec)
-
-        def step(theta: Theta, opt_state: Any, params: Params, scenarios: Any, limits: jax.Array):
-            loss, grads = vg(theta, params, scenarios, limits)
-            theta, opt_state = apply_update(opt, spec, theta, grads, opt_state)
-            return theta, opt_state, loss, optax.tree.norm(grads)
-
-        _COMPILED[key] = (jax.jit(make_batch_loss(static, spec)), jax.jit(step))
-    return _COMPILED[key]
+def loss_key(static: Static, spec: TuneSpec) -> tuple:
+    """Everything the compiled loss depends on besides its arguments (the scenario data are arguments)."""
+    return (static,) + tuple(getattr(spec, f) for f in _LOSS_FIELDS)
 
 
 def make_evaluator(static: Static, spec: TuneSpec) -> Callable[..., Any]:
-    return compiled(static, spec)[0]
+    """evaluate(theta, params, scenarios, limits) -> (loss, (losses, metrics)), jitted once per (static, loss)."""
+    key = loss_key(static, spec)
+    if key not in _EVALUATORS:
+        _EVALUATORS[key] = jax.jit(make_batch_loss(static, spec))
+    return _EVALUATORS[key]
+
+
+def objective_of(pb: Problem) -> Objective:
+    """The training objective on the full training set (adam draws minibatches through `subset`)."""
+    batch_loss = make_batch_loss(pb.static, pb.spec)
+
+    def loss(theta: Theta, data: Any) -> jax.Array:
+        return batch_loss(theta, *data)[0]
+
+    def subset(data: Any, idx: jax.Array) -> Any:
+        params, scenarios, limits = data
+        return params, {k: v[idx] for k, v in scenarios.items()}, limits[idx]
+
+    return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset, key=loss_key(pb.static, pb.spec))
+
+
+def problem_method(pb: Problem, name: str | None = None) -> Method:
+    """The method `name` (default: tune.method) on this problem's training objective."""
+    theta0 = initial_theta(pb.params, pb.spec)
+    return make_method(name or pb.spec.method, pb.spec, objective_of(pb), theta0)
 
 
 def config_fingerprint(config: Config) -> str:
@@ -123,30 +129,59 @@ def config_fingerprint(config: Config) -> str:
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def save_checkpoint(out: Path, theta: Theta, opt_state: Any, meta: dict[str, Any]) -> None:
-    """DIR/checkpoint.npz (arrays, bit-exact) + DIR/checkpoint.json (step, history, best), atomically."""
-    leaves = jax.tree_util.tree_leaves((theta, opt_state, meta.pop("best_theta")))
-    arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)}
-    tmp = out / "checkpoint.tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, out / "checkpoint.npz")
-    tmpj = out / "checkpoint.tmp.json"
-    tmpj.write_text(json.dumps(meta))
-    os.replace(tmpj, out / "checkpoint.json")
+CHECKPOINT = "checkpoint.ckpt"
+_MAGIC = b"fatjax-tune checkpoint 1\n"
+_FIELDS = frozenset({"fingerprint", "method", "step", "best_val", "best_theta", "history", "counters", "state"})
 
 
-def load_checkpoint(out: Path, theta_like: Theta, opt_state_like: Any) -> tuple[Theta, Any, Theta, dict[str, Any]]:
+def save_checkpoint(out: Path, payload: dict[str, Any]) -> Path:
+    """One file, DIR/checkpoint.ckpt: a header, the SHA-256 of the body, the pickled body; written atomically."""
+    from fatjax.io import atomic_write_bytes
+
+    body = pickle.dumps(payload, protocol=4)
+    digest = hashlib.sha256(body).hexdigest().encode()
+    return atomic_write_bytes(Path(out) / CHECKPOINT, _MAGIC + digest + b"\n" + body)
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The checkpoint's payload, its hash checked; a one-line UsageError naming the file otherwise."""
     from fatjax.cli import UsageError
 
-    if not (out / "checkpoint.npz").exists():
-        raise UsageError(f"--resume: no checkpoint in {out}")
-    meta = json.loads((out / "checkpoint.json").read_text())
-    data = np.load(out / "checkpoint.npz")
-    treedef = jax.tree_util.tree_structure((theta_like, opt_state_like, theta_like))
-    like = jax.tree_util.tree_leaves((theta_like, opt_state_like, theta_like))
-    leaves = [jnp.asarray(data[f"leaf{i}"], dtype=jnp.asarray(x).dtype) for i, x in enumerate(like)]
-    theta, opt_state, best = jax.tree_util.tree_unflatten(treedef, leaves)
-    return theta, opt_state, best, meta
+    path = Path(path)
+
+    def bad(why: str) -> UsageError:
+        return UsageError(f"{path}: corrupt or truncated checkpoint ({why}); delete it, or run without --resume")
+
+    if not path.is_file():
+        raise UsageError(f"--resume: no checkpoint {path}")
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise UsageError(f"{path}: cannot read the checkpoint ({err.strerror or err})") from None
+    if not data.startswith(_MAGIC):
+        raise bad("not a fatjax-tune checkpoint")
+    digest, sep, body = data[len(_MAGIC):].partition(b"\n")
+    if not sep or len(digest) != 64:
+        raise bad("no content hash")
+    if hashlib.sha256(body).hexdigest().encode() != digest:
+        raise bad("content hash mismatch")
+    try:
+        payload = pickle.loads(body)
+    except Exception as err:  # the hash matched, so only a different program version gets here
+        raise bad(f"unreadable body: {type(err).__name__}") from None
+    if not isinstance(payload, dict) or not _FIELDS <= payload.keys():
+        raise bad("missing fields")
+    return payload
+
+
+def check_resume(config: Config, out: str | Path) -> dict[str, Any]:
+    """Read and check `out`'s checkpoint against `config` (cheap: before any compilation)."""
+    from fatjax.cli import UsageError
+
+    payload = read_checkpoint(Path(out) / CHECKPOINT)
+    if payload["fingerprint"] != config_fingerprint(config):
+        raise UsageError(f"--resume: the checkpoint in {out} was made with a different config (or --seed)")
+    return payload
 
 
 # ----------------------------------------------------------------------------- loop
@@ -158,6 +193,102 @@ class TuneResult:
     history: list[dict[str, Any]]
     skipped: int
     wall_time: float
+    method: str = "adam"
+
+
+def _point_key(theta: Theta) -> bytes:
+    return b"".join(np.asarray(v).tobytes() for _, v in sorted(theta.items()))
+
+
+def drive(
+    pb: Problem,
+    method: Method,
+    *,
+    iterations: int | None = None,
+    budget_s: float | None = None,
+    budget_cost: float | None = None,
+    grad_cost: float = 1.0,
+    validate_every: int = 1,
+    checkpoint_every: int | None = None,
+    out: Path | None = None,
+    fingerprint: str = "",
+    resume: dict[str, Any] | None = None,
+    stop_after: int | None = None,
+    progress: bool = True,
+    label: str = "tuning",
+) -> tuple[Theta, Theta, list[dict[str, Any]], int]:
+    """Run `method` until `iterations`, `stop_after`, `budget_s` (seconds inside its steps) or
+    `budget_cost` (rollout-equivalents: forward scenario-rollouts + grad_cost x scenario-gradients).
+
+    Validation (the point the method returns, on the held-out set) is timed and counted apart:
+    it is measurement, not search. Returns (final point, best validated point, history, skipped).
+    """
+    from fatjax.progress import Progress
+
+    evaluate = make_evaluator(pb.static, pb.spec)
+    theta0 = initial_theta(pb.params, pb.spec)
+    cache: dict[bytes, float] = {}
+
+    def validate(th: Theta) -> float:
+        key = _point_key(th)
+        if key not in cache:
+            cache[key] = float(evaluate(th, pb.params, pb.val, pb.val_limits)[0])
+        return cache[key]
+
+    if resume is not None:
+        state = method.load(resume["state"], theta0)
+        start, best_val, history = int(resume["step"]), float(resume["best_val"]), list(resume["history"])
+        best_theta = {k: jnp.asarray(v) for k, v in resume["best_theta"].items()}
+        counters = dict(resume["counters"])
+    else:
+        state = method.init(theta0)
+        start, counters = 0, {"wall_s": 0.0, "rollouts": 0, "grad_evals": 0, "skipped": 0}
+        best_theta = method.point(state)
+        best_val = validate(best_theta)
+        history = [_row(0, math.nan, math.nan, best_val, best_val, counters, grad_cost, best_theta)]
+
+    def cost() -> float:
+        return counters["rollouts"] - counters["grad_evals"] + grad_cost * counters["grad_evals"]
+
+    total = iterations if iterations is not None else 0
+    bar = Progress(total, label) if progress and total else None
+    if bar:
+        bar.count = start
+    k = start
+    while True:
+        if (iterations is not None and k >= iterations) or (stop_after is not None and k >= stop_after):
+            break
+        if (budget_s is not None and counters["wall_s"] >= budget_s) or (budget_cost is not None and cost() >= budget_cost):
+            break
+        t0 = time.perf_counter()
+        state, info = method.step(state, k)
+        counters["wall_s"] += time.perf_counter() - t0
+        counters["rollouts"] += info.rollouts
+        counters["grad_evals"] += info.grad_evals
+        counters["skipped"] = info.skipped
+        k += 1
+        point = method.point(state)
+        val = math.nan
+        if k % validate_every == 0 or k == iterations:
+            val = validate(point)
+            if val < best_val:
+                best_val, best_theta = val, point
+        history.append(_row(k, info.loss, info.grad_norm, val, best_val, counters, grad_cost, point))
+        if out is not None and checkpoint_every and (k % checkpoint_every == 0 or k == iterations or k == stop_after):
+            payload = {
+                "fingerprint": fingerprint, "method": method.name, "step": k, "best_val": best_val,
+                "best_theta": {n: np.asarray(v) for n, v in best_theta.items()}, "history": history,
+                "counters": counters, "state": method.dump(state),
+            }
+            save_checkpoint(out, payload)
+        if bar:
+            note = f"loss {info.loss:.4g}" + (f" |g| {info.grad_norm:.3g}" if info.grad_norm == info.grad_norm else "")
+            bar.update(1, note + (f" val {val:.4g}" if val == val else "") + f" best {best_val:.4g}")
+        elif progress and iterations is None and k % 5 == 0:
+            import sys
+
+            print(f"{label}: {k} iterations, {counters['wall_s']:.1f} s, best val {best_val:.4g}", file=sys.stderr)
+    return method.point(state), best_theta, history, int(counters["skipped"])
 
 
 def train(
@@ -167,73 +298,48 @@ def train(
     stop_after: int | None = None,
     progress: bool = True,
     problem: Problem | None = None,
+    method: str | None = None,
 ) -> TuneResult:
-    """Tune the gains named in [tune]; checkpoint to `out` every tune.checkpoint_every steps.
+    """Tune the gains named in [tune] with tune.method (or `method`); checkpoint to `out` every
+    tune.checkpoint_every iterations.
 
-    stop_after: end after this many total steps (as an interruption would), leaving a
+    stop_after: end after this many total iterations (as an interruption would), leaving a
     checkpoint that `resume=True` continues exactly (bitwise on CPU).
     """
-    from fatjax.cli import UsageError
-    from fatjax.progress import Progress
-
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    payload = check_resume(config, out) if resume else None  # before any compilation
+    out.mkdir(parents=True, exist_ok=True)
     pb = problem or setup(config)
     spec = pb.spec
-    opt = make_optimizer(spec)
-    evaluate, step_fn = compiled(pb.static, spec)
+    m = problem_method(pb, method)
+    if payload is not None and payload["method"] != m.name:
+        from fatjax.cli import UsageError
 
-    theta = initial_theta(pb.params, spec)
-    opt_state = opt.init(theta)
-    best_theta, best_val, history, start = theta, float("inf"), [], 0
-    fingerprint = config_fingerprint(config)
-    if resume:
-        theta, opt_state, best_theta, meta = load_checkpoint(out, theta, opt_state)
-        if meta["fingerprint"] != fingerprint:
-            raise UsageError(f"--resume: the checkpoint in {out} was made with a different config")
-        start, best_val, history = meta["step"], meta["best_val"], meta["history"]
-    key = jax.random.key(spec.seed)
-    end = spec.iterations if stop_after is None else min(stop_after, spec.iterations)
-
-    def validate(th: Theta) -> float:
-        return float(evaluate(th, pb.params, pb.val, pb.val_limits)[0])
-
-    if start == 0 and not history:
-        best_val = validate(theta)
-        best_theta = theta
-        history.append(_row(0, float("nan"), float("nan"), best_val, best_val, 0, theta))
-
-    bar = Progress(spec.iterations, "tuning") if progress else None
-    if bar:
-        bar.count = start
-    for step in range(start, end):
-        if spec.batch < spec.train_samples:
-            idx = jax.random.choice(jax.random.fold_in(key, step), spec.train_samples, (spec.batch,), replace=False)
-        else:
-            idx = jnp.arange(spec.train_samples)
-        batch = {k: v[idx] for k, v in pb.train.items()}
-        theta, opt_state, loss, gnorm = step_fn(theta, opt_state, pb.params, batch, pb.train_limits[idx])
-        n = step + 1
-        val = float("nan")
-        if n % spec.validate_every == 0 or n == spec.iterations:
-            val = validate(theta)
-            if val < best_val:
-                best_val, best_theta = val, theta
-        history.append(_row(n, float(loss), float(gnorm), val, best_val, skipped_steps(opt_state), theta))
-        if n % spec.checkpoint_every == 0 or n == end:
-            meta = {"fingerprint": fingerprint, "step": n, "best_val": best_val, "history": history, "best_theta": best_theta}
-            save_checkpoint(out, theta, opt_state, meta)
-        if bar:
-            note = f"loss {float(loss):.4g} |g| {float(gnorm):.3g}" + (f" val {val:.4g}" if val == val else "") + f" best {best_val:.4g}"
-            bar.update(1, note)
-    return TuneResult(pb, theta, best_theta, history, skipped_steps(opt_state), time.perf_counter() - t_start)
+        raise UsageError(f"--resume: the checkpoint in {out} is of method {payload['method']!r}, not {m.name!r}")
+    theta, best_theta, history, skipped = drive(
+        pb, m, iterations=spec.iterations, validate_every=spec.validate_every, checkpoint_every=spec.checkpoint_every,
+        out=out, fingerprint=config_fingerprint(config), resume=payload, stop_after=stop_after, progress=progress,
+        label=f"tuning ({m.name})",
+    )
+    return TuneResult(pb, theta, best_theta, history, skipped, time.perf_counter() - t_start, m.name)
 
 
-def _row(step: int, loss: float, gnorm: float, val: float, best: float, skipped: int, theta: Theta) -> dict[str, Any]:
-    row: dict[str, Any] = {"step": step, "loss": loss, "grad_norm": gnorm, "val_loss": val, "best_val_loss": best, "skipped": skipped}
+def _row(step: int, loss: float, gnorm: float, val: float, best: float, counters: dict[str, Any], grad_cost: float, theta: Theta) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "step": step, "loss": loss, "grad_norm": gnorm, "val_loss": val, "best_val_loss": best,
+        "skipped": counters["skipped"], "wall_s": counters["wall_s"], "rollouts": counters["rollouts"],
+        "grad_evals": counters["grad_evals"],
+        "rollout_equiv": counters["rollouts"] - counters["grad_evals"] + grad_cost * counters["grad_evals"],
+    }
     for k, v in gains_of(theta).items():
         vals = np.atleast_1d(np.asarray(v))
         for i, x in enumerate(vals):
             row[f"{k}[{i}]" if vals.size > 1 else k] = float(x)
     return row
+
+
+__all__ = [
+    "CHECKPOINT", "Problem", "StepInfo", "TuneResult", "apply_update", "check_resume", "drive", "make_evaluator",
+    "make_optimizer", "objective_of", "problem_method", "project", "read_checkpoint", "save_checkpoint", "setup", "train",
+]

@@ -1,46 +1,53 @@
-"""`fatjax bench [--json FILE] [--quick]`: the rollout's speed against scipy and numpy baselines."""
+"""`fatjax bench [--out DIR] [--json FILE] [--quick] [--no-tune]`: speed at equal accuracy against diffrax and scipy."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="measure the rollout against scipy and numpy baselines (several minutes; --quick: about one)")
-    p.add_argument("--json", type=Path, metavar="FILE", help="also write every number to FILE (JSON)")
-    p.add_argument("--quick", action="store_true", help="fewer repeats and shorter horizons (said in the output)")
+    p = sub.add_parser("bench", help="work-precision against diffrax and scipy on the same vector field (about 6 minutes; --quick: about 2)")
+    p.add_argument("--out", metavar="DIR", default="out/bench",
+                   help="writes bench.txt (the table), bench.json (every number) and work_precision.png there (default out/bench)")
+    p.add_argument("--json", metavar="FILE", help="also write every number to FILE (JSON)")
+    p.add_argument("--quick", action="store_true", help="fewer repeats, peers and batch sizes, no tuning job (said in the output)")
+    p.add_argument("--no-tune", action="store_true", help="skip the shipped tuning job (two fresh processes)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from fatjax.bench import report
+    from fatjax.bench import figure, report
     from fatjax.bench import run as run_bench
     from fatjax.cli import UsageError
+    from fatjax.io import atomic_write_text, check_output_dir, check_output_file
     from fatjax.simulate import json_safe
 
+    # Every output is checked before the run (minutes), not when writing at its end.
+    out = check_output_dir(args.out, "--out", files=("bench.txt", "bench.json", "work_precision.png"))
     if args.json is not None:
-        # Checked before the run (minutes), not when writing at its end.
-        parent = args.json.parent
-        if args.json.is_dir():  # also "" and ".", which Path reads as the current directory
-            raise UsageError(f"--json: {str(args.json)!r} is a directory; give a file name")
-        if not parent.is_dir():
-            raise UsageError(f"--json: directory {str(parent)!r} does not exist")
-        if not os.access(parent, os.W_OK) or (args.json.exists() and not os.access(args.json, os.W_OK)):
-            raise UsageError(f"--json: {str(args.json)!r} is not writable")
-    try:
-        import scipy  # noqa: F401 - the solve_ivp baseline
-    except ImportError:
-        raise UsageError("bench: the solve_ivp baseline needs scipy; install it with pip install -e '.[bench]'") from None
-    res = run_bench(quick=args.quick, log=lambda s: print(s, file=sys.stderr, flush=True))
-    print(report(res))
+        check_output_file(args.json, "--json", create_parent=False)
+    for module, extra in (("scipy", "bench"), ("diffrax", "bench")):
+        try:
+            __import__(module)
+        except ImportError:
+            raise UsageError(f"bench: the peers need {module}; install it with pip install -e '.[{extra}]'") from None
+    res = run_bench(quick=args.quick, tune=not args.no_tune, log=lambda s: print(s, file=sys.stderr, flush=True))
+    text = report(res)
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    payload = json.dumps(json_safe(res), indent=2, default=str) + "\n"
+    atomic_write_text(out / "bench.txt", text + "\n")
+    atomic_write_text(out / "bench.json", payload)
+    figure(res, out / "work_precision.png")
+    written = [out / "bench.txt", out / "bench.json", out / "work_precision.png"]
     if args.json is not None:
         try:
-            args.json.write_text(json.dumps(json_safe(res), indent=2) + "\n")
+            atomic_write_text(args.json, payload)
         except OSError as err:
             raise UsageError(f"--json: cannot write {str(args.json)!r}: {err.strerror or err}") from None
-        print(f"wrote {args.json}")
+        written.append(Path(args.json))
+    print("wrote " + ", ".join(str(w) for w in written))
     return 0

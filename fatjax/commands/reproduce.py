@@ -14,7 +14,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Run circle, circle_payload, square, square_payload under the proposed and the standard controller; "
         "write DIR/report.md, DIR/report.json and the figures.",
     )
-    p.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output directory (default out/reproduce)")
+    p.add_argument("--out", default="out/reproduce", help="output directory (default out/reproduce)")
     p.add_argument("--configs", type=Path, default=None, help="directory holding circle.toml, circle_payload.toml, square.toml, square_payload.toml (default: ./configs, else the repository's)")
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE",
@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--repeats: must be at least 1, got {args.repeats}")
     if args.configs is not None and not args.configs.is_dir():
         raise UsageError(f"--configs: {args.configs} is not a directory")
-    report = reproduce(args.out, args.configs, args.overrides, figures=not args.no_figures, repeats=args.repeats, stream=sys.stderr)
+    report = reproduce(args.out, args.configs, args.overrides, figures=not args.no_figures, repeats=args.repeats, stream=sys.stderr, out_key="--out")
     print(format_markdown(report), end="")
     print(f"wrote {args.out}/report.md, {args.out}/report.json and {len(report['figures'])} figures ({report['seconds']:.0f} s)")
     return 0

@@ -1,4 +1,4 @@
-"""`fatjax scaling [--out DIR] [--steps N] [--repeats R]`: the paper's scaling claim, measured (issue 7)."""
+"""`fatjax scaling [--out DIR] [--steps N] [--repeats R]`: the paper's scaling claim, measured for n = 2 and 3."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "scaling",
         help="adaptive weights, XLA flops and time per step for n = 2, 3 links, both controllers",
     )
-    p.add_argument("--out", type=Path, default=Path("out/scaling"), help="write scaling.md, .json, .png here (default out/scaling)")
+    p.add_argument("--out", default="out/scaling", help="write scaling.md, .json, .png here (default out/scaling)")
     p.add_argument("--steps", type=int, default=5000, help="rollout steps timed per run (dt = 1e-4 s; default 5000)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per measurement, median reported (default 5)")
     p.add_argument("--no-gradient", action="store_true", help="skip the gradient timing (its compile is most of the run)")
@@ -29,6 +29,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--steps: must be a positive integer, got {args.steps}")
     if args.repeats < 1:
         raise UsageError(f"--repeats: must be a positive integer, got {args.repeats}")
+    from fatjax.io import check_output_dir
+
+    check_output_dir(args.out, "--out", ["scaling.md", "scaling.json", "scaling.png"])  # before the timings (minutes)
     jax.config.update("jax_enable_x64", True)
     from fatjax import scaling
 
@@ -39,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
         "steps": args.steps, "repeats": args.repeats, "gradient": not args.no_gradient, "dt": 1e-4, "dtype": "float64", "device": scaling.device_name(),
         "jax": jax.__version__, "machine": platform.machine(), "cpus": _cpus(),
     }
-    files = scaling.save(rows, args.out, meta)
+    files = scaling.save(rows, Path(args.out), meta)
     print(scaling.format_table(rows))
     print("by formula (paper's matrix entries vs our adaptive scalars, beta = 11):")
     print(scaling.formula_table())

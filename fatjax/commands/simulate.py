@@ -20,7 +20,7 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="run one scenario and print its metrics")
     add_config_args(p)
-    p.add_argument("--out", type=Path, help="write metrics.json, trajectory.npz and figures here")
+    p.add_argument("--out", help="write metrics.json, trajectory.npz and figures here")
     p.set_defaults(func=run)
 
 
@@ -33,20 +33,33 @@ def format_metrics(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def _steps(cfg) -> str:
+    """The time grid in words (uniform dt, or the graded grid's description)."""
+    try:
+        from fatjax.config import time_grid
+    except ImportError:
+        return f"dt {cfg['simulation']['dt']} s"
+    return time_grid(cfg).describe()
+
+
 def run(args: argparse.Namespace) -> int:
-    from fatjax.plots import simulation_figures
-    from fatjax.simulate import simulate
+    from fatjax.io import check_output_dir
+    from fatjax.plots import simulation_figure_names, simulation_figures
+    from fatjax.simulate import OUTPUT_FILES, simulate
 
     cfg = load_config(args.config, args.overrides)
+    kind = cfg["controller"]["kind"]
+    if args.out is not None:  # before the run: a bad --out must not cost the simulation
+        check_output_dir(args.out, "--out", [*OUTPUT_FILES, *simulation_figure_names(Path(args.config).stem, kind)])
     t0 = time.perf_counter()
     result = simulate(cfg)
     wall = time.perf_counter() - t0
-    kind = cfg["controller"]["kind"]
-    print(f"{Path(args.config).name}: controller {kind}, {cfg['simulation']['duration']} s at dt {cfg['simulation']['dt']} s ({wall:.2f} s incl. compile)")
+    sim = cfg["simulation"]
+    print(f"{Path(args.config).name}: controller {kind}, {sim['duration']} s, {_steps(cfg)} ({wall:.2f} s incl. compile)")
     print(format_metrics(result.metrics))
     if result.metrics["diverged"]:
         print(f"  DIVERGED at t = {result.metrics['divergence_time']:.4f} s")
-    if args.out:
+    if args.out is not None:
         files = result.save(args.out)
         files += simulation_figures(result.trajectory, cfg["wall"]["position"], Path(args.config).stem, args.out, kind)
         print(f"wrote {len(files)} files to {args.out}/")

@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, help="number of scenarios N (default: sweep.samples)")
     p.add_argument("--seed", type=int, help="random seed (default: sweep.seed)")
     p.add_argument("--chunk", type=int, help="scenarios per compiled call, bounds memory (default: sweep.chunk)")
-    p.add_argument("--out", type=Path, default=Path("out/sweep"), help="output directory (default out/sweep)")
+    p.add_argument("--out", default="out/sweep", help="output directory (default out/sweep)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument(
         "--throughput", type=int, nargs="+", metavar="B",
@@ -55,7 +55,8 @@ def _init_distributed(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fatjax.sweep import format_summary, run_sweep, summary, sweep_spec, write_outputs
+    from fatjax.io import check_output_dir
+    from fatjax.sweep import format_summary, output_names, run_sweep, summary, sweep_spec, write_outputs
 
     _init_distributed(args)  # before anything touches a JAX backend (load_config does)
     cfg = load_config(args.config, args.overrides)
@@ -64,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.throughput:
         return _throughput(args, cfg, spec)
+    # Before the sweep (minutes): a bad --out must not cost the run.
+    check_output_dir(args.out, "--out", output_names(spec, plots=not args.no_plots))
     t0 = time.perf_counter()
     result = run_sweep(cfg, spec)
     wall = time.perf_counter() - t0

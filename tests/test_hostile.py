@@ -1,0 +1,312 @@
+"""Hostile input, table-driven: every case is refused BEFORE any work.
+
+Each case asserts: exit status 2 (or a ConfigError for the Python API), exactly one line on
+stderr, no traceback, the offending key or option named, and nothing left behind in the
+case's scratch directory (no output file, no half-written temporary). Command-line cases run
+in-process (fatjax.cli.main(argv)); the `no_work` fixture makes every entry into a rollout,
+a batch, the reproduce cases, the scaling timings or the benchmark fail loudly, so a check
+that only fires after the run (work lost to a late check) fails its case.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fatjax.config import ConfigError, load_config
+
+REPO = Path(__file__).resolve().parents[1]
+CIRCLE = str(REPO / "configs" / "circle.toml")
+SWEEP = str(REPO / "configs" / "sweep.toml")
+NAN_CORNERS = "trajectory.corners=[[0.3, 0.8], [nan, 0.8], [0.5, 1.0], [0.3, 1.0]]"
+INF_CORNERS = "trajectory.corners=[[0.3, 0.8], [0.5, 0.8], [0.5, inf], [0.3, 1.0]]"
+
+
+class WorkStarted(AssertionError):
+    pass
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any simulation, batch, reproduce run, scaling timing or benchmark is an error."""
+    import importlib
+
+    def boom(*a, **k):
+        raise WorkStarted("work started before the input was refused")
+
+    # importlib: the package re-exports functions named like these modules (fatjax.simulate, ...)
+    for module, name in (("simulate", "rollout"), ("batch", "batched_metrics"), ("sweep", "sample"), ("reproduce", "rollout"),
+                         ("scaling", "run_scaling"), ("bench", "run")):
+        monkeypatch.setattr(importlib.import_module(f"fatjax.{module}"), name, boom)
+
+
+def _tree(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): (p.stat().st_size if p.is_file() else -1) for p in sorted(root.rglob("*"))}
+
+
+# ----------------------------------------------------------------------------- scratch set-ups
+def _file(d: Path) -> str:
+    (d / "a_file").write_text("keep me\n")
+    return str(d / "a_file")
+
+
+def _under_file(d: Path) -> str:
+    return _file(d) + "/sub"
+
+
+def _dir_with(*names: str):
+    def make(d: Path) -> str:
+        out = d / "out"
+        for n in names:
+            (out / n).mkdir(parents=True)
+        return str(out)
+
+    return make
+
+
+def _sweep_cfg(body: str):
+    def make(d: Path) -> str:
+        p = d / "bad_sweep.toml"
+        p.write_text(f'include = "{CIRCLE}"\n{body}\n')
+        return str(p)
+
+    return make
+
+
+THREE_ENTRY = _sweep_cfg('[sweep]\nsamples = 4\n[sweep.dist."robot.link_masses"]\nkind = "uniform"\nlow = [0.4, 0.4, 0.4]\nhigh = [0.6, 0.6, 0.6]')
+BAD_KIND = _sweep_cfg('[sweep]\nsamples = 4\n[sweep.dist."payload.mass"]\nkind = "unifrom"\nlow = 0.0\nhigh = 1.0')
+NO_DIST = _sweep_cfg("[sweep]\nsamples = 4")
+BAD_SWEEP_KEY = _sweep_cfg('[sweep]\nsampels = 4\n[sweep.dist."payload.mass"]\nkind = "uniform"\nlow = 0.0\nhigh = 1.0')
+
+S = {"sweep": ("sweep", SWEEP, "--samples", "8", "--set", "simulation.duration=0.1")}
+# (id, argv builder: scratch dir -> argv, the key the one line must name)
+CLI_CASES = [
+    # simulate
+    ("simulate-nan-corner", lambda d: ["simulate", CIRCLE, "--set", "trajectory.kind=square", "--set", NAN_CORNERS], "trajectory.corners"),
+    ("simulate-inf-corner", lambda d: ["simulate", CIRCLE, "--set", "trajectory.kind=square", "--set", INF_CORNERS], "trajectory.corners"),
+    ("simulate-out-empty", lambda d: ["simulate", CIRCLE, "--out", ""], "--out"),
+    ("simulate-out-is-file", lambda d: ["simulate", CIRCLE, "--out", _file(d)], "--out"),
+    ("simulate-out-under-file", lambda d: ["simulate", CIRCLE, "--out", _under_file(d)], "--out"),
+    ("simulate-out-proc", lambda d: ["simulate", CIRCLE, "--out", "/proc/fatjax_hostile/out"], "--out"),
+    ("simulate-out-sys", lambda d: ["simulate", CIRCLE, "--out", "/sys/fatjax_hostile"], "--out"),
+    ("simulate-metrics-is-dir", lambda d: ["simulate", CIRCLE, "--out", _dir_with("metrics.json")(d)], "--out"),
+    ("simulate-figure-is-dir", lambda d: ["simulate", CIRCLE, "--out", _dir_with("circle_proposed_path.png")(d)], "--out"),
+    ("simulate-standard-figure-is-dir", lambda d: ["simulate", CIRCLE, "--set", "controller.kind=standard", "--out", _dir_with("circle_standard_f.png")(d)], "--out"),
+    ("simulate-too-long-for-memory", lambda d: ["simulate", CIRCLE, "--set", "simulation.duration=1e6", "--out", str(d / "o")], "simulation.duration"),
+    ("simulate-precision-bogus", lambda d: ["simulate", CIRCLE, "--set", "simulation.precision=float16"], "simulation.precision"),
+    ("simulate-missing-config", lambda d: ["simulate", str(d / "nope.toml")], "nope.toml"),
+    ("simulate-bad-set", lambda d: ["simulate", CIRCLE, "--set", "payload.mass"], "payload.mass"),
+    ("simulate-t-off-before-t-on", lambda d: ["simulate", CIRCLE, "--set", "payload.t_on=1.0", "--set", "payload.t_off=0.5"], "payload.t_off"),
+    # sweep
+    ("sweep-out-empty", lambda d: [*S["sweep"], "--out", ""], "--out"),
+    ("sweep-out-is-file", lambda d: [*S["sweep"], "--out", _file(d)], "--out"),
+    ("sweep-out-proc", lambda d: [*S["sweep"], "--out", "/proc/fatjax_hostile"], "--out"),
+    ("sweep-summary-is-dir", lambda d: [*S["sweep"], "--out", _dir_with("summary.json")(d)], "--out"),
+    ("sweep-figure-is-dir", lambda d: [*S["sweep"], "--out", _dir_with("mse_task_vs_wall_stiffness.png")(d)], "--out"),
+    ("sweep-three-entry-dist-on-two-links", lambda d: ["sweep", THREE_ENTRY(d), "--out", str(d / "o")], "sweep.dist.robot.link_masses"),
+    ("sweep-unknown-distribution", lambda d: ["sweep", BAD_KIND(d), "--out", str(d / "o")], "sweep.dist.payload.mass.kind"),
+    ("sweep-no-distributions", lambda d: ["sweep", NO_DIST(d), "--out", str(d / "o")], "sweep.dist"),
+    ("sweep-misspelt-key", lambda d: ["sweep", BAD_SWEEP_KEY(d), "--out", str(d / "o")], "sweep.sampels"),
+    ("sweep-no-sweep-table", lambda d: ["sweep", CIRCLE, "--out", str(d / "o")], "sweep"),
+    ("sweep-samples-zero", lambda d: ["sweep", SWEEP, "--samples", "0", "--out", str(d / "o")], "--samples"),
+    ("sweep-chunk-zero", lambda d: ["sweep", SWEEP, "--chunk", "0", "--out", str(d / "o")], "--chunk"),
+    ("sweep-seed-negative", lambda d: ["sweep", SWEEP, "--seed", "-1", "--out", str(d / "o")], "--seed"),
+    ("sweep-seed-too-large", lambda d: ["sweep", SWEEP, "--seed", str(2**32), "--out", str(d / "o")], "--seed"),
+    ("sweep-samples-beyond-memory", lambda d: ["sweep", SWEEP, "--samples", str(10**12), "--out", str(d / "o")], "sweep.samples"),
+    ("sweep-coordinator-alone", lambda d: ["sweep", SWEEP, "--coordinator", "127.0.0.1:1", "--out", str(d / "o")], "--coordinator"),
+    ("sweep-process-id-alone", lambda d: ["sweep", SWEEP, "--process-id", "0", "--out", str(d / "o")], "--coordinator"),
+    ("sweep-throughput-zero", lambda d: [*S["sweep"], "--throughput", "0"], "--throughput"),
+    # reproduce
+    ("reproduce-out-empty", lambda d: ["reproduce", "--out", ""], "--out"),
+    ("reproduce-out-is-file", lambda d: ["reproduce", "--out", _file(d)], "--out"),
+    ("reproduce-out-proc", lambda d: ["reproduce", "--out", "/proc/fatjax_hostile"], "--out"),
+    ("reproduce-report-is-dir", lambda d: ["reproduce", "--out", _dir_with("report.json")(d)], "--out"),
+    ("reproduce-figure-is-dir", lambda d: ["reproduce", "--out", _dir_with("square_payload_compare_path.png")(d)], "--out"),
+    ("reproduce-repeats-zero", lambda d: ["reproduce", "--repeats", "0", "--out", str(d / "o")], "--repeats"),
+    ("reproduce-configs-missing", lambda d: ["reproduce", "--configs", str(d / "none"), "--out", str(d / "o")], "--configs"),
+    ("reproduce-controller-kind", lambda d: ["reproduce", "--set", "controller.kind=standard", "--out", str(d / "o")], "controller.kind"),
+    ("reproduce-too-long-for-memory", lambda d: ["reproduce", "--set", "simulation.duration=1e6", "--out", str(d / "o")], "simulation.duration"),
+    ("reproduce-nan-corner", lambda d: ["reproduce", "--set", NAN_CORNERS, "--out", str(d / "o")], "trajectory.corners"),
+    # scaling
+    ("scaling-out-empty", lambda d: ["scaling", "--out", ""], "--out"),
+    ("scaling-out-is-file", lambda d: ["scaling", "--out", _file(d)], "--out"),
+    ("scaling-out-proc", lambda d: ["scaling", "--out", "/proc/fatjax_hostile"], "--out"),
+    ("scaling-png-is-dir", lambda d: ["scaling", "--out", _dir_with("scaling.png")(d)], "--out"),
+    ("scaling-steps-zero", lambda d: ["scaling", "--steps", "0", "--out", str(d / "o")], "--steps"),
+    ("scaling-repeats-zero", lambda d: ["scaling", "--repeats", "0", "--out", str(d / "o")], "--repeats"),
+    # bench
+    ("bench-json-empty", lambda d: ["bench", "--quick", "--json", ""], "--json"),
+    ("bench-json-proc", lambda d: ["bench", "--quick", "--json", "/proc/fatjax_hostile.json"], "--json"),
+    ("bench-json-is-dir", lambda d: ["bench", "--quick", "--json", str(d)], "--json"),
+    ("bench-json-dir-missing", lambda d: ["bench", "--quick", "--json", str(d / "no" / "b.json")], "--json"),
+    ("bench-json-device", lambda d: ["bench", "--quick", "--json", "/dev/null"], "--json"),
+]
+
+
+@pytest.mark.parametrize("argv_of,key", [c[1:] for c in CLI_CASES], ids=[c[0] for c in CLI_CASES])
+def test_cli_refuses_hostile_input(argv_of, key, tmp_path, capsys, no_work):
+    from fatjax.cli import main
+
+    argv = argv_of(tmp_path)
+    before = _tree(tmp_path)
+    capsys.readouterr()
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    assert rc == 2, (rc, err)
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    assert err.startswith("fatjax") and ": error: " in err, err
+    assert "Traceback" not in err + out
+    assert key in err, err
+    assert _tree(tmp_path) == before, "output left behind"
+
+
+SUBPROCESS_CASES = ["simulate-out-proc", "sweep-out-is-file", "sweep-three-entry-dist-on-two-links", "bench-json-proc"]
+
+
+@pytest.mark.parametrize("case", SUBPROCESS_CASES)
+def test_real_command_line_refuses_hostile_input(case, tmp_path):
+    """A few of the cases above through a real `python -m fatjax` process: exit 2, one line, no traceback."""
+    _, argv_of, key = next(c for c in CLI_CASES if c[0] == case)
+    argv = argv_of(tmp_path)
+    before = _tree(tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "fatjax", *argv], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and key in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stdout == "" and _tree(tmp_path) == before
+
+
+# ----------------------------------------------------------------------------- Python API
+def _cfg(**over):
+    return load_config(CIRCLE, {"simulation.duration": 0.05, **over})
+
+
+def _api_simulate_long(d):
+    from fatjax.simulate import simulate
+
+    simulate(load_config(CIRCLE, {"simulation.duration": 1e6}))
+
+
+def _api_batch(scen, chunk=None):
+    def run(d):
+        from fatjax.batch import simulate_batch
+
+        simulate_batch(_cfg(), scen, chunk=chunk)
+
+    return run
+
+
+def _api_save_to_file(d):
+    from fatjax.simulate import SimResult
+
+    SimResult({"mse_task": 1.0}, {"t": np.zeros(2)}, _cfg()).save(_file(d))
+
+
+def _api_reproduce_out_file(d):
+    from fatjax.reproduce import reproduce
+
+    reproduce(_file(d), stream=None)
+
+
+def _api_sweep_spec_three_entries(d):
+    from fatjax.sweep import sweep_spec
+
+    sweep_spec(load_config(THREE_ENTRY(d)))
+
+
+def _api_write_outputs_to_file(d):
+    from fatjax.sweep import SweepResult, sweep_spec, write_outputs
+
+    cfg = load_config(SWEEP, {"sweep.samples": 2})
+    spec = sweep_spec(cfg)
+    m = {"diverged": np.zeros(2, bool)}
+    write_outputs(SweepResult(spec, {}, {"proposed": m}, cfg, 8, 1), _file(d))
+
+
+API_CASES = [
+    ("load-nan-corner", lambda d: load_config(CIRCLE, {"trajectory.kind": "square", "trajectory.corners": [[0.3, 0.8], [float("nan"), 0.8], [0.5, 1.0], [0.3, 1.0]]}), "trajectory.corners"),
+    ("load-inf-corner", lambda d: load_config(CIRCLE, {"trajectory.corners": [[0.3, 0.8], [0.5, float("inf")], [0.5, 1.0], [0.3, 1.0]]}), "trajectory.corners"),
+    ("simulate-too-long", _api_simulate_long, "simulation.duration"),
+    ("batch-ragged", _api_batch({"payload.mass": [1.0, [2.0, 3.0]]}), "payload.mass"),
+    ("batch-strings", _api_batch({"payload.mass": ["1.0", "two"]}), "payload.mass"),
+    ("batch-ragged-vectors", _api_batch({"robot.link_masses": [[0.5, 0.5], [0.5, 0.5, 0.5]]}), "robot.link_masses"),
+    ("batch-three-entries-two-links", _api_batch({"robot.link_masses": [[0.5, 0.5, 0.5]]}), "robot.link_masses"),
+    ("batch-lengths-differ", _api_batch({"payload.mass": [1.0, 2.0], "wall.stiffness": [1e3]}), "wall.stiffness"),
+    ("batch-unknown-key", _api_batch({"payload.mas": [1.0]}), "payload.mas"),
+    ("batch-non-string-key", _api_batch({3: [1.0]}), "scenarios"),
+    ("batch-not-a-mapping", _api_batch([("payload.mass", [1.0])]), "scenarios"),
+    ("batch-negative-mass", _api_batch({"payload.mass": [1.0, -2.0]}), "payload.mass"),
+    ("batch-nan-value", _api_batch({"wall.stiffness": [1e3, float("nan")]}), "wall.stiffness"),
+    ("batch-chunk-zero", _api_batch({"payload.mass": [1.0]}, chunk=0), "chunk"),
+    ("batch-chunk-float", _api_batch({"payload.mass": [1.0]}, chunk=2.5), "chunk"),
+    ("save-to-a-file", _api_save_to_file, "out"),
+    ("reproduce-out-file", _api_reproduce_out_file, "out"),
+    ("sweep-spec-three-entries", _api_sweep_spec_three_entries, "sweep.dist.robot.link_masses"),
+    ("sweep-write-outputs-to-file", _api_write_outputs_to_file, "out"),
+]
+
+
+@pytest.mark.parametrize("call,key", [c[1:] for c in API_CASES], ids=[c[0] for c in API_CASES])
+def test_api_hostile_input_is_a_one_line_config_error(call, key, tmp_path, no_work):
+    with pytest.raises(ConfigError) as info:
+        call(tmp_path)
+    msg = str(info.value)
+    assert "\n" not in msg and key in msg, msg
+    left = {p.name for p in tmp_path.rglob("*")} - {"a_file", "bad_sweep.toml"}  # the cases' own set-up files
+    assert not left, left
+
+
+@pytest.mark.slow
+def test_interrupt_during_compilation_exits_130_with_one_line(tmp_path):
+    """Ctrl-C (SIGINT) while a real `python -m fatjax sweep` compiles: one line, exit 130, never the
+    segfault of jaxlib's teardown. The sweep's warning lines (starts beyond the
+    arm's reach) are printed just before the batch compiles, so the signal lands in the compile."""
+    import queue
+    import signal
+    import threading
+    import time
+
+    cfg = tmp_path / "stiff.toml"
+    cfg.write_text(f'include = "{CIRCLE}"\n[simulation]\nduration = 100.0\n[sweep]\nsamples = 8\ncontrollers = ["proposed"]\n'
+                   '[sweep.dist."trajectory.start"]\nkind = "uniform"\nlow = [0.8, 0.75]\nhigh = [3.0, 0.75]\n')
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fatjax", "sweep", str(cfg), "--no-plots", "--out", str(tmp_path / "o")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stderr], daemon=True).start()
+    seen = []
+    deadline = time.monotonic() + 120
+    while not any("warning" in line for line in seen):
+        assert time.monotonic() < deadline and proc.poll() is None, seen
+        try:
+            seen.append(lines.get(timeout=1.0))
+        except queue.Empty:
+            pass
+    time.sleep(0.5)  # into the compile
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=60)
+    time.sleep(0.2)
+    while not lines.empty():
+        seen.append(lines.get())
+    assert rc == 130, (rc, seen)
+    assert seen[-1] == "fatjax: interrupted\n", seen
+    assert not any("Traceback" in line or "Exception ignored" in line for line in seen), seen
+    assert not (tmp_path / "o").exists()
+
+
+def test_tune_interrupt_uses_the_same_exit(monkeypatch, capsys):
+    """fatjax-tune's main goes through fatjax.interrupt too: Ctrl-C anywhere is one line and status 130
+    (in-process here; from a real command line it leaves through os._exit)."""
+    import tuning.cli
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tuning.cli, "_tune_parser", interrupted)  # before run_main's own handler
+    assert tuning.cli.main(["configs/tune_proposed.toml"]) == 130
+    assert capsys.readouterr().err == "fatjax-tune: interrupted\n"

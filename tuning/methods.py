@@ -1,0 +1,417 @@
+"""The four tuners behind one interface: `adam`, `lbfgs`, `cmaes`, `random`.
+
+All four minimise the same training objective (tuning.objective: mse_task + penalties,
+the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
+
+- adam: optax adam on log-gains, projected into the box after every step (tuning.train's
+  optimiser, unchanged); a minibatch of `tune.batch` scenarios per step.
+- lbfgs: optax.lbfgs with its zoom line search on the full training set (a deterministic
+  objective). It works in unconstrained coordinates u with log-gain = lo + (hi - lo) sigmoid(u),
+  so the line search never evaluates a gain outside the box. Always reverse mode.
+- cmaes: pycma's CMAEvolutionStrategy in box-normalised coordinates z in [0, 1]^d
+  (z = (log-gain - lo) / (hi - lo), pycma's BoundTransform keeps candidates inside);
+  each generation's candidates x training scenarios are one vmapped call.
+- random: candidates uniform in z (log-uniform gains), `population` per iteration, one
+  batched call each; the floor every other method must beat.
+
+A method's state is a pytree or a small dict; `dump` makes it picklable (numpy only, the
+CMA-ES object pickled) and `load` restores it bit-exactly, so a resumed run equals an
+uninterrupted one. Costs are counted per iteration: scenario-rollouts (every scenario
+simulated, forward or as part of a gradient) and scenario-gradients.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import pickle
+from collections.abc import Callable, Hashable, Iterator
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.flatten_util import ravel_pytree
+
+from tuning.objective import Theta
+from tuning.spec import TuneSpec
+
+__all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Method", "Objective", "RandomSearch", "StepInfo", "make_method"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """The training objective a method minimises.
+
+    loss(theta, data) -> scalar, traceable; data: a pytree of arrays passed as an argument
+    (so compiled functions are reused); n: scenarios in data; subset(data, idx): the data
+    of scenarios idx (adam's minibatches; None: always the full set); key: hashable, what
+    loss depends on besides its arguments, so compiled functions are cached per key
+    (None: never cached, as for a test's closed-form objective).
+    """
+
+    loss: Callable[[Theta, Any], jax.Array]
+    data: Any
+    n: int
+    subset: Callable[[Any, jax.Array], Any] | None = None
+    key: Hashable | None = None
+
+
+@dataclasses.dataclass
+class StepInfo:
+    loss: float  # training loss: at the iterate before the step (adam, lbfgs), best so far (cmaes, random)
+    grad_norm: float  # of the training loss at that iterate; nan for the gradient-free methods
+    rollouts: int  # scenario-rollouts simulated in this iteration (forward, or inside a gradient)
+    grad_evals: int  # scenario-gradients in this iteration
+    skipped: int = 0  # total non-finite steps skipped so far (adam)
+
+
+_JIT: dict[Hashable, Callable[..., Any]] = {}
+
+
+def _cached(key: Hashable | None, build: Callable[[], Callable[..., Any]]) -> Callable[..., Any]:
+    if key is None:
+        return build()
+    if key not in _JIT:
+        _JIT[key] = build()
+    return _JIT[key]
+
+
+class Box:
+    """Log-space box bounds as flat vectors: theta <-> z in [0, 1]^d."""
+
+    def __init__(self, bounds: dict[str, tuple[float, float]], theta_like: Theta):
+        flat, self._unravel = ravel_pytree({k: jnp.asarray(v) for k, v in theta_like.items()})
+        lo, _ = ravel_pytree({k: jnp.full_like(jnp.asarray(v), math.log(bounds[k][0])) for k, v in theta_like.items()})
+        hi, _ = ravel_pytree({k: jnp.full_like(jnp.asarray(v), math.log(bounds[k][1])) for k, v in theta_like.items()})
+        self.lo, self.width = np.asarray(lo), np.asarray(hi) - np.asarray(lo)
+        self.dim = int(flat.size)
+
+    def to_theta(self, z: jax.Array) -> Theta:
+        return self._unravel(jnp.asarray(self.lo) + jnp.asarray(z) * jnp.asarray(self.width))
+
+    def from_theta(self, theta: Theta) -> np.ndarray:
+        flat, _ = ravel_pytree({k: jnp.asarray(v) for k, v in theta.items()})
+        return (np.asarray(flat) - self.lo) / self.width
+
+
+def _leaves_dump(state: Any) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+
+
+def _leaves_load(blob: list[np.ndarray], like: Any) -> Any:
+    leaves = jax.tree_util.tree_leaves(like)
+    if len(blob) != len(leaves):
+        raise ValueError(f"expected {len(leaves)} state arrays, found {len(blob)}")
+    restored = [jnp.asarray(b, dtype=jnp.asarray(x).dtype).reshape(jnp.shape(x)) for b, x in zip(blob, leaves, strict=True)]
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), restored)
+
+
+class Method:
+    """init(theta0) -> state; step(state, k) -> (state, StepInfo); point(state) -> the gains it returns now."""
+
+    name = ""
+    gradient = False
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int):
+        self.spec, self.obj, self.seed = spec, objective, seed
+
+    def init(self, theta0: Theta) -> Any:
+        raise NotImplementedError
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        raise NotImplementedError
+
+    def point(self, state: Any) -> Theta:
+        raise NotImplementedError
+
+    def warmup(self, theta0: Theta) -> None:
+        """Compile everything step() runs (here: by one step on a throwaway state)."""
+        self.step(self.init(theta0), 0)
+
+    def dump(self, state: Any) -> Any:
+        return _leaves_dump(state)
+
+    def load(self, blob: Any, theta0: Theta) -> Any:
+        return _leaves_load(blob, self.init(theta0))
+
+    def _key(self, *extra: Hashable) -> Hashable | None:
+        return None if self.obj.key is None else (self.obj.key, self.name, *extra)
+
+
+def _value_and_grad(f: Callable[..., jax.Array], mode: str) -> Callable[..., tuple[jax.Array, Any]]:
+    if mode == "reverse":
+        return jax.value_and_grad(f)
+
+    def vg(theta: Theta, *args: Any) -> tuple[jax.Array, Any]:
+        def both(th: Theta) -> tuple[jax.Array, jax.Array]:
+            v = f(th, *args)
+            return v, v
+
+        grad, value = jax.jacfwd(both, has_aux=True)(theta)
+        return value, grad
+
+    return vg
+
+
+def full_value_and_grad(obj: Objective, mode: str = "reverse") -> Callable[..., tuple[jax.Array, Any]]:
+    """jit(value_and_grad(obj.loss)) in `mode`, cached: shared by adam, lbfgs's first step and the race's cost probe."""
+    return _cached(None if obj.key is None else (obj.key, "vg", mode), lambda: jax.jit(_value_and_grad(obj.loss, mode)))
+
+
+def full_loss(obj: Objective) -> Callable[..., jax.Array]:
+    """jit(obj.loss), cached (the race's cost probe)."""
+    return _cached(None if obj.key is None else (obj.key, "loss"), lambda: jax.jit(obj.loss))
+
+
+class Adam(Method):
+    """Today's tuner: clip_by_global_norm -> adam(schedule), apply_if_finite, projection; minibatch per step."""
+
+    name, gradient = "adam", True
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int):
+        from tuning.train import apply_update, make_optimizer
+
+        super().__init__(spec, objective, seed)
+        self.opt = make_optimizer(spec)
+        self.batch = min(spec.batch, objective.n) if objective.subset is not None else objective.n
+        opt = self.opt
+        self._vg = full_value_and_grad(objective, spec.mode)
+        self._subset = _cached(self._key("subset"), lambda: jax.jit(objective.subset)) if objective.subset is not None else None
+
+        def update(theta: Theta, grads: Any, opt_state: Any):
+            theta, opt_state = apply_update(opt, spec, theta, grads, opt_state)
+            return theta, opt_state, optax.tree.norm(grads)
+
+        key = self._key(spec.learning_rate, spec.schedule, spec.clip_norm, spec.iterations, tuple(sorted(spec.bounds.items())))
+        self._update = _cached(key, lambda: jax.jit(update))
+
+    def init(self, theta0: Theta) -> Any:
+        return (theta0, self.opt.init(theta0))
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        from tuning.train import skipped_steps
+
+        theta, opt_state = state
+        data = self.obj.data
+        if self.batch < self.obj.n:
+            idx = jax.random.choice(jax.random.fold_in(jax.random.key(self.seed), k), self.obj.n, (self.batch,), replace=False)
+            data = self._subset(data, idx)
+        loss, grads = self._vg(theta, data)
+        theta, opt_state, gnorm = self._update(theta, grads, opt_state)
+        info = StepInfo(float(loss), float(gnorm), self.batch, self.batch, skipped_steps(opt_state))
+        return (theta, opt_state), info
+
+    def point(self, state: Any) -> Theta:
+        return state[0]
+
+
+class Lbfgs(Method):
+    """optax.lbfgs + zoom line search on the full training set, in sigmoid coordinates inside the box."""
+
+    name, gradient = "lbfgs", True
+    EDGE = 1e-6  # initial z kept this far inside the box (sigmoid's logit is infinite on the bound)
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int, box: Box):
+        super().__init__(spec, objective, seed)
+        o = spec.opts("lbfgs")
+        self.box = box
+        self.opt = optax.lbfgs(
+            memory_size=o["memory_size"],
+            linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=o["max_linesearch_steps"], verbose=False),
+        )
+        opt = self.opt
+        self._vg = full_value_and_grad(objective, "reverse")
+        fn = self._host_objective()
+
+        def step(u: jax.Array, state: Any, value: jax.Array, grad: jax.Array):
+            updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=fn)
+            return optax.apply_updates(u, updates), state, optax.tree.get(state, "num_linesearch_steps")
+
+        self._step = jax.jit(step)  # cheap to compile: the objective inside is a callback
+        self._compiled: Any = None
+
+    def warmup(self, theta0: Theta) -> None:
+        """Compile the value_and_grad (one evaluation) and the L-BFGS update (ahead of time, without
+        running a whole line search on a throwaway state)."""
+        u, opt_state = self.init(theta0)
+        value, grad = (jnp.asarray(x) for x in self.value_and_grad_u(u))
+        self._compiled = self._step.lower(u, opt_state, value, grad).compile()
+
+    def value_and_grad_u(self, u: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(loss, d loss / du) at u, through the shared compiled value_and_grad in log-gains:
+        d/du loss(lo + w sigmoid(u)) = d loss / d theta x w s (1 - s), in Box's flat order."""
+        s_j = jax.nn.sigmoid(jnp.asarray(u, jnp.float64))  # as point() computes it
+        value, g_theta = self._vg(self.box.to_theta(s_j), self.obj.data)
+        s = np.asarray(s_j)
+        grad = np.asarray(ravel_pytree(g_theta)[0]) * self.box.width * s * (1.0 - s)
+        return np.asarray(value, np.float64), grad.astype(np.float64)
+
+    def _host_objective(self) -> Callable[[jax.Array], jax.Array]:
+        """The line search's value_fn: a custom-VJP function whose value and gradient come from one
+        host callback into the compiled value_and_grad. Inlining the rollout's gradient into the zoom
+        line search instead traces it three times (three more gradient compilations, ~1 min each here)."""
+        shapes = (jax.ShapeDtypeStruct((), jnp.float64), jax.ShapeDtypeStruct((self.box.dim,), jnp.float64))
+
+        @jax.custom_vjp
+        def fn(u: jax.Array) -> jax.Array:
+            return jax.pure_callback(lambda x: self.value_and_grad_u(x)[0], shapes[0], u)
+
+        def fwd(u: jax.Array) -> tuple[jax.Array, jax.Array]:
+            return jax.pure_callback(self.value_and_grad_u, shapes, u)
+
+        def bwd(grad: jax.Array, ct: jax.Array) -> tuple[jax.Array]:
+            return (ct * grad,)
+
+        fn.defvjp(fwd, bwd)
+        return fn
+
+    def init(self, theta0: Theta) -> Any:
+        z = np.clip(self.box.from_theta(theta0), self.EDGE, 1.0 - self.EDGE)
+        u = jnp.asarray(np.log(z) - np.log1p(-z))
+        return (u, self.opt.init(u))
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        u, opt_state = state
+        value, grad = optax.tree.get(opt_state, "value"), optax.tree.get(opt_state, "grad")
+        fresh = not bool(jnp.isfinite(value))  # the first step: no value or gradient from a line search yet
+        if fresh:
+            value, grad = (jnp.asarray(x) for x in self.value_and_grad_u(u))
+        u, opt_state, ls = (self._compiled or self._step)(u, opt_state, value, grad)
+        n = (int(ls) + int(fresh)) * self.obj.n
+        return (u, opt_state), StepInfo(float(value), float(jnp.linalg.norm(grad)), n, n)
+
+    def point(self, state: Any) -> Theta:
+        return self.box.to_theta(jax.nn.sigmoid(state[0]))
+
+
+def _batched_losses(method: Method, box: Box) -> Callable[..., Any]:
+    """(Z (P, d), data) -> (P,) losses: every candidate on every scenario, one call."""
+    obj = method.obj
+
+    def losses(Z: jax.Array, data: Any) -> jax.Array:
+        return jax.vmap(lambda z: obj.loss(box.to_theta(z), data))(Z)
+
+    return _cached(method._key("batched", box.dim, tuple(box.lo), tuple(box.width)), lambda: jax.jit(losses))
+
+
+def _finite(f: np.ndarray) -> np.ndarray:
+    """Non-finite losses (NaN through a diverged gradient-free candidate) rank worst."""
+    f = np.asarray(f, float).copy()
+    bad = ~np.isfinite(f)
+    if bad.any():
+        worst = np.max(f[~bad]) if (~bad).any() else 1.0
+        f[bad] = 10.0 * abs(worst) + 1.0
+    return f
+
+
+@contextlib.contextmanager
+def _numpy_global_rng(state: Any) -> Iterator[dict[str, Any]]:
+    """Run pycma (which draws from numpy's global RNG) on its own saved stream, restoring the caller's."""
+    saved = np.random.get_state()
+    if state is not None:
+        np.random.set_state(state)
+    out: dict[str, Any] = {}
+    try:
+        yield out
+    finally:
+        out["state"] = np.random.get_state()
+        np.random.set_state(saved)
+
+
+class Cmaes(Method):
+    """pycma CMA-ES in z in [0, 1]^d; one batched (candidates x scenarios) call per generation."""
+
+    name = "cmaes"
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int, box: Box):
+        super().__init__(spec, objective, seed)
+        o = spec.opts("cmaes")
+        self.box = box
+        self.population = int(o["population"]) or 4 + int(3 * math.log(box.dim))
+        self.sigma0 = float(o["sigma0"])
+        self._losses = _batched_losses(self, box)
+
+    def init(self, theta0: Theta) -> Any:
+        import cma
+
+        z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
+        opts = {"bounds": [0.0, 1.0], "popsize": self.population, "seed": self.seed % (2**32 - 1) + 1, "verbose": -9}
+        with _numpy_global_rng(None) as rng:
+            es = cma.CMAEvolutionStrategy(z0, self.sigma0, opts)
+        return {"es": es, "rng": rng["state"], "best_z": z0, "best_f": math.inf}
+
+    def ask(self, state: dict[str, Any]) -> tuple[list[np.ndarray], np.ndarray]:
+        """The next generation's candidates, as pycma gives them and as evaluated (inside [0, 1])."""
+        with _numpy_global_rng(state["rng"]) as rng:
+            X = state["es"].ask()
+        state["rng"] = rng["state"]
+        return X, np.clip(np.asarray(X, float), 0.0, 1.0)
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        X, Z = self.ask(state)
+        f = _finite(np.asarray(self._losses(jnp.asarray(Z), self.obj.data)))
+        with _numpy_global_rng(state["rng"]) as rng:
+            state["es"].tell(X, f.tolist())
+        state["rng"] = rng["state"]
+        i = int(np.argmin(f))
+        if f[i] < state["best_f"]:
+            state["best_z"], state["best_f"] = Z[i].copy(), float(f[i])
+        return state, StepInfo(state["best_f"], math.nan, len(X) * self.obj.n, 0)
+
+    def point(self, state: Any) -> Theta:
+        return self.box.to_theta(jnp.asarray(state["best_z"]))
+
+    def dump(self, state: Any) -> Any:
+        return {**state, "es": pickle.dumps(state["es"])}
+
+    def load(self, blob: Any, theta0: Theta) -> Any:
+        return {**blob, "es": pickle.loads(blob["es"])}
+
+
+class RandomSearch(Method):
+    """`population` candidates uniform in z (log-uniform gains) per iteration; keeps the best."""
+
+    name = "random"
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int, box: Box):
+        super().__init__(spec, objective, seed)
+        self.box = box
+        self.population = int(spec.opts("random")["population"])
+        self._losses = _batched_losses(self, box)
+
+    def init(self, theta0: Theta) -> Any:
+        return {"best_z": np.clip(self.box.from_theta(theta0), 0.0, 1.0), "best_f": math.inf}
+
+    def candidates(self, k: int) -> np.ndarray:
+        """Iteration k's candidates: a function of (seed, k) only, so resume needs no RNG state."""
+        return np.random.default_rng([self.seed, k]).uniform(0.0, 1.0, (self.population, self.box.dim))
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        Z = self.candidates(k)
+        f = _finite(np.asarray(self._losses(jnp.asarray(Z), self.obj.data)))
+        i = int(np.argmin(f))
+        if f[i] < state["best_f"]:
+            state = {"best_z": Z[i].copy(), "best_f": float(f[i])}
+        return state, StepInfo(state["best_f"], math.nan, self.population * self.obj.n, 0)
+
+    def point(self, state: Any) -> Theta:
+        return self.box.to_theta(jnp.asarray(state["best_z"]))
+
+    def dump(self, state: Any) -> Any:
+        return dict(state)
+
+    def load(self, blob: Any, theta0: Theta) -> Any:
+        return dict(blob)
+
+
+def make_method(name: str, spec: TuneSpec, objective: Objective, theta_like: Theta, seed: int | None = None) -> Method:
+    seed = spec.seed if seed is None else seed
+    if name == "adam":
+        return Adam(spec, objective, seed)
+    box = Box(dict(spec.bounds), theta_like)
+    cls = {"lbfgs": Lbfgs, "cmaes": Cmaes, "random": RandomSearch}[name]
+    return cls(spec, objective, seed, box)
+

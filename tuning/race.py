@@ -1,0 +1,264 @@
+"""`fatjax-tune race`: every method from the same initial gains under the same budget.
+
+    fatjax-tune race configs/tune_proposed.toml --out out/race [--budget-s 30 | --budget-rollouts N] [--methods a,b]
+
+Each method's clock runs only inside its own iterations: compilation (one warm-up
+iteration on a throwaway state, reported as compile_s) and validation (the held-out loss of
+the point the method would return now, evaluated after every iteration) are outside it.
+Costs: `rollouts` counts every scenario simulated (forward, or as part of a gradient),
+`grad_evals` the scenario-gradients among them, and `rollout_equiv` charges a scenario-
+gradient the measured cost ratio `grad_cost` (value_and_grad / forward on the training set,
+timed on this machine before the race), so a gradient is counted as measured, not assumed.
+`--budget-rollouts N` limits rollout_equiv, `--budget-s S` the seconds inside iterations.
+
+Writes race.csv, race.json, race.md and race.png (atomically) into --out.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from fatjax.config import Config
+from fatjax.simulate import json_safe
+from tuning.methods import full_loss, full_value_and_grad
+from tuning.objective import gains_of, initial_theta
+from tuning.report import _fmt, summarize
+from tuning.spec import METHODS
+from tuning.train import drive, make_evaluator, objective_of, problem_method, setup
+
+RACE_FILES = ("race.csv", "race.json", "race.md", "race.png")
+DEFAULT_BUDGET_S = 30.0
+GRADIENT_METHODS = ("adam", "lbfgs")
+CSV_FIELDS = ("method", "iteration", "wall_s", "rollouts", "grad_evals", "rollout_equiv", "train_loss", "val_loss", "best_val_loss")
+
+
+def _timed(fn: Any, *args: Any, reps: int = 3) -> float:
+    """Median wall time of fn(*args) after one warm-up call (compilation excluded)."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def measure_grad_cost(pb: Any) -> dict[str, float]:
+    """Seconds of one forward evaluation and one value_and_grad (tune.mode) on the training set, and their ratio."""
+    obj = objective_of(pb)
+    theta0 = initial_theta(pb.params, pb.spec)
+    t_fwd = _timed(full_loss(obj), theta0, obj.data)
+    t_grad = _timed(full_value_and_grad(obj, pb.spec.mode), theta0, obj.data)
+    return {"forward_s": t_fwd, "value_and_grad_s": t_grad, "grad_cost": t_grad / t_fwd}
+
+
+def first_reaching(history: list[dict[str, Any]], target: float) -> dict[str, Any] | None:
+    """The first history row whose best validation loss is <= target."""
+    for row in history:
+        if row["best_val_loss"] <= target:
+            return row
+    return None
+
+
+def run_race(
+    config: Config,
+    methods: list[str] | tuple[str, ...] = METHODS,
+    budget_s: float | None = None,
+    budget_rollouts: float | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Race `methods` on config's problem; returns the race.json dict (with each method's history)."""
+    import sys
+
+    if budget_s is None and budget_rollouts is None:
+        budget_s = DEFAULT_BUDGET_S
+    t_start = time.perf_counter()
+    pb = setup(config)
+    spec = pb.spec
+    cost = measure_grad_cost(pb)
+    evaluate = make_evaluator(pb.static, spec)
+    init_m = pb.initial_val_metrics
+    s_init = summarize(init_m)
+    results: dict[str, Any] = {}
+    for name in methods:
+        method = problem_method(pb, name)
+        theta0 = initial_theta(pb.params, spec)
+        t0 = time.perf_counter()
+        method.warmup(theta0)  # compile outside the clock
+        compile_s = time.perf_counter() - t0
+        if progress:
+            print(f"race: {name} compiled in {compile_s:.1f} s; running", file=sys.stderr)
+        _, best_theta, history, skipped = drive(
+            pb, method, iterations=None, budget_s=budget_s, budget_cost=budget_rollouts,
+            grad_cost=cost["grad_cost"], validate_every=1, progress=progress, label=f"race ({name})",
+        )
+        tuned_m = evaluate(best_theta, pb.params, pb.val, pb.val_limits)[1][1]
+        s_tuned = summarize(tuned_m)
+        live = ~(np.asarray(init_m.diverged) | np.asarray(tuned_m.diverged))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            peak = np.asarray(tuned_m.peak_voltage)[live] / np.asarray(init_m.peak_voltage)[live]
+        last = history[-1]
+        init_mse = s_init["mse_task"]["mean"]
+        results[name] = {
+            "iterations": last["step"],
+            "wall_s": last["wall_s"],
+            "rollouts": last["rollouts"],
+            "grad_evals": last["grad_evals"],
+            "rollout_equiv": last["rollout_equiv"],
+            "compile_s": compile_s,
+            "skipped": skipped,
+            "initial_val_loss": history[0]["val_loss"],
+            "final_val_loss": last["best_val_loss"],
+            "best_gains": {k: np.asarray(v).tolist() for k, v in gains_of(best_theta).items()},
+            "mse_task_ratio": s_tuned["mse_task"]["mean"] / init_mse if init_mse > 0 else math.nan,
+            "max_peak_voltage_ratio": float(np.max(peak)) if peak.size else math.nan,
+            "validation": s_tuned,
+            "history": history,
+        }
+    ref = results.get("cmaes")
+    for r in results.values():
+        hit = first_reaching(r["history"], ref["final_val_loss"]) if ref else None
+        r["reach_cmaes"] = None if hit is None else {"wall_s": hit["wall_s"], "rollouts": hit["rollouts"], "rollout_equiv": hit["rollout_equiv"]}
+    race = {
+        "config": str(config.source),
+        "controller": spec.controller,
+        "methods": list(methods),
+        "budget": {"seconds": budget_s, "rollout_equiv": budget_rollouts},
+        "cost": cost,
+        "seed": spec.seed,
+        "train_samples": spec.train_samples,
+        "validation_samples": spec.validation_samples,
+        "validation_seed": spec.validation_seed,
+        "initial_gains": {k: np.asarray(getattr(pb.params.controller.gains, k)).tolist() for k in spec.gains},
+        "initial_validation": s_init,
+        "results": results,
+        "goals": goals(results),
+        "total_wall_s": time.perf_counter() - t_start,
+    }
+    return race
+
+
+def goals(results: dict[str, Any]) -> dict[str, Any]:
+    """The race's two goals (a gradient method reaches CMA-ES's loss in a third of its time; mse_task
+    at most 0.3 of the initial at a peak-voltage ratio of at most 1.1), each met, not met, or not
+    measured (a method it needs did not race)."""
+    out: dict[str, Any] = {}
+    grads = [m for m in GRADIENT_METHODS if m in results]
+    if "cmaes" in results and grads:
+        c_wall = results["cmaes"]["wall_s"]
+        times = {m: results[m]["reach_cmaes"]["wall_s"] for m in grads if results[m]["reach_cmaes"] is not None}
+        best = min(times, key=times.get) if times else None
+        out["gradient_reaches_cmaes_in_third"] = {
+            "met": bool(best is not None and times[best] <= c_wall / 3.0),
+            "best_gradient_method": best,
+            "its_time_s": times.get(best) if best else None,
+            "cmaes_wall_s": c_wall,
+        }
+    ok = {m: bool(r["mse_task_ratio"] <= 0.3 and r["max_peak_voltage_ratio"] <= 1.1) for m, r in results.items()}
+    out["mse_task_0.3_at_peak_voltage_1.1"] = {"met": any(ok.values()), "by": [m for m, v in ok.items() if v]}
+    return out
+
+
+def race_csv(race: dict[str, Any]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, lineterminator="\n")
+    w.writeheader()
+    for name, r in race["results"].items():
+        for row in r["history"]:
+            w.writerow({
+                "method": name, "iteration": row["step"], "wall_s": repr(row["wall_s"]), "rollouts": row["rollouts"],
+                "grad_evals": row["grad_evals"], "rollout_equiv": repr(row["rollout_equiv"]), "train_loss": repr(row["loss"]),
+                "val_loss": repr(row["val_loss"]), "best_val_loss": repr(row["best_val_loss"]),
+            })
+    return buf.getvalue()
+
+
+def _gains_text(gains: dict[str, Any]) -> str:
+    parts = []
+    for k, v in gains.items():
+        vals = v if isinstance(v, list) else [v]
+        parts.append(f"{k} " + "/".join(f"{x:.3g}" for x in vals))
+    return ", ".join(parts)
+
+
+def race_markdown(race: dict[str, Any], command: str = "") -> str:
+    b = race["budget"]
+    budget = f"{b['seconds']:g} s inside each method's iterations" if b["seconds"] is not None else f"{b['rollout_equiv']:g} rollout-equivalents"
+    c = race["cost"]
+    lines = [
+        f"# Tuning race — {race['controller']} controller",
+        "",
+        *([f"Printed by `{command}`.", ""] if command else []),
+        f"Budget per method: {budget}; {race['train_samples']} training and {race['validation_samples']} held-out scenarios "
+        f"(validation seed {race['validation_seed']}); seed {race['seed']}. Measured cost on this machine: forward "
+        f"{c['forward_s']:.3g} s, value_and_grad {c['value_and_grad_s']:.3g} s for the training set, so one scenario-gradient "
+        f"= {c['grad_cost']:.2f} rollouts (`rollout_equiv`).",
+        "",
+        "| method | final val loss | / initial | mse_task / paper | peak V / paper | iterations | wall s | rollouts | grad evals "
+        "| rollout-equiv | time to CMA-ES final | rollout-equiv to CMA-ES final | tuned gains |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in race["results"].items():
+        reach = r["reach_cmaes"]
+        t_reach = "—" if reach is None else f"{reach['wall_s']:.1f} s"
+        c_reach = "—" if reach is None else f"{reach['rollout_equiv']:.0f}"
+        lines.append(
+            f"| {name} | {_fmt(r['final_val_loss'])} | {_fmt(r['final_val_loss'] / r['initial_val_loss'])} | {_fmt(r['mse_task_ratio'])} "
+            f"| {_fmt(r['max_peak_voltage_ratio'])} | {r['iterations']} | {r['wall_s']:.1f} | {r['rollouts']} | {r['grad_evals']} "
+            f"| {r['rollout_equiv']:.0f} | {t_reach} | {c_reach} | {_gains_text(r['best_gains'])} |"
+        )
+    lines += ["", "Goals:"]
+    g = race["goals"]
+    if "gradient_reaches_cmaes_in_third" in g:
+        x = g["gradient_reaches_cmaes_in_third"]
+        detail = (f"{x['best_gradient_method']} reached it in {x['its_time_s']:.1f} s" if x["best_gradient_method"]
+                  else "no gradient method reached it")
+        lines.append(f"- best gradient method reaches CMA-ES's final validation loss in ≤ 1/3 of CMA-ES's {x['cmaes_wall_s']:.1f} s: "
+                     f"**{'met' if x['met'] else 'not met'}** ({detail}).")
+    else:
+        lines.append("- gradient vs CMA-ES: not measured (race both cmaes and adam or lbfgs).")
+    x = g["mse_task_0.3_at_peak_voltage_1.1"]
+    lines.append(f"- held-out mean mse_task ≤ 0.3x the paper gains' at largest peak-voltage ratio ≤ 1.1: "
+                 f"**{'met' if x['met'] else 'not met'}**" + (f" (by {', '.join(x['by'])})." if x["by"] else "."))
+    lines += ["", "Compile time (outside the budget): " + ", ".join(f"{n} {r['compile_s']:.0f} s" for n, r in race["results"].items())
+              + f"; the whole race took {race['total_wall_s']:.0f} s."]
+    return "\n".join(lines) + "\n"
+
+
+def race_figure(race: dict[str, Any], path: Path) -> None:
+    from fatjax.plots import plt, save_figure
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for name, r in race["results"].items():
+        h = r["history"]
+        best = [row["best_val_loss"] for row in h]
+        axes[0].step([row["wall_s"] for row in h], best, where="post", label=name)
+        axes[1].step([row["rollout_equiv"] for row in h], best, where="post", label=name)
+    for ax, xl in zip(axes, ("wall time inside iterations (s)", f"rollout-equivalents (gradient = {race['cost']['grad_cost']:.1f})"), strict=True):
+        ax.set_yscale("log")
+        ax.set_xlabel(xl)
+        ax.set_ylabel("best validation loss")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    fig.suptitle(f"Tuning race — {race['controller']} controller")
+    save_figure(fig, path)
+
+
+def write_race(race: dict[str, Any], out: Path, command: str = "") -> None:
+    from fatjax.io import atomic_write_text
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "race.csv", race_csv(race))
+    atomic_write_text(out / "race.json", json.dumps(json_safe(race), indent=1) + "\n")
+    atomic_write_text(out / "race.md", race_markdown(race, command))
+    race_figure(race, out / "race.png")
