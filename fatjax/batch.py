@@ -107,7 +107,12 @@ def _leaf(params: Params, key: str) -> Array:
 def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
     import jax.numpy as jnp
 
-    v = jnp.asarray(value, dtype=leaf.dtype)
+    if isinstance(value, (str, bytes)) or (isinstance(value, np.ndarray) and value.dtype.kind not in "biuf"):
+        raise ConfigError(f"{key}: expected a number or an array of numbers, got {value!r}")
+    try:
+        v = jnp.asarray(value, dtype=leaf.dtype)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: expected a number or an array of numbers, got {value!r}") from None
     if v.shape == leaf.shape:
         return v
     if v.ndim == 0:
@@ -115,15 +120,20 @@ def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
     raise ConfigError(f"{key}: a scenario value has shape {v.shape}; expected () or {leaf.shape}")
 
 
-def with_scenario(params: Params, values: Mapping[str, Any]) -> Params:
-    """Params with the leaves named by dotted config keys replaced by `values`.
+def replace(params: Params, values: Mapping[str, Any]) -> Params:
+    """Params with the leaves named by dotted config keys replaced by `values`:
+    `fatjax.replace(params, {"proposed.Kp": kp, "payload.mass": m})`.
 
     Each value is shaped like its leaf or is a scalar broadcast to it. Pure and
     jit/vmap-friendly (errors for unknown keys are raised at trace time). Plant keys
     change params.plant only; params.controller.model (what the controller assumes of
     J and H) is never touched. Gains keys go to params.controller.gains, impedance.*
     to params.controller.impedance, trajectory.start to params.trajectory.start.
+    An unknown or static key, a gain of the controller not being run, a wrong shape or a
+    non-numeric value is a ConfigError naming the key.
     """
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"replace: expected a mapping of dotted config keys to values, got {type(values).__name__}")
     check_keys(values, gains_kind(params.controller.gains))
     repl: dict[str, dict[str, Array]] = defaultdict(dict)
     for key, value in values.items():
@@ -138,6 +148,9 @@ def with_scenario(params: Params, values: Mapping[str, Any]) -> Params:
     plant = pl._replace(**{g: put(getattr(pl, g), g) for g in _PLANT_GROUPS.values()})
     controller = ct._replace(gains=put(ct.gains, "gains"), impedance=put(ct.impedance, "impedance"))
     return Params(plant, controller, put(params.trajectory, "trajectory"))
+
+
+with_scenario = replace  # the name batches and sweeps use for one scenario's values
 
 
 # ----------------------------------------------------------------------------- compiled batch

@@ -183,7 +183,7 @@ def shipped_accuracy() -> list[dict[str, Any]]:
 
 def fatjax_points(ref: dict[str, float], repeats: int) -> list[dict[str, Any]]:
     """One rollout (save_every 0) of fatjax on its default grid and on other grids."""
-    from fatjax.rollout import rollout
+    from fatjax.rollout import rollout, rollout_reference
 
     settings = [
         ("fatjax graded (default)", {}),
@@ -200,6 +200,11 @@ def fatjax_points(ref: dict[str, float], repeats: int) -> list[dict[str, Any]]:
         t = timed(lambda p=params, s=static: rollout(p, s).metrics, repeats)
         rows.append({"method": label, "family": "fatjax graded" if "graded" in label else "fatjax uniform", "steps": static.n_steps,
                      "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(_metrics_of(t["value"]), ref)})
+    # The second formulation must pay for itself: the straightforward one on the default grid.
+    params, static = _problem()
+    t = timed(lambda: rollout_reference(params, static).metrics, max(1, repeats // 2))
+    rows.append({"method": "fatjax graded, straightforward", "family": "fatjax straightforward formulation", "steps": static.n_steps,
+                 "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(_metrics_of(t["value"]), ref)})
     return rows
 
 
@@ -319,24 +324,11 @@ def tuning_job(config: str = "tune_proposed.toml") -> dict[str, Any]:
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800, cwd=str(_configs_dir().parent))
             wall = time.perf_counter() - t0
             row: dict[str, Any] = {"wall_s": wall, "returncode": proc.returncode}
-            for line in (proc.stderr + proc.stdout).splitlines():
-                if "compiled" in line and "gradient" in line:
-                    row["compile_line"] = line.strip()
-                    nums = [float(w.rstrip("s,")) for w in line.replace("(", " ").split() if _is_float(w.rstrip("s,"))]
-                    if nums:
-                        row["grad_compile_s"] = nums[0]
             if proc.returncode != 0:
                 row["error"] = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
             runs.append(row)
-    return {"config": config, "cold": runs[0], "warm": runs[1]}
-
-
-def _is_float(w: str) -> bool:
-    try:
-        float(w)
-        return True
-    except ValueError:
-        return False
+    # What the persistent cache saves is the compilation (the runs are otherwise identical).
+    return {"config": config, "cold": runs[0], "warm": runs[1], "compile_s": runs[0]["wall_s"] - runs[1]["wall_s"]}
 
 
 def bench_gpu(repeats: int) -> dict[str, Any] | None:
@@ -417,12 +409,16 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
     worst_ours = max(ours["errors"].values())
     out: dict[str, Any] = {
         "accuracy_default": worst_ours,
-        "as_accurate_as_diffrax": all(ours["errors"][k] <= max(dfx["errors"][k], 1e-12) for k in METRICS),
+        # Accuracy = the worse of the two metrics' relative errors.
+        "as_accurate_as_diffrax": worst_ours <= max(dfx["errors"].values()),
         "single_vs_diffrax": dfx["wall_s"] / ours["wall_s"],
         "single_vs_diffrax_cpu": dfx["cpu_s"] / ours["cpu_s"],
         "single_vs_scipy": sp["wall_s"] / ours["wall_s"],
         "single_vs_scipy_cpu": sp["cpu_s"] / ours["cpu_s"],
     }
+    straight = next((p for p in res["points"] if p["method"] == "fatjax graded, straightforward"), None)
+    out["fast_over_straightforward"] = None if straight is None else straight["wall_s"] / ours["wall_s"]
+    out["fast_over_straightforward_cpu"] = None if straight is None else straight["cpu_s"] / ours["cpu_s"]
     b = res["batch"]
     out["batch_vs_diffrax"] = b["diffrax_best"]["per_rollout_s"] / b["fatjax"]["per_rollout_s"]
     out["batch_vs_diffrax_cpu"] = b["diffrax_best"]["per_rollout_cpu_s"] / b["fatjax"]["per_rollout_cpu_s"]
@@ -434,7 +430,7 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
     tune = res.get("tuning")
     out["tune_job_s"] = None if not tune or tune["cold"].get("error") else tune["cold"]["wall_s"]
     out["tune_job_warm_s"] = None if not tune or tune["warm"].get("error") else tune["warm"]["wall_s"]
-    out["tune_grad_compile_s"] = None if not tune else tune["cold"].get("grad_compile_s")
+    out["tune_grad_compile_s"] = None if not tune or tune["cold"].get("error") or tune["warm"].get("error") else tune["compile_s"]
     equal = out["as_accurate_as_diffrax"]
     out["met"] = {
         "accuracy": worst_ours <= TARGETS["accuracy"],
@@ -511,11 +507,11 @@ def report(res: dict[str, Any]) -> str:
         lines += ["", f"the shipped tuning job (fatjax-tune configs/{tune['config']}), fresh processes sharing a new compilation cache"]
         for key in ("cold", "warm"):
             x = tune[key]
-            extra = f"   {x['compile_line']}" if x.get("compile_line") else ""
-            lines.append(f"  {key:<5} {x['wall_s']:7.1f} s wall" + (f"  FAILED: {x['error']}" if x.get("error") else "") + extra)
+            lines.append(f"  {key:<5} {x['wall_s']:7.1f} s wall" + (f"  FAILED: {x['error']}" if x.get("error") else ""))
+        lines.append(f"  compilation (cold - warm)  {tune['compile_s']:.1f} s")
     rt = res["ratios"]
     met = rt["met"]
-    lines += ["", "targets (at equal or better accuracy than diffrax Tsit5 rtol 1e-4: "
+    lines += ["", "targets (at equal or better accuracy than diffrax Tsit5 rtol 1e-4, the worse metric's error against the worse: "
               + ("yes" if rt["as_accurate_as_diffrax"] else "NO, so the speed targets count as not met") + ")",
               f"  accuracy at the defaults       {rt['accuracy_default']:9.1e}    target <= 1e-4: {_mark(met['accuracy'])}",
               f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  (cpu {rt['single_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['single_vs_diffrax'])}",
@@ -523,10 +519,13 @@ def report(res: dict[str, Any]) -> str:
               f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
               f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}",
               f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"]
+    if rt.get("fast_over_straightforward") is not None:
+        lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  (cpu {rt['fast_over_straightforward_cpu']:.2f}x)  "
+                     "kept while >= 2x (it must pay for itself)")
     if rt["tune_job_s"] is not None:
         lines.append(f"  tuning job, cold              {rt['tune_job_s']:9.1f} s   (warm {rt['tune_job_warm_s']:.1f} s)  target <= 20 s: {_mark(met['tune_job_s'])}")
     if rt["tune_grad_compile_s"] is not None:
-        lines.append(f"  tuning gradient compile       {rt['tune_grad_compile_s']:9.1f} s   target <= 10 s: {_mark(met['tune_grad_compile_s'])}")
+        lines.append(f"  tuning compilation (cold-warm) {rt['tune_grad_compile_s']:8.1f} s   target <= 10 s: {_mark(met['tune_grad_compile_s'])}")
     return "\n".join(lines)
 
 

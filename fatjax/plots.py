@@ -84,7 +84,9 @@ def _figure_parts(controller: str) -> list[str]:
 def simulation_figures(traj: Traj, wall_x: float, name: str, out: Path, controller: str = "proposed") -> list[Path]:
     """The six figures of one run (Figs 1-6 of the paper); `name` goes into titles and file names
     (simulation_figure_names)."""
-    out = Path(out)
+    from fatjax.io import check_output_dir
+
+    out = check_output_dir(out, "out", simulation_figure_names(name, controller))
     out.mkdir(parents=True, exist_ok=True)
     runs = [(controller, traj)]
     f = {p: out / n for p, n in zip(_figure_parts(controller), simulation_figure_names(name, controller), strict=True)}

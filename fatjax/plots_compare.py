@@ -41,20 +41,23 @@ def comparison_figure_names(name: str) -> list[str]:
 def comparison_figures(runs: Runs, wall_x: float, name: str, title: str, out: str | Path) -> list[Path]:
     """Both controllers on scenario `name` (`title` is its printed name): path, tracking and current
     errors, contact force, voltages. Files out/<name>_compare_*.png."""
-    out = Path(out)
+    from fatjax.io import check_output_dir
+
+    out = check_output_dir(out, "out", comparison_figure_names(name))
     out.mkdir(parents=True, exist_ok=True)
+    f = {p: out / n for p, n in zip(COMPARISON_PARTS, comparison_figure_names(name), strict=True)}
     who = " vs ".join(label for label, _ in runs)
     case = f"\n{title}: {who}"
     return [
-        path_figure(runs, wall_x, f"Task-space tracking{case}", out / f"{name}_compare_path.png"),
+        path_figure(runs, wall_x, f"Task-space tracking{case}", f["path"]),
         norm_figure(
             runs,
             [("h", "h_target", "|h - h_t| [m]"), ("current", "current_ref", "|I - I_d| [A]")],
             f"Task and current tracking errors{case}",
-            out / f"{name}_compare_errors.png",
+            f["errors"],
         ),
-        time_figure(runs, [("force", "$F_{ext}$")], "force [N], axis", f"Contact force{case}", out / f"{name}_compare_force.png", axes=1),
-        time_figure(runs, [("voltage", "$u$")], "voltage [V], motor", f"Motor voltages{case}", out / f"{name}_compare_voltage.png"),
+        time_figure(runs, [("force", "$F_{ext}$")], "force [N], axis", f"Contact force{case}", f["force"], axes=1),
+        time_figure(runs, [("voltage", "$u$")], "voltage [V], motor", f"Motor voltages{case}", f["voltage"]),
     ]
 
 

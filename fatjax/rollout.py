@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array
+from jax.custom_derivatives import SymbolicZero
 from jax.flatten_util import ravel_pytree
 
 from fatjax import plant as plant_mod
@@ -553,12 +554,30 @@ def _rollout_fast_primal(params: Params, static: Static) -> RolloutResult:
     return _rollout_fast(params, static)
 
 
-@_rollout_fast_primal.defjvp
 def _rollout_fast_jvp(static: Static, primals: tuple[Params], tangents: tuple[Params]) -> tuple[RolloutResult, RolloutResult]:
     # Derivatives (jvp, jacfwd, and grad / vjp through the linearised jvp) come from the
     # straightforward formulation: its checkpointed scan differentiates into far fewer,
     # larger kernels than the scalar code of the fast path (measured by fatjax.bench).
-    return jax.jvp(lambda p: _rollout_reference(p, static), primals, tangents)
+    # Only the leaves with a nonzero tangent are differentiated: instantiating the symbolic
+    # zeros of the other leaves (custom_jvp's default) made jax.grad w.r.t. one gain 1.4x
+    # slower than differentiating the reference formulation directly.
+    (params,), (tangent,) = primals, tangents
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    t_leaves = jax.tree_util.tree_leaves(tangent, is_leaf=lambda x: isinstance(x, SymbolicZero))
+    live = [i for i, t in enumerate(t_leaves) if not isinstance(t, SymbolicZero)]
+
+    def of_live(*xs: Array) -> RolloutResult:
+        full = list(leaves)
+        for i, x in zip(live, xs, strict=True):
+            full[i] = x
+        return _rollout_reference(jax.tree_util.tree_unflatten(treedef, full), static)
+
+    primal_out, tangent_out = jax.jvp(of_live, tuple(leaves[i] for i in live), tuple(t_leaves[i] for i in live))
+    # Integer / boolean outputs (the divergence flag) take float0 tangents.
+    return primal_out, tangent_out
+
+
+_rollout_fast_primal.defjvp(_rollout_fast_jvp, symbolic_zeros=True)
 
 
 def _rollout(params: Params, static: Static) -> RolloutResult:

@@ -1,81 +1,77 @@
-"""fatjax.bench: its HLO kernel counter, its ratio arithmetic, and the command's bad input.
-
-The measurements themselves are timings and are not tested (the performance targets are
-reported by `fatjax bench`, not asserted)."""
+"""fatjax.bench: its ratio arithmetic and targets, its report and figure on a made-up result,
+and the command's bad input. The measurements themselves are timings and are not tested
+(the targets are reported by `fatjax bench`, not asserted)."""
 
 import subprocess
 import sys
 
 import pytest
 
-from fatjax.bench import TARGETS, loop_kernels, ratios, steal_fraction
-
-HLO = """HloModule m
-
-%body.1 (p: (s64[], f64[2])) -> (s64[], f64[2]) {
-  %p = (s64[], f64[2]{0}) parameter(0)
-  %gte = s64[] get-tuple-element(%p), index=0
-  %c = s64[] constant(1)
-  %add_fusion = s64[] fusion(%gte, %c), kind=kLoop, calls=%fused_add
-  %x = f64[2]{0} get-tuple-element(%p), index=1
-  %mul_fusion = f64[2]{0} fusion(%x), kind=kLoop, calls=%fused_mul
-  %copy.1 = f64[2]{0} copy(%mul_fusion)
-  ROOT %t = (s64[], f64[2]{0}) tuple(%add_fusion, %copy.1)
-}
-
-%cond.1 (p: (s64[], f64[2])) -> pred[] {
-  %p = (s64[], f64[2]{0}) parameter(0)
-  ROOT %lt = pred[] constant(true)
-}
-
-ENTRY %main (a: f64[2]) -> f64[2] {
-  %a = f64[2]{0} parameter(0)
-  %z = s64[] constant(0)
-  %init = (s64[], f64[2]{0}) tuple(%z, %a)
-  %w = (s64[], f64[2]{0}) while(%init), condition=%cond.1, body=%body.1
-  ROOT %out = f64[2]{0} get-tuple-element(%w), index=1
-}
-"""
+from fatjax.bench import TARGETS, figure, ratios, rel_errors, report, steal_fraction
 
 
-def test_loop_kernels_counts_the_loop_body_kernels():
-    # two fusions and a copy; parameters, tuple plumbing and constants are not kernels
-    assert loop_kernels(HLO) == 3
-    assert loop_kernels("HloModule m\n") is None
+def _point(method, family, wall, task, current, steps=1000):
+    return {"method": method, "family": family, "steps": steps, "wall_s": wall, "cpu_s": wall,
+            "errors": {"mse_task": task, "mse_current": current}}
 
 
-def _fake(scipy_wall: float, single_wall: float, b1024_rate: float, sharded_rate: float | None, rev: float, compile_s: float,
-          baseline_duration: float = 2.0) -> dict:
-    t = {"wall_s": 1.0, "cpu_s": 1.0}
+def _fake(ours_wall=0.01, ours_err=2e-5, dfx_wall=0.1, dfx_err=1e-4, scipy_wall=5.0, batch_ours=0.002, batch_dfx=0.03,
+          grad=0.05, forward=0.02, grad_dfx=0.3, tune=None):
+    per = {"wall_s": 1.0, "cpu_s": 1.0}
     res = {
-        "baselines": {"duration_s": baseline_duration, "scipy_rk45": {"wall_s": scipy_wall, "cpu_s": scipy_wall},
-                      "numpy_rk4": {"wall_s": 2.0, "cpu_s": 2.0}},
-        "single": {"proposed": {"n_steps": 20000, "fast": {"wall_s": single_wall, "cpu_s": single_wall}, "reference": {"wall_s": 2 * single_wall}}},
-        "batch": {"proposed": [{"batch": 1024, "scenario_steps_per_s": b1024_rate, "scenario_steps_per_cpu_s": b1024_rate}]},
-        "gradient": {"proposed": {"reverse": {**t, "over_forward_wall": rev, "over_forward_cpu": rev},
-                                  "forward_mode": {**t, "over_forward_wall": 5.0}}},
-        "compile": {"proposed": {"compile_s": compile_s}},
-        "flops_per_step": {"proposed": {"fast": {"requested": 4000.0}}},
-        "sharded": {} if sharded_rate is None else {"scenario_steps_per_s": sharded_rate},
+        "machine": {"cpu": "x", "cores": 2, "jax": "0", "platform": "cpu"},
+        "reference": {"dopri8": {"mse_task": 1.0, "mse_current": 2.0}, "dopri8_rtol": 1e-11, "dopri8_steps": 9,
+                      "own_fine": {"mse_task": 1.0, "mse_current": 2.0}, "own_fine_steps": 10, "agreement": {"mse_task": 0.0, "mse_current": 0.0}},
+        "points": [_point("fatjax graded (default)", "fatjax graded", ours_wall, 1e-9, ours_err),
+                   _point("fatjax uniform dt 1e-4", "fatjax uniform", 10 * ours_wall, 1e-9, 5e-4),
+                   _point("diffrax Tsit5 rtol 0.0001", "diffrax Tsit5", dfx_wall, 1e-9, dfx_err),
+                   _point("scipy RK45 rtol 1e-06", "scipy RK45", scipy_wall, 1e-7, 1e-6)],
+        "batch": {"fatjax": {"batch": 1024, "per_rollout_s": batch_ours, "per_rollout_cpu_s": batch_ours, "wall_s": 1.0, "first_call_s": 1.0},
+                  "diffrax": [{"batch": 16, "per_rollout_s": batch_dfx, "per_rollout_cpu_s": batch_dfx}],
+                  "diffrax_best": {"batch": 16, "per_rollout_s": batch_dfx, "per_rollout_cpu_s": batch_dfx}},
+        "gradient": {"batch": 8, **{k: {**per, "wall_s": v, "cpu_s": v, "per_scenario_s": v / 8, "per_scenario_cpu_s": v / 8, "first_call_s": 1.0}
+                                    for k, v in (("fatjax_forward", forward), ("fatjax_grad", grad), ("diffrax_grad", grad_dfx))}},
+        "tuning": tune,
     }
+    res["ratios"] = ratios(res)
     return res
 
 
 def test_ratios_arithmetic_and_targets():
-    # scipy 5 s per 20,000-step rollout; ours 0.05 s: exactly the 100x target
-    r = ratios(_fake(5.0, 0.05, 20000 * 1024 / 5.0 / 2, None, 3.0, 4.9))
-    assert abs(r["single_vs_scipy"] - 100.0) < 1e-9 and r["meets"]["single_vs_scipy"]
-    assert abs(r["batch1024_vs_scipy"] - 512.0) < 1e-9 and not r["meets"]["batch1024_vs_scipy"]
-    assert r["meets"]["reverse_over_forward"] and r["meets"]["compile_s"]
-    assert r["single_vs_numpy_rk4"] == 2.0 / 0.05
-    # the sharded run counts when it is the faster one
-    r2 = ratios(_fake(5.0, 0.06, 20000 * 1024 / 5.0 / 2, 20000 * 1024 / 5.0, 3.1, 5.0))
-    assert abs(r2["batch1024_sharded_vs_scipy"] - 1024.0) < 1e-9 and r2["meets"]["batch1024_vs_scipy"]
-    assert not r2["meets"]["single_vs_scipy"] and not r2["meets"]["reverse_over_forward"] and not r2["meets"]["compile_s"]
-    assert TARGETS["compile_s"] == 5.0
-    # --quick: baselines on 0.2 s are scaled to 2 s (x10) before the ratios
-    r3 = ratios(_fake(0.5, 0.05, 20000 * 1024 / 5.0 / 2, None, 3.0, 4.9, baseline_duration=0.2))
-    assert abs(r3["single_vs_scipy"] - 100.0) < 1e-9 and abs(r3["batch1024_vs_scipy"] - 512.0) < 1e-9
+    r = _fake()["ratios"]
+    assert abs(r["single_vs_diffrax"] - 10.0) < 1e-9 and r["met"]["single_vs_diffrax"]
+    assert abs(r["single_vs_scipy"] - 500.0) < 1e-9 and r["met"]["single_vs_scipy"]
+    assert abs(r["batch_vs_diffrax"] - 15.0) < 1e-9 and r["met"]["batch_vs_diffrax"]
+    assert abs(r["grad_vs_diffrax"] - 6.0) < 1e-9 and not r["met"]["grad_vs_diffrax"]
+    assert abs(r["grad_over_forward"] - 2.5) < 1e-9 and r["met"]["grad_over_forward"]
+    assert r["met"]["accuracy"] and r["as_accurate_as_diffrax"]
+    assert r["met"]["tune_job_s"] is None and TARGETS["tune_job_s"] == 20.0
+
+
+def test_speed_targets_need_equal_accuracy():
+    # 20x faster than diffrax, but less accurate than it: the speed targets are not met.
+    r = _fake(ours_wall=0.005, ours_err=3e-4)["ratios"]
+    assert r["single_vs_diffrax"] > 10 and not r["as_accurate_as_diffrax"]
+    assert not r["met"]["single_vs_diffrax"] and not r["met"]["batch_vs_diffrax"] and not r["met"]["accuracy"]
+
+
+def test_tuning_job_targets():
+    tune = {"config": "t.toml", "cold": {"wall_s": 19.0}, "warm": {"wall_s": 8.0}, "compile_s": 11.0}
+    r = _fake(tune=tune)["ratios"]
+    assert r["met"]["tune_job_s"] and not r["met"]["tune_grad_compile_s"] and r["tune_job_warm_s"] == 8.0
+
+
+def test_report_and_figure(tmp_path):
+    res = _fake()
+    text = report(res)
+    assert "one rollout vs diffrax" in text and "target >= 10x: met" in text and "target >= 10x: NOT met" in text
+    out = figure(res, tmp_path / "wp.png")
+    assert out.stat().st_size > 1000 and not list(tmp_path.glob("*.tmp*"))
+
+
+def test_rel_errors():
+    e = rel_errors({"mse_task": 1.1, "mse_current": 0.5}, {"mse_task": 1.0, "mse_current": 1.0})
+    assert abs(e["mse_task"] - 0.1) < 1e-12 and abs(e["mse_current"] - 0.5) < 1e-12
 
 
 def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path, capsys):

@@ -83,7 +83,7 @@ BAD_KIND = _sweep_cfg('[sweep]\nsamples = 4\n[sweep.dist."payload.mass"]\nkind =
 NO_DIST = _sweep_cfg("[sweep]\nsamples = 4")
 BAD_SWEEP_KEY = _sweep_cfg('[sweep]\nsampels = 4\n[sweep.dist."payload.mass"]\nkind = "uniform"\nlow = 0.0\nhigh = 1.0')
 
-S = {"sweep": ("sweep", SWEEP, "--samples", "8", "--set", "simulation.duration=0.1")}
+SWEEP_ARGS = ("sweep", SWEEP, "--samples", "8", "--set", "simulation.duration=0.1")
 # (id, argv builder: scratch dir -> argv, the key the one line must name)
 CLI_CASES = [
     # simulate
@@ -103,11 +103,11 @@ CLI_CASES = [
     ("simulate-bad-set", lambda d: ["simulate", CIRCLE, "--set", "payload.mass"], "payload.mass"),
     ("simulate-t-off-before-t-on", lambda d: ["simulate", CIRCLE, "--set", "payload.t_on=1.0", "--set", "payload.t_off=0.5"], "payload.t_off"),
     # sweep
-    ("sweep-out-empty", lambda d: [*S["sweep"], "--out", ""], "--out"),
-    ("sweep-out-is-file", lambda d: [*S["sweep"], "--out", _file(d)], "--out"),
-    ("sweep-out-proc", lambda d: [*S["sweep"], "--out", "/proc/fatjax_hostile"], "--out"),
-    ("sweep-summary-is-dir", lambda d: [*S["sweep"], "--out", _dir_with("summary.json")(d)], "--out"),
-    ("sweep-figure-is-dir", lambda d: [*S["sweep"], "--out", _dir_with("mse_task_vs_wall_stiffness.png")(d)], "--out"),
+    ("sweep-out-empty", lambda d: [*SWEEP_ARGS, "--out", ""], "--out"),
+    ("sweep-out-is-file", lambda d: [*SWEEP_ARGS, "--out", _file(d)], "--out"),
+    ("sweep-out-proc", lambda d: [*SWEEP_ARGS, "--out", "/proc/fatjax_hostile"], "--out"),
+    ("sweep-summary-is-dir", lambda d: [*SWEEP_ARGS, "--out", _dir_with("summary.json")(d)], "--out"),
+    ("sweep-figure-is-dir", lambda d: [*SWEEP_ARGS, "--out", _dir_with("mse_task_vs_wall_stiffness.png")(d)], "--out"),
     ("sweep-three-entry-dist-on-two-links", lambda d: ["sweep", THREE_ENTRY(d), "--out", str(d / "o")], "sweep.dist.robot.link_masses"),
     ("sweep-unknown-distribution", lambda d: ["sweep", BAD_KIND(d), "--out", str(d / "o")], "sweep.dist.payload.mass.kind"),
     ("sweep-no-distributions", lambda d: ["sweep", NO_DIST(d), "--out", str(d / "o")], "sweep.dist"),
@@ -120,7 +120,7 @@ CLI_CASES = [
     ("sweep-samples-beyond-memory", lambda d: ["sweep", SWEEP, "--samples", str(10**12), "--out", str(d / "o")], "sweep.samples"),
     ("sweep-coordinator-alone", lambda d: ["sweep", SWEEP, "--coordinator", "127.0.0.1:1", "--out", str(d / "o")], "--coordinator"),
     ("sweep-process-id-alone", lambda d: ["sweep", SWEEP, "--process-id", "0", "--out", str(d / "o")], "--coordinator"),
-    ("sweep-throughput-zero", lambda d: [*S["sweep"], "--throughput", "0"], "--throughput"),
+    ("sweep-throughput-zero", lambda d: [*SWEEP_ARGS, "--throughput", "0"], "--throughput"),
     # reproduce
     ("reproduce-out-empty", lambda d: ["reproduce", "--out", ""], "--out"),
     ("reproduce-out-is-file", lambda d: ["reproduce", "--out", _file(d)], "--out"),
@@ -307,6 +307,6 @@ def test_tune_interrupt_uses_the_same_exit(monkeypatch, capsys):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(tuning.cli, "_tune_parser", interrupted)  # before run_main's own handler
+    monkeypatch.setattr(tuning.cli, "run_main", interrupted)  # outside run_main's own handler
     assert tuning.cli.main(["configs/tune_proposed.toml"]) == 130
     assert capsys.readouterr().err == "fatjax-tune: interrupted\n"

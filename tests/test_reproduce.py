@@ -77,8 +77,8 @@ def test_payload_window_is_exactly_the_step_window():
     a run with the payload matches the payload-free run bit for bit up to the state that starts
     step k_on and differs from the next one on; it matches a run whose payload is never removed
     up to the state that starts step k_off and differs after."""
-    cfg = load_config("configs/circle.toml", {"simulation.duration": 0.03, "payload.mass": 4.0})
-    params, static = build(cfg, save_every=1)
+    cfg = load_config("configs/circle.toml", {"simulation.duration": 0.03, "payload.mass": 4.0, "simulation.dt": 1e-4})
+    params, static = build(cfg, save_every=1)  # a uniform grid: the window is a step-index window
     dt = static.dt
     t_on, t_off = 0.01004, 0.02  # t_on off the step grid: rounds to step 100
     k_on, k_off = round(t_on / dt), round(t_off / dt)
@@ -180,10 +180,12 @@ def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
 @pytest.mark.slow
 def test_measure_costs(results):
     """Cost per step of both controllers (the circle's rollouts are already compiled by the fixture)."""
-    costs = measure_costs(load_cases(scenarios=["circle"]), repeats=2, controller_evals=200, stream=None)
+    cases = load_cases(scenarios=["circle"])
+    costs = measure_costs(cases, repeats=2, controller_evals=200, stream=None)
     assert set(costs) == set(CONTROLLERS)
-    for c in costs.values():
-        assert c["steps"] == 20000 and c["repeats"] == 2
+    steps = {c.controller: build(c.config)[1].n_steps for c in cases}
+    for kind, c in costs.items():
+        assert c["steps"] == steps[kind] and c["repeats"] == 2
         assert 0 < c["rollout_us_per_step_min"] <= c["rollout_us_per_step"] < 1e4
         assert 0 < c["controller_us_per_eval_min"] <= c["controller_us_per_eval"] < 1e4
     md = format_markdown(build_report(results[:2], costs))
@@ -203,3 +205,18 @@ def test_cli_rejects_bad_input(argv, message, tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("fatjax: error: ") and message in err[0]
+
+
+def test_output_names_are_the_files_reproduce_writes(tmp_path):
+    """The names reproduce checks before running (output_names) are exactly the figures make_figures
+    writes plus the two reports, so a directory in the way is found before any case runs."""
+    from fatjax.reproduce import REPORT_FILES, load_cases, make_figures, output_names
+
+    cases = load_cases(scenarios=["circle"])
+    from fatjax.metrics import METRIC_NAMES
+
+    m = {k: (False if k == "diverged" else 1e-3) for k in METRIC_NAMES}
+    fake = [CaseResult(c, dict(m), _fake_trajectory(seed=i), 0.0) for i, c in enumerate(cases)]
+    files = make_figures(fake, tmp_path, stream=None)
+    assert sorted({f.name for f in files} | set(REPORT_FILES)) == sorted(output_names(cases))
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f.name for f in files)  # atomic: no temporaries left

@@ -6,13 +6,15 @@ import numpy as np
 import pytest
 
 from fatjax import load_config, simulate
+from fatjax.config import build
 
 PAPER_MSE_TASK = 0.001534  # Section 5, Fig 1
 
 
 @pytest.mark.slow
 def test_circle_reproduces_the_paper():
-    res = simulate(load_config("configs/circle.toml"))
+    cfg = load_config("configs/circle.toml")
+    res = simulate(cfg)
     m = res.metrics
     assert not m["diverged"]
     assert abs(m["mse_task"] - PAPER_MSE_TASK) / PAPER_MSE_TASK < 0.25, m["mse_task"]
@@ -20,7 +22,9 @@ def test_circle_reproduces_the_paper():
     assert 0.25 < m["first_contact_time"] < 0.4
     assert m["peak_force"] > 10.0
     tr = res.trajectory
-    assert tr["h"].shape == (2000, 2) and np.all(np.isfinite(tr["f_true"]))
+    static = build(cfg)[1]
+    assert tr["h"].shape == (static.n_steps // static.save_every, 2) and np.all(np.isfinite(tr["f_true"]))
+    assert np.all(np.diff(tr["t"]) > 0) and tr["t"][0] == 0.0
 
 
 @pytest.mark.slow
@@ -37,7 +41,8 @@ def test_simulate_cli_writes_outputs(tmp_path):
         assert key in metrics
     assert metrics["divergence_time"] is None and metrics["diverged"] is False
     traj = np.load(tmp_path / "trajectory.npz")
-    assert traj["t"].shape == (400,)
+    static = build(load_config("configs/circle.toml", {"simulation.duration": 0.4}))[1]
+    assert traj["t"].shape == (static.n_steps // static.save_every,)
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert len(pngs) == 6 and all(p.startswith("circle_proposed_") for p in pngs)
 

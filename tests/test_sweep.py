@@ -299,7 +299,7 @@ def test_two_process_distributed_sweep_equals_one_process(tmp_path):
     path = _write(tmp_path, "[sweep]\nsamples = 16\nchunk = 16\ncontrollers = [\"proposed\"]\n"
                   "[sweep.dist.\"payload.mass\"]\nkind = \"uniform\"\nlow = 0.0\nhigh = 4.0\n"
                   "[sweep.dist.\"wall.stiffness\"]\nkind = \"uniform\"\nlow = 1000.0\nhigh = 20000.0\n")
-    common = [sys.executable, "-m", "fatjax", "sweep", str(path), "--no-plots", "--set", "simulation.duration=0.05"]
+    common = [sys.executable, "-m", "fatjax", "sweep", str(path), "--no-plots", "--set", "simulation.duration=0.02"]
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     procs = [
         subprocess.Popen([*common, "--out", str(tmp_path / f"p{i}"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],

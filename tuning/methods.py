@@ -7,7 +7,7 @@ the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
   optimiser, unchanged); a minibatch of `tune.batch` scenarios per step.
 - lbfgs: optax.lbfgs with its zoom line search on the full training set (a deterministic
   objective). It works in unconstrained coordinates u with log-gain = lo + (hi - lo) sigmoid(u),
-  so the line search never evaluates a gain outside the box. Always reverse mode.
+  so the line search never evaluates a gain outside the box. Gradients in tune.mode, as adam's.
 - cmaes: pycma's CMAEvolutionStrategy in box-normalised coordinates z in [0, 1]^d
   (z = (log-gain - lo) / (hi - lo), pycma's BoundTransform keeps candidates inside);
   each generation's candidates x training scenarios are one vmapped call.
@@ -92,9 +92,19 @@ class Box:
     def to_theta(self, z: jax.Array) -> Theta:
         return self._unravel(jnp.asarray(self.lo) + jnp.asarray(z) * jnp.asarray(self.width))
 
+    def host_theta(self, z: Any) -> Theta:
+        """to_theta outside jit, as uncommitted arrays: a committed argument would recompile the rollout's jit."""
+        return host(self.to_theta(jnp.asarray(np.asarray(z))))
+
     def from_theta(self, theta: Theta) -> np.ndarray:
         flat, _ = ravel_pytree({k: jnp.asarray(v) for k, v in theta.items()})
         return (np.asarray(flat) - self.lo) / self.width
+
+
+def host(theta: Theta) -> Theta:
+    """theta via host memory: plain uncommitted device arrays, so every compiled function sees the same kind
+    of argument (jit keys its cache on committed-ness; an output of a compiled call or a callback is committed)."""
+    return {k: jnp.asarray(np.asarray(v)) for k, v in theta.items()}
 
 
 def _leaves_dump(state: Any) -> list[np.ndarray]:
@@ -157,13 +167,8 @@ def _value_and_grad(f: Callable[..., jax.Array], mode: str) -> Callable[..., tup
 
 
 def full_value_and_grad(obj: Objective, mode: str = "reverse") -> Callable[..., tuple[jax.Array, Any]]:
-    """jit(value_and_grad(obj.loss)) in `mode`, cached: shared by adam, lbfgs's first step and the race's cost probe."""
+    """jit(value_and_grad(obj.loss)) in `mode`, cached: shared by adam, lbfgs and the race's cost probe."""
     return _cached(None if obj.key is None else (obj.key, "vg", mode), lambda: jax.jit(_value_and_grad(obj.loss, mode)))
-
-
-def full_loss(obj: Objective) -> Callable[..., jax.Array]:
-    """jit(obj.loss), cached (the race's cost probe)."""
-    return _cached(None if obj.key is None else (obj.key, "loss"), lambda: jax.jit(obj.loss))
 
 
 class Adam(Method):
@@ -199,7 +204,7 @@ class Adam(Method):
         if self.batch < self.obj.n:
             idx = jax.random.choice(jax.random.fold_in(jax.random.key(self.seed), k), self.obj.n, (self.batch,), replace=False)
             data = self._subset(data, idx)
-        loss, grads = self._vg(theta, data)
+        loss, grads = self._vg(host(theta), data)
         theta, opt_state, gnorm = self._update(theta, grads, opt_state)
         info = StepInfo(float(loss), float(gnorm), self.batch, self.batch, skipped_steps(opt_state))
         return (theta, opt_state), info
@@ -223,7 +228,7 @@ class Lbfgs(Method):
             linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=o["max_linesearch_steps"], verbose=False),
         )
         opt = self.opt
-        self._vg = full_value_and_grad(objective, "reverse")
+        self._vg = full_value_and_grad(objective, spec.mode)
         fn = self._host_objective()
 
         def step(u: jax.Array, state: Any, value: jax.Array, grad: jax.Array):
@@ -243,9 +248,11 @@ class Lbfgs(Method):
     def value_and_grad_u(self, u: Any) -> tuple[np.ndarray, np.ndarray]:
         """(loss, d loss / du) at u, through the shared compiled value_and_grad in log-gains:
         d/du loss(lo + w sigmoid(u)) = d loss / d theta x w s (1 - s), in Box's flat order."""
-        s_j = jax.nn.sigmoid(jnp.asarray(u, jnp.float64))  # as point() computes it
-        value, g_theta = self._vg(self.box.to_theta(s_j), self.obj.data)
-        s = np.asarray(s_j)
+        s = self.sigmoid(u)
+        # JAX runs callbacks under default_device(cpu:0), which is part of jit's cache key: unset it,
+        # or the rollout's value_and_grad would compile a second time for the line search.
+        with jax.default_device(None):
+            value, g_theta = self._vg(self.box.host_theta(s), self.obj.data)
         grad = np.asarray(ravel_pytree(g_theta)[0]) * self.box.width * s * (1.0 - s)
         return np.asarray(value, np.float64), grad.astype(np.float64)
 
@@ -283,8 +290,13 @@ class Lbfgs(Method):
         n = (int(ls) + int(fresh)) * self.obj.n
         return (u, opt_state), StepInfo(float(value), float(jnp.linalg.norm(grad)), n, n)
 
+    @staticmethod
+    def sigmoid(u: Any) -> np.ndarray:
+        u = np.asarray(u, np.float64)
+        return 0.5 * (1.0 + np.tanh(0.5 * u))  # = 1 / (1 + exp(-u)), without overflow
+
     def point(self, state: Any) -> Theta:
-        return self.box.to_theta(jax.nn.sigmoid(state[0]))
+        return self.box.host_theta(self.sigmoid(state[0]))
 
 
 def _batched_losses(method: Method, box: Box) -> Callable[..., Any]:
@@ -305,6 +317,11 @@ def _finite(f: np.ndarray) -> np.ndarray:
         worst = np.max(f[~bad]) if (~bad).any() else 1.0
         f[bad] = 10.0 * abs(worst) + 1.0
     return f
+
+
+def default_population(dim: int) -> int:
+    """pycma's default population, 4 + floor(3 ln d); random search uses it too (one compiled batch shape)."""
+    return 4 + int(3 * math.log(dim))
 
 
 @contextlib.contextmanager
@@ -330,7 +347,7 @@ class Cmaes(Method):
         super().__init__(spec, objective, seed)
         o = spec.opts("cmaes")
         self.box = box
-        self.population = int(o["population"]) or 4 + int(3 * math.log(box.dim))
+        self.population = int(o["population"]) or default_population(box.dim)
         self.sigma0 = float(o["sigma0"])
         self._losses = _batched_losses(self, box)
 
@@ -338,7 +355,12 @@ class Cmaes(Method):
         import cma
 
         z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
-        opts = {"bounds": [0.0, 1.0], "popsize": self.population, "seed": self.seed % (2**32 - 1) + 1, "verbose": -9}
+        seed = self.seed % (2**32 - 1) + 1
+        # pycma draws through opts["randn"]: our own RandomState, pickled with the strategy, so a
+        # resumed run continues the same stream (the default, np.random.randn, unpickles as a copy
+        # of whatever numpy's global state was when the checkpoint was written).
+        rs = np.random.RandomState(seed)
+        opts = {"bounds": [0.0, 1.0], "popsize": self.population, "seed": seed, "randn": rs.randn, "verbose": -9}
         with _numpy_global_rng(None) as rng:
             es = cma.CMAEvolutionStrategy(z0, self.sigma0, opts)
         return {"es": es, "rng": rng["state"], "best_z": z0, "best_f": math.inf}
@@ -362,7 +384,7 @@ class Cmaes(Method):
         return state, StepInfo(state["best_f"], math.nan, len(X) * self.obj.n, 0)
 
     def point(self, state: Any) -> Theta:
-        return self.box.to_theta(jnp.asarray(state["best_z"]))
+        return self.box.host_theta(state["best_z"])
 
     def dump(self, state: Any) -> Any:
         return {**state, "es": pickle.dumps(state["es"])}
@@ -379,7 +401,7 @@ class RandomSearch(Method):
     def __init__(self, spec: TuneSpec, objective: Objective, seed: int, box: Box):
         super().__init__(spec, objective, seed)
         self.box = box
-        self.population = int(spec.opts("random")["population"])
+        self.population = int(spec.opts("random")["population"]) or default_population(box.dim)
         self._losses = _batched_losses(self, box)
 
     def init(self, theta0: Theta) -> Any:
@@ -398,7 +420,7 @@ class RandomSearch(Method):
         return state, StepInfo(state["best_f"], math.nan, self.population * self.obj.n, 0)
 
     def point(self, state: Any) -> Theta:
-        return self.box.to_theta(jnp.asarray(state["best_z"]))
+        return self.box.host_theta(state["best_z"])
 
     def dump(self, state: Any) -> Any:
         return dict(state)

@@ -30,14 +30,14 @@ import numpy as np
 
 from fatjax.config import Config
 from fatjax.simulate import json_safe
-from tuning.methods import full_loss, full_value_and_grad
+from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
-from tuning.report import _fmt, summarize
+from tuning.report import _fmt, mse_task_ratio, summarize
 from tuning.spec import METHODS
 from tuning.train import drive, make_evaluator, objective_of, problem_method, setup
 
 RACE_FILES = ("race.csv", "race.json", "race.md", "race.png")
-DEFAULT_BUDGET_S = 30.0
+DEFAULT_BUDGET_S = 20.0
 GRADIENT_METHODS = ("adam", "lbfgs")
 CSV_FIELDS = ("method", "iteration", "wall_s", "rollouts", "grad_evals", "rollout_equiv", "train_loss", "val_loss", "best_val_loss")
 
@@ -57,7 +57,8 @@ def measure_grad_cost(pb: Any) -> dict[str, float]:
     """Seconds of one forward evaluation and one value_and_grad (tune.mode) on the training set, and their ratio."""
     obj = objective_of(pb)
     theta0 = initial_theta(pb.params, pb.spec)
-    t_fwd = _timed(full_loss(obj), theta0, obj.data)
+    evaluate = make_evaluator(pb.static, pb.spec)  # the same loss, already compiled by setup for the training set
+    t_fwd = _timed(evaluate, theta0, pb.params, pb.train, pb.train_limits)
     t_grad = _timed(full_value_and_grad(obj, pb.spec.mode), theta0, obj.data)
     return {"forward_s": t_fwd, "value_and_grad_s": t_grad, "grad_cost": t_grad / t_fwd}
 
@@ -108,7 +109,6 @@ def run_race(
         with np.errstate(divide="ignore", invalid="ignore"):
             peak = np.asarray(tuned_m.peak_voltage)[live] / np.asarray(init_m.peak_voltage)[live]
         last = history[-1]
-        init_mse = s_init["mse_task"]["mean"]
         results[name] = {
             "iterations": last["step"],
             "wall_s": last["wall_s"],
@@ -120,7 +120,7 @@ def run_race(
             "initial_val_loss": history[0]["val_loss"],
             "final_val_loss": last["best_val_loss"],
             "best_gains": {k: np.asarray(v).tolist() for k, v in gains_of(best_theta).items()},
-            "mse_task_ratio": s_tuned["mse_task"]["mean"] / init_mse if init_mse > 0 else math.nan,
+            "mse_task_ratio": mse_task_ratio(s_tuned, s_init),
             "max_peak_voltage_ratio": float(np.max(peak)) if peak.size else math.nan,
             "validation": s_tuned,
             "history": history,

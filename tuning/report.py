@@ -39,6 +39,12 @@ def summarize(metrics: Any) -> dict[str, dict[str, float]]:
     return out
 
 
+def mse_task_ratio(s_tuned: dict[str, Any], s_init: dict[str, Any]) -> float:
+    """Tuned / initial mean mse_task; nan (printed "—") when the initial mean is 0 or not finite."""
+    a, b = s_init["mse_task"]["mean"], s_tuned["mse_task"]["mean"]
+    return b / a if math.isfinite(a) and a > 0 else math.nan
+
+
 def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
     pb = result.problem
     evaluate = make_evaluator(pb.static, pb.spec)
@@ -68,15 +74,13 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     live = ~(np.asarray(init_m.diverged) | np.asarray(tuned_m.diverged))
     with np.errstate(divide="ignore", invalid="ignore"):  # a zero initial peak voltage gives inf, not a crash
         peak_ratio = np.asarray(tuned_m.peak_voltage)[live] / np.asarray(init_m.peak_voltage)[live]
-    init_mse = s_init["mse_task"]["mean"]
     report = {
         "controller": spec.controller,
         "method": result.method,
         "config": str(pb.config.source),
         "gains": {"initial": {k: v.tolist() for k, v in initial.items()}, "tuned": {k: v.tolist() for k, v in best.items()}},
         "validation": {"samples": spec.validation_samples, "seed": spec.validation_seed, "initial": s_init, "tuned": s_tuned},
-        # no ratio (nan, printed "—") when the initial mean mse_task is 0 or every scenario diverged
-        "mse_task_ratio": s_tuned["mse_task"]["mean"] / init_mse if init_mse > 0 else math.nan,
+        "mse_task_ratio": mse_task_ratio(s_tuned, s_init),
         "max_peak_voltage_ratio": float(peak_ratio.max()) if peak_ratio.size else math.nan,
         "iterations": spec.iterations,
         "skipped_steps": result.skipped,

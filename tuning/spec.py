@@ -32,7 +32,8 @@
     population = 10                # >= 2 candidates per generation; omitted: pycma's 4 + 3 ln(d)
     sigma0 = 0.2                   # initial step size, as a fraction of each log-bound width, in (0, 1]
     [tune.random]                  # uniform in log space within the bounds (the floor)
-    population = 16                # >= 1 candidates per iteration, evaluated in one batched call
+    population = 10                # >= 1 candidates per iteration, one batched call; omitted: as CMA-ES's
+                                   # default, so a race compiles one batched (candidates x scenarios) call
     [tune.dist."payload.mass"]     # the scenario distribution, as in [sweep.dist]
     kind = "uniform"
     low = 0.0
@@ -60,7 +61,7 @@ METHOD_KEYS: dict[str, dict[str, tuple[Any, str, float]]] = {
     "adam": {},
     "lbfgs": {"memory_size": (10, "int", 1), "max_linesearch_steps": (20, "int", 1)},
     "cmaes": {"population": (0, "int", 2), "sigma0": (0.2, "float01", 0.0)},
-    "random": {"population": (16, "int", 1)},
+    "random": {"population": (0, "int", 1)},
 }
 
 _DEFAULTS: dict[str, Any] = {

@@ -1,0 +1,356 @@
+"""The tuning methods (adam, lbfgs, cmaes, random) and `fatjax-tune race`.
+
+Fast tier: closed-form objectives (no rollout), checkpoint files, bad input (all refused before
+any compilation). Slow tier (@pytest.mark.slow): the real objective on a 0.05 s horizon, resume
+per method, and a short race whose saved gains are re-evaluated.
+"""
+
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tuning  # noqa: F401  (registers [tune])
+from fatjax.cli import UsageError
+from fatjax.config import ConfigError, load_config
+from tuning.methods import Box, Cmaes, Lbfgs, Objective, RandomSearch, make_method
+from tuning.spec import METHODS, parse_tune
+
+SHORT = {
+    "simulation.duration": 0.05,
+    "tune.iterations": 4,
+    "tune.batch": 2,
+    "tune.train_samples": 2,
+    "tune.validation_samples": 2,
+    "tune.validate_every": 2,
+    "tune.checkpoint_every": 2,
+    "tune.learning_rate": 0.2,
+}
+
+
+def short_cfg(**over):
+    return load_config("configs/tune_proposed.toml", {**SHORT, **over})
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return parse_tune(short_cfg())  # parsing compiles nothing
+
+
+def theta_like(spec):
+    """The shipped config's initial log-gains (Kp, Kd, Kc: 2-vectors; gamma_xi, gamma_f: scalars)."""
+    init = {"Kp": [1200.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}
+    return {k: jnp.log(jnp.asarray(init[k], dtype=float)) for k in spec.gains}
+
+
+def quadratic(spec, inside=True):
+    """f(x) = 1/2 x^T A x - b^T x over the flat log-gains x (Box order): minimum x* = A^-1 b, in closed form."""
+    th0 = theta_like(spec)
+    box = Box(dict(spec.bounds), th0)
+    rng = np.random.default_rng(7)
+    m = rng.normal(size=(box.dim, box.dim))
+    a = m @ m.T / box.dim + np.eye(box.dim)  # SPD, condition number ~ 10
+    z_star = rng.uniform(0.2, 0.8, box.dim) if inside else np.full(box.dim, 1.7)  # outside: pushes onto the bounds
+    x_star = box.lo + z_star * box.width
+    b = a @ x_star
+    a_j, b_j = jnp.asarray(a), jnp.asarray(b)
+
+    def loss(theta, data):
+        from jax.flatten_util import ravel_pytree
+
+        x = ravel_pytree(theta)[0]
+        return 0.5 * x @ a_j @ x - b_j @ x
+
+    return Objective(loss, (), 1), box, np.linalg.solve(a, b), th0
+
+
+def test_lbfgs_agrees_with_the_closed_form_minimum_of_a_quadratic(spec):
+    obj, box, x_star, th0 = quadratic(spec)
+    m = Lbfgs(spec, obj, 0, box)
+    state = m.init(th0)
+    losses = []
+    for k in range(40):
+        state, info = m.step(state, k)
+        losses.append(info.loss)
+    x = box.from_theta(m.point(state)) * box.width + box.lo
+    np.testing.assert_allclose(x, x_star, rtol=0, atol=1e-6)
+    assert losses[-1] <= losses[0]
+    assert info.rollouts == info.grad_evals >= 1  # each line-search step is one value-and-gradient
+
+
+def test_cmaes_candidates_stay_inside_the_bounds(spec):
+    """With the minimum outside the box and the largest step size, every candidate CMA-ES asks
+    for (and every gain it returns) lies inside [tune.bounds]."""
+    obj, box, _, th0 = quadratic(parse_tune(short_cfg(**{"tune.cmaes": {"sigma0": 1.0, "population": 6}})), inside=False)
+    s = parse_tune(short_cfg(**{"tune.cmaes": {"sigma0": 1.0, "population": 6}}))
+    m = Cmaes(s, obj, 3, box)
+    state = m.init(th0)
+    first = None
+    for k in range(15):
+        X, Z = m.ask(state)
+        assert len(X) == 6
+        raw = np.asarray(X)
+        assert raw.min() >= 0.0 and raw.max() <= 1.0  # as pycma gives them, not only after our clip
+        state, info = m.step(state, k)
+        first = info.loss if first is None else first
+        for name, v in m.point(state).items():
+            lo, hi = s.bounds[name]
+            g = np.exp(np.asarray(v))
+            assert np.all(g >= lo * (1 - 1e-12)) and np.all(g <= hi * (1 + 1e-12)), name
+    assert info.loss < first
+    assert info.rollouts == 6 and info.grad_evals == 0
+
+
+def test_cmaes_and_random_are_deterministic_by_seed_and_ignore_numpys_global_rng(spec):
+    obj, box, _, th0 = quadratic(spec)
+
+    def run(cls, seed, disturb):
+        m = cls(spec, obj, seed, box)
+        state = m.init(th0)
+        for k in range(5):
+            if disturb:
+                np.random.seed(1234 + k)  # other code drawing from numpy's global RNG must not matter
+                np.random.rand(3)
+            state, _ = m.step(state, k)
+        return box.from_theta(m.point(state))
+
+    for cls in (Cmaes, RandomSearch):
+        a, b, c = run(cls, 0, False), run(cls, 0, True), run(cls, 1, False)
+        np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_state_survives_a_pickled_checkpoint_exactly(spec, name):
+    """Two iterations, dump + pickle + load into a fresh method object (numpy's global RNG disturbed
+    in between), two more: bitwise the same point as four uninterrupted iterations."""
+    import pickle
+
+    obj, box, _, th0 = quadratic(spec)
+
+    def run(cut):
+        m = make_method(name, spec, obj, th0)
+        state = m.init(th0)
+        for k in range(4):
+            if cut and k == 2:
+                blob = pickle.loads(pickle.dumps(m.dump(state)))
+                np.random.seed(5)
+                m = make_method(name, spec, obj, th0)
+                state = m.load(blob, th0)
+            state, _ = m.step(state, k)
+        return box.from_theta(m.point(state))
+
+    np.testing.assert_array_equal(run(False), run(True))
+
+
+def test_random_search_is_uniform_in_log_space_within_the_bounds(spec):
+    obj, box, _, th0 = quadratic(spec)
+    m = RandomSearch(spec, obj, 0, box)
+    z = np.concatenate([m.candidates(k) for k in range(40)])
+    assert m.population == 4 + int(3 * math.log(box.dim))  # omitted: CMA-ES's default (one compiled shape)
+    assert z.shape == (40 * m.population, box.dim)
+    assert z.min() >= 0.0 and z.max() <= 1.0
+    np.testing.assert_allclose(z.mean(axis=0), 0.5, atol=0.05)  # 400 draws: sd of the mean 0.014
+    np.testing.assert_allclose(z.std(axis=0), math.sqrt(1 / 12), atol=0.03)
+
+
+def test_every_method_lowers_a_quadratic_from_the_same_start(spec):
+    obj, box, x_star, th0 = quadratic(spec)
+    f = obj.loss
+    start = float(f(th0, ()))
+    for name in METHODS:
+        m = make_method(name, spec, obj, th0)
+        state = m.init(th0)
+        for k in range(8):
+            state, _ = m.step(state, k)
+        assert float(f(m.point(state), ())) < start, name
+
+
+# ----------------------------------------------------------------------------- bad input, before any work
+BAD_CONFIG = [
+    ({"tune.method": "cma"}, "tune.method: 'cma' is not one of adam, lbfgs, cmaes, random; did you mean 'cmaes'"),
+    ({"tune.cmaes": {"population": 1}}, "tune.cmaes.population: must be at least 2, got 1"),
+    ({"tune.lbfgs": {"memory_size": 0}}, "tune.lbfgs.memory_size: must be at least 1, got 0"),
+    ({"tune.lbfgs": {"max_linesearch_steps": 0}}, "tune.lbfgs.max_linesearch_steps: must be at least 1"),
+    ({"tune.cmaes": {"sigma0": 0.0}}, "tune.cmaes.sigma0: must lie in (0, 1]"),
+    ({"tune.cmaes": {"popsize": 8}}, "tune.cmaes.popsize: unknown key"),
+    ({"tune.random": {"population": 0}}, "tune.random.population: must be at least 1"),
+    ({"tune.random": 3}, "tune.random: expected a table"),
+    ({"tune.seed": -1}, "tune.seed: must be an integer in [0, 2^32), got -1"),
+    ({"tune.validation_seed": 2**32}, "tune.validation_seed: must be an integer in [0, 2^32)"),
+    ({"tune.bounds": {"Kp": [2000.0, 8000.0]}}, "tune.bounds.Kp: the initial proposed.Kp = [1200.0, 1200.0] lies outside [2000.0, 8000.0]"),
+    ({"tune.bounds": {"gamma_xi": [1e-6, 1e-5]}}, "tune.bounds.gamma_xi: the initial proposed.gamma_xi = 0.0001 lies outside"),
+]
+
+
+@pytest.mark.parametrize("over, message", BAD_CONFIG, ids=[f"{next(iter(o))}-{i}" for i, (o, _) in enumerate(BAD_CONFIG)])
+def test_bad_method_config(over, message):
+    with pytest.raises(ConfigError) as err:
+        parse_tune(load_config("configs/tune_proposed.toml", over))
+    assert message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+BAD_CLI = [
+    (["race", "C", "--methods", "adam,cma"], "--methods: unknown method 'cma'"),
+    (["race", "C", "--methods", "adam,adam"], "--methods: 'adam,adam' names a method twice"),
+    (["race", "C", "--methods", ""], "--methods: expected a comma-separated list"),
+    (["race", "C", "--budget-s", "0"], "--budget-s: must be a positive number, got 0.0"),
+    (["race", "C", "--budget-s", "nan"], "--budget-s: must be a positive number"),
+    (["race", "C", "--budget-rollouts", "-5"], "--budget-rollouts: must be a positive number, got -5.0"),
+    (["race", "C", "--seed", "-3"], "--seed: must be an integer in [0, 2^32), got -3"),
+    (["race", "C", "--set", "tune.cmaes={population=1}"], "tune.cmaes.population: must be at least 2"),
+    (["race", "C", "--set", "tune.lbfgs={memory_size=0}"], "tune.lbfgs.memory_size: must be at least 1"),
+    (["C", "--set", 'tune.method="bfgs"'], "tune.method: 'bfgs' is not one of"),
+    (["C", "--seed", "4294967296"], "--seed: must be an integer in [0, 2^32)"),
+    (["C", "--set", "tune.bounds={Kp=[2000.0, 8000.0]}"], "tune.bounds.Kp: the initial proposed.Kp"),
+    (["C", "--resume"], "--resume: no checkpoint"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_CLI, ids=[" ".join(a) for a, _ in BAD_CLI])
+def test_bad_cli_input_exits_2_with_one_line_and_writes_nothing(argv, message, tmp_path, capsys):
+    from tuning.cli import main
+
+    out = tmp_path / "out"
+    argv = [a if a != "C" else "configs/tune_proposed.toml" for a in argv] + ["--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert message in err
+    assert not out.exists()
+
+
+def test_race_refuses_an_out_that_is_a_file_and_both_budgets(tmp_path, capsys):
+    from tuning.cli import main
+
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["race", "configs/tune_proposed.toml", "--out", str(f)]) == 2
+    assert "--out: " in capsys.readouterr().err
+    with pytest.raises(SystemExit) as ex:  # argparse: mutually exclusive
+        main(["race", "configs/tune_proposed.toml", "--out", str(tmp_path / "o"), "--budget-s", "1", "--budget-rollouts", "1"])
+    assert ex.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--budget-rollouts" in err
+
+
+# ----------------------------------------------------------------------------- checkpoint file
+def _payload():
+    return {"fingerprint": "f", "method": "cmaes", "step": 2, "best_val": 0.5, "best_theta": {"Kp": np.ones(2)},
+            "history": [], "counters": {}, "state": {"x": np.arange(3.0)}}
+
+
+def test_checkpoint_is_one_file_with_a_content_hash(tmp_path):
+    from tuning.train import CHECKPOINT, read_checkpoint, save_checkpoint
+
+    path = save_checkpoint(tmp_path, _payload())
+    assert sorted(p.name for p in tmp_path.iterdir()) == [CHECKPOINT]  # no pair, no temporary left
+    back = read_checkpoint(path)
+    np.testing.assert_array_equal(back["state"]["x"], np.arange(3.0))
+    data = path.read_bytes()
+    for name, bad in [("truncated", data[:-7]), ("flipped", data[:-3] + bytes([data[-3] ^ 1]) + data[-2:]),
+                      ("empty", b""), ("foreign", b"PK\x03\x04 not ours")]:
+        path.write_bytes(bad)
+        with pytest.raises(UsageError) as err:
+            read_checkpoint(path)
+        msg = str(err.value)
+        assert str(path) in msg and "corrupt or truncated checkpoint" in msg and "\n" not in msg, name
+
+
+def test_corrupt_checkpoint_on_resume_is_one_line_exit_2_before_any_work(tmp_path, capsys):
+    from tuning.cli import main
+    from tuning.train import save_checkpoint
+
+    path = save_checkpoint(tmp_path, _payload())
+    path.write_bytes(path.read_bytes()[:100])
+    assert main(["configs/tune_proposed.toml", "--out", str(tmp_path), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(path) in err and "corrupt or truncated" in err
+
+
+def test_foreign_checkpoint_is_refused(tmp_path, capsys):
+    from tuning.cli import main
+    from tuning.train import save_checkpoint
+
+    save_checkpoint(tmp_path, _payload())  # valid file, another config's fingerprint
+    assert main(["configs/tune_proposed.toml", "--out", str(tmp_path), "--resume"]) == 2
+    assert "made with a different config" in capsys.readouterr().err
+
+
+def test_report_ratio_with_zero_initial_mse_task_is_not_a_crash():
+    from tuning.report import _fmt, mse_task_ratio
+
+    assert math.isnan(mse_task_ratio({"mse_task": {"mean": 0.0}}, {"mse_task": {"mean": 0.0}}))
+    assert math.isnan(mse_task_ratio({"mse_task": {"mean": 1e-3}}, {"mse_task": {"mean": math.nan}}))
+    assert mse_task_ratio({"mse_task": {"mean": 1.0}}, {"mse_task": {"mean": 4.0}}) == 0.25
+    assert _fmt(math.nan) == "—"
+
+
+# ----------------------------------------------------------------------------- the real objective (slow)
+@pytest.fixture(scope="module")
+def problem():
+    from tuning.train import setup
+
+    return setup(short_cfg())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", METHODS)
+def test_each_method_lowers_the_short_rollout_objective(problem, name, tmp_path):
+    from tuning.train import train
+
+    res = train(problem.config, tmp_path, progress=False, problem=problem, method=name)
+    h = res.history
+    assert h[-1]["best_val_loss"] < h[0]["val_loss"], name
+    assert h[-1]["rollouts"] > 0 and (h[-1]["grad_evals"] > 0) == (name in ("adam", "lbfgs"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", METHODS)
+def test_resume_is_exact_for_each_method(problem, name, tmp_path):
+    from tuning.train import train
+
+    full = train(problem.config, tmp_path / "full", progress=False, problem=problem, method=name)
+    train(problem.config, tmp_path / "cut", stop_after=2, progress=False, problem=problem, method=name)
+    np.random.seed(99)  # the interruption may leave numpy's global RNG anywhere
+    resumed = train(problem.config, tmp_path / "cut", resume=True, progress=False, problem=problem, method=name)
+    for k in full.theta:
+        np.testing.assert_array_equal(np.asarray(full.theta[k]), np.asarray(resumed.theta[k]), err_msg=f"{name} {k}")
+        np.testing.assert_array_equal(np.asarray(full.best_theta[k]), np.asarray(resumed.best_theta[k]), err_msg=f"{name} {k}")
+    for key in ("loss", "val_loss", "best_val_loss", "rollouts", "grad_evals"):
+        assert [r[key] for r in full.history] == pytest.approx([r[key] for r in resumed.history], nan_ok=True, rel=0, abs=0), key
+
+
+@pytest.mark.slow
+def test_race_outputs_are_written_and_consistent(problem, tmp_path):
+    """A short race by rollout budget: four files; the CSV, JSON and table agree; each method's best
+    validation loss, re-evaluated from the gains saved in race.json, matches to 1e-9."""
+    import csv
+
+    from tuning.race import RACE_FILES, run_race, write_race
+    from tuning.train import make_evaluator
+
+    race = run_race(problem.config, METHODS, budget_rollouts=40, progress=False)
+    write_race(race, tmp_path, "fatjax-tune race (test)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(RACE_FILES)
+    saved = json.loads((tmp_path / "race.json").read_text())
+    rows = list(csv.DictReader(open(tmp_path / "race.csv")))
+    md = (tmp_path / "race.md").read_text()
+    evaluate = make_evaluator(problem.static, problem.spec)
+    for name in METHODS:
+        r = saved["results"][name]
+        assert r["rollout_equiv"] >= 40 and r["iterations"] >= 1
+        mine = [row for row in rows if row["method"] == name]
+        assert len(mine) == r["iterations"] + 1
+        assert float(mine[-1]["best_val_loss"]) == r["final_val_loss"]
+        best = [float(row["best_val_loss"]) for row in mine]
+        assert best == sorted(best, reverse=True)  # best so far never rises
+        theta = {k: jnp.log(jnp.asarray(v, dtype=float)) for k, v in r["best_gains"].items()}
+        again = float(evaluate(theta, problem.params, problem.val, problem.val_limits)[0])
+        assert again == pytest.approx(r["final_val_loss"], rel=1e-9, abs=0), name
+        assert f"| {name} | " in md
+    assert saved["cost"]["grad_cost"] > 0
+    assert set(saved["goals"]) == {"gradient_reaches_cmaes_in_third", "mse_task_0.3_at_peak_voltage_1.1"}
