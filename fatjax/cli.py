@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from fatjax.config import ConfigError
 from fatjax.interrupt import entry_point, interrupted
 
-SUBCOMMANDS = ["simulate", "sweep", "scaling", "reproduce", "bench"]
+SUBCOMMANDS = ["simulate", "sweep", "scaling", "reproduce", "bench", "convergence"]
 
 
 class UsageError(Exception):

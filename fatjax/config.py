@@ -66,7 +66,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "dt_min": _f(1e-6, "positive", "s, graded grid: the first step after t = 0 and after each payload switch"),
         "growth": _f(1.05, "positive", "graded grid: ratio of consecutive steps while they grow, 1 < growth <= 2"),
         "integrator": Field("str", "rk4", choices=("rk4", "euler"), doc="fixed-step method"),
-        "save_every": Field("int", 10, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "
+        "save_every": Field("int", 1, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "
                             "non-uniform as the steps; a remainder of steps at the end is not recorded)"),
         "divergence_threshold": _f(1e6, "positive", "|q|, |q'| or |I| beyond this counts as divergence"),
         "singularity_margin": _f(0.1, "positive", "minimum |sin q2| along h_d (distance from a singular pose)"),

@@ -90,7 +90,9 @@ def scenario(n: int, kind: str, duration: float = 0.5) -> Config:
     """The circle scenario for n links and controller `kind`, `duration` s long."""
     if n not in SUPPORTED_N:
         raise ValueError(f"n: {n} links unsupported (supported: {SUPPORTED_N}; a planar task has at most (x, y, phi))")
-    return load_config(None, {"robot.link_lengths": LINKS[n], "controller.kind": kind, "simulation.duration": duration})
+    # A uniform 1e-4 s grid: the measurement is the cost of a step, on a fixed number of them.
+    return load_config(None, {"robot.link_lengths": LINKS[n], "controller.kind": kind, "simulation.duration": duration,
+                              "simulation.dt": 1e-4})
 
 
 def rk4_step(params: Params, static: Static) -> tuple[Callable[[Array, Any], Array], Array, Any]:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from fatjax.batch import BATCHABLE, INFEASIBLE, chunk_size, infeasible_scenarios, simulate_batch
-from fatjax.config import Config, ConfigError, _suggest, register_table
+from fatjax.config import Config, ConfigError, _suggest, register_table, time_grid
 from fatjax.controllers import KINDS
 from fatjax.metrics import METRIC_NAMES
 
@@ -370,9 +370,9 @@ def measure_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: 
 
     use_precision(cfg)
     values = sample(spec.dists, max(sizes), spec.seed)
-    steps = round(cfg["simulation"]["duration"] / cfg["simulation"]["dt"])
     for kind in spec.controllers:
         ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+        steps = time_grid(ck).n_steps  # the controllers' graded grids differ (their dt_max defaults do)
         for b in sizes:
             vals = {k: v[:b] for k, v in keys_for(kind, values).items()}
             t0 = time.perf_counter()

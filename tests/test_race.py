@@ -207,6 +207,7 @@ BAD_CLI = [
     (["C", "--seed", "4294967296"], "--seed: must be an integer in [0, 2^32)"),
     (["C", "--set", "tune.bounds={Kp=[2000.0, 8000.0]}"], "tune.bounds.Kp: the initial proposed.Kp"),
     (["C", "--resume"], "--resume: no checkpoint"),
+    (["compare", "C", "C"], "compare: both configs tune the proposed controller"),
 ]
 
 

@@ -42,7 +42,8 @@ def test_recording_does_not_change_the_result(short_cfg):
     rec = rollout(params, static.__class__(**{**static.__dict__, "save_every": 10}))
     _metrics_close(quiet.metrics, rec.metrics, 1e-13)
     assert rec.trajectory.t.shape == (static.n_steps // 10,)
-    np.testing.assert_allclose(rec.trajectory.t[1] - rec.trajectory.t[0], 10 * static.dt)
+    # Sample j is the state at the start of step 10 j, on whatever grid the config has.
+    np.testing.assert_allclose(np.asarray(rec.trajectory.t), np.asarray(static.grid.times(10 * np.arange(static.n_steps // 10))), rtol=0, atol=1e-15)
 
 
 @pytest.mark.slow
