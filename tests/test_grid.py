@@ -5,9 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import passive_arm
 
-from fatjax import arm
-from fatjax.arm import ArmParams
 from fatjax.config import ConfigError, build, load_config
 from fatjax.grid import TimeGrid
 from fatjax.integrator import rk4
@@ -50,18 +49,8 @@ def test_truncated_grid_keeps_its_first_steps():
     assert abs(g.end_time - GRADED.numpy_times()[100]) < 1e-18
 
 
-def _passive_arm():
-    p = ArmParams(jnp.array([0.75, 0.75]), jnp.array([0.375, 0.375]), jnp.array([0.5, 0.5]), jnp.array([0.0234, 0.0234]), jnp.array(9.81))
-
-    def f(y, _):
-        q, qd = y[:2], y[2:]
-        return jnp.concatenate([qd, arm.small_solve(arm.mass_matrix(p, q), -arm.bias_forces(p, q, qd))]), None
-
-    return f
-
-
 def _integrate_on(g: TimeGrid) -> jax.Array:
-    f = _passive_arm()
+    f = passive_arm()
     y0 = jnp.array([0.3, 0.5, 0.0, 0.0])
     h = g.steps(jnp.arange(g.n_steps))
     return jax.lax.scan(lambda y, hk: (rk4(f, y, (None, None, None), hk)[0], None), y0, h)[0]

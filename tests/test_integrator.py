@@ -2,24 +2,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import passive_arm
 
-from fatjax import arm
-from fatjax.arm import ArmParams
 from fatjax.integrator import euler, rk4
 
 
-def _passive_arm():
-    p = ArmParams(jnp.array([0.75, 0.75]), jnp.array([0.375, 0.375]), jnp.array([0.5, 0.5]), jnp.array([0.0234, 0.0234]), jnp.array(9.81))
-
-    def f(y, _):
-        q, qd = y[:2], y[2:]
-        return jnp.concatenate([qd, arm.small_solve(arm.mass_matrix(p, q), -arm.bias_forces(p, q, qd))]), None
-
-    return f
-
-
 def _integrate(method, dt, t_end=1.0):
-    f = _passive_arm()
+    f = passive_arm()
     n = round(t_end / dt)
     y0 = jnp.array([0.3, 0.5, 0.0, 0.0])
     return jax.lax.fori_loop(0, n, lambda _, y: method(f, y, (None, None, None), dt)[0], y0)

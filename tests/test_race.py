@@ -11,6 +11,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import short_tune
 
 import tuning  # noqa: F401  (registers [tune])
 from fatjax.cli import UsageError
@@ -18,20 +19,9 @@ from fatjax.config import ConfigError, load_config
 from tuning.methods import Box, Cmaes, Lbfgs, Objective, RandomSearch, make_method
 from tuning.spec import METHODS, parse_tune
 
-SHORT = {
-    "simulation.duration": 0.05,
-    "tune.iterations": 4,
-    "tune.batch": 2,
-    "tune.train_samples": 2,
-    "tune.validation_samples": 2,
-    "tune.validate_every": 2,
-    "tune.checkpoint_every": 2,
-    "tune.learning_rate": 0.2,
-}
-
 
 def short_cfg(**over):
-    return load_config("configs/tune_proposed.toml", {**SHORT, **over})
+    return short_tune(**over)
 
 
 @pytest.fixture(scope="module")

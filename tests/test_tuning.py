@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import short_tune
 from fdcheck import fd_check
 
 import tuning  # noqa: F401  (registers [tune])
@@ -14,21 +15,6 @@ from fatjax.config import ConfigError, load_config
 from tuning.objective import initial_theta, make_batch_loss
 from tuning.spec import parse_tune
 from tuning.train import apply_update, make_optimizer, setup, skipped_steps, train
-
-SHORT = {
-    "simulation.duration": 0.05,
-    "tune.iterations": 4,
-    "tune.batch": 2,
-    "tune.train_samples": 2,
-    "tune.validation_samples": 2,
-    "tune.validate_every": 2,
-    "tune.checkpoint_every": 2,
-    "tune.learning_rate": 0.2,
-}
-
-
-def short_tune(**over):
-    return load_config("configs/tune_proposed.toml", {**SHORT, **over})
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,35 @@
+"""Small cases shared by several test modules (imported like fdcheck)."""
+
+import jax.numpy as jnp
+
+from fatjax import arm
+from fatjax.arm import ArmParams
+from fatjax.config import load_config
+
+# A short tuning job: 0.05 s horizon, 4 iterations on 2 + 2 scenarios.
+TUNE_SHORT = {
+    "simulation.duration": 0.05,
+    "tune.iterations": 4,
+    "tune.batch": 2,
+    "tune.train_samples": 2,
+    "tune.validation_samples": 2,
+    "tune.validate_every": 2,
+    "tune.checkpoint_every": 2,
+    "tune.learning_rate": 0.2,
+}
+
+
+def short_tune(**over):
+    """configs/tune_proposed.toml cut to TUNE_SHORT, with dotted-key overrides."""
+    return load_config("configs/tune_proposed.toml", {**TUNE_SHORT, **over})
+
+
+def passive_arm():
+    """The paper's 2-link arm without motors or gravity compensation, as f(y, _) -> (y', None), y = (q, q')."""
+    p = ArmParams(jnp.array([0.75, 0.75]), jnp.array([0.375, 0.375]), jnp.array([0.5, 0.5]), jnp.array([0.0234, 0.0234]), jnp.array(9.81))
+
+    def f(y, _):
+        q, qd = y[:2], y[2:]
+        return jnp.concatenate([qd, arm.small_solve(arm.mass_matrix(p, q), -arm.bias_forces(p, q, qd))]), None
+
+    return f
