@@ -90,20 +90,25 @@ def test_closed_loop_converges_at_fourth_order_on_graded_grids():
 
 
 # The shipped configs at their defaults, with the controllers `fatjax reproduce` runs on them.
+# circle.toml and square.toml are their _payload twins without the payload, on the same grids;
+# `fatjax bench` prints all nine rows, the suite keeps these five for its time.
 SHIPPED = [
-    ("configs/circle.toml", "proposed"), ("configs/circle.toml", "standard"),
     ("configs/circle_payload.toml", "proposed"), ("configs/circle_payload.toml", "standard"),
-    ("configs/square.toml", "proposed"), ("configs/square.toml", "standard"),
     ("configs/square_payload.toml", "proposed"), ("configs/square_payload.toml", "standard"),
     ("configs/circle_3link.toml", "proposed"),
 ]
+
+
+# Converged enough for a 1e-4 bound and cheaper than FINE: graded dt_max 2.5e-4 is already
+# within 1e-6 on the circle (`fatjax convergence configs/circle_payload.toml`).
+REFERENCE = {"simulation.grid": "graded", "simulation.dt_max": 5e-5, "simulation.growth": 1.03, "simulation.dt_min": 3e-7}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path,kind", SHIPPED)
 def test_default_grid_is_within_1e4_of_a_converged_run(path, kind):
     default = _metrics(path, {"controller.kind": kind})
-    ref = _metrics(path, {"controller.kind": kind, **FINE})
+    ref = _metrics(path, {"controller.kind": kind, **REFERENCE})
     assert not default["diverged"] and not ref["diverged"]
     for key in ("mse_task", "mse_current"):
         rel = abs(default[key] / ref[key] - 1.0)

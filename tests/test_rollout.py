@@ -14,7 +14,8 @@ def _metrics_close(a, b, rtol):
 
 @pytest.mark.slow
 def test_jit_equals_eager(short_cfg):
-    cfg = short_cfg(**{"simulation.duration": 0.002})
+    # A few graded steps (eager mode runs every op of every step one at a time).
+    cfg = short_cfg(**{"simulation.duration": 0.002, "simulation.dt_min": 5e-5, "simulation.growth": 1.5, "simulation.dt_max": 4e-4})
     for kind in ("proposed", "standard"):
         params, static = build(cfg.with_values({"controller.kind": kind}), save_every=0)
         jitted = rollout(params, static)
