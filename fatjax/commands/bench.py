@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="work-precision against diffrax and scipy on the same vector field (about 6 minutes; --quick: about 2)")
+    p = sub.add_parser("bench", help="work-precision against diffrax and scipy on the same vector field (about 10 minutes; --quick: about 3)")
     p.add_argument("--out", metavar="DIR", default="out/bench",
                    help="writes bench.txt (the table), bench.json (every number) and work_precision.png there (default out/bench)")
     p.add_argument("--json", metavar="FILE", help="also write every number to FILE (JSON)")
