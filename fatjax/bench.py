@@ -35,6 +35,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from fatjax.config import CONVERGED_GRID
+
 TARGETS = {
     "single_vs_diffrax": 10.0,  # one rollout, vs diffrax Tsit5 rtol 1e-4, at equal or better accuracy
     "single_vs_scipy": 500.0,  # vs scipy RK45 rtol 1e-6
@@ -47,8 +49,6 @@ TARGETS = {
 }
 CASE = "circle_payload.toml"
 METRICS = ("mse_task", "mse_current")
-# The fine grid of the own reference: 50x finer in the flat parts, 10x at the anchors.
-FINE = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
 SHIPPED = [("circle.toml", "proposed"), ("circle.toml", "standard"), ("circle_payload.toml", "proposed"),
            ("circle_payload.toml", "standard"), ("square.toml", "proposed"), ("square.toml", "standard"),
            ("square_payload.toml", "proposed"), ("square_payload.toml", "standard"), ("circle_3link.toml", "proposed")]
@@ -153,7 +153,7 @@ def reference(quick: bool) -> dict[str, Any]:
     from fatjax.peers import diffrax_solve
     from fatjax.rollout import rollout
 
-    params, static = _problem(FINE)
+    params, static = _problem(CONVERGED_GRID)
     own = _metrics_of(rollout(params, static).metrics)
     out: dict[str, Any] = {"own_fine": own, "own_fine_steps": static.n_steps}
     params, static = _problem()
@@ -175,7 +175,7 @@ def shipped_accuracy() -> list[dict[str, Any]]:
         over = {"controller.kind": kind}
         params, static = build(_load(name, over), save_every=0)
         default = _metrics_of(rollout(params, static).metrics)
-        fine = _metrics_of(rollout(*build(_load(name, {**over, **FINE}), save_every=0)).metrics)
+        fine = _metrics_of(rollout(*build(_load(name, {**over, **CONVERGED_GRID}), save_every=0)).metrics)
         rows.append({"config": name, "controller": kind, "steps": static.n_steps, "grid": static.grid.describe(),
                      "errors": rel_errors(default, fine)})
     return rows
@@ -232,7 +232,7 @@ def scipy_points(ref: dict[str, float], repeats: int, methods: tuple[tuple[str, 
     params, static = _problem()
     rows = []
     for method, rtol in methods:
-        t = timed(lambda m=method, r=rtol: scipy_solve(params, static, m, r, 1e-3 * r), repeats, warmup=0 if repeats > 1 else 0)
+        t = timed(lambda m=method, r=rtol: scipy_solve(params, static, m, r, 1e-3 * r), repeats, warmup=0)  # seconds a call: no warm-up run
         m, nfev = t["value"]
         rows.append({"method": f"scipy {method} rtol {rtol:g}", "family": f"scipy {method}", "rtol": rtol, "nfev": nfev,
                      "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(m, ref)})
@@ -283,6 +283,7 @@ def gradients(repeats: int, batch: int) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
 
+    from fatjax.batch import replace
     from fatjax.peers import diffrax_solve
     from fatjax.rollout import rollout
 
@@ -290,8 +291,7 @@ def gradients(repeats: int, batch: int) -> dict[str, Any]:
     pb = _payload_batch(params, batch)
 
     def with_kp(p, kp):
-        g = p.controller.gains._replace(Kp=jnp.broadcast_to(kp, p.controller.gains.Kp.shape))
-        return p._replace(controller=p.controller._replace(gains=g))
+        return replace(p, {"proposed.Kp": kp})
 
     def obj_fatjax(kp):
         return jnp.mean(jax.vmap(lambda p: rollout(with_kp(p, kp), static).metrics.mse_task)(pb))

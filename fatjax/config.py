@@ -52,6 +52,9 @@ def _v(default: list[float], check: str = "positive", length: str = "n", doc: st
 # 0.05) already made the paper's circle unstable: the stability estimate is approximate.
 DT_MAX_SHARE = {"proposed": 0.6, "standard": 0.3}
 DT_MAX_CAP = 1e-3
+# Overrides for a converged reference run (the own scheme, 50x finer than the defaults in the
+# flat parts, 10x at the anchors): `fatjax bench` and `fatjax convergence` measure errors against it.
+CONVERGED_GRID = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
 
 SCHEMA: dict[str, dict[str, Field]] = {
     "simulation": {

@@ -26,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -69,68 +69,63 @@ class TimeGrid:
 
     @property
     def n_steps(self) -> int:
-        full = _segments(self)[-1].k0 + _segments(self)[-1].n_grow + _segments(self)[-1].n_flat
-        return full if self.limit is None else min(full, self.limit)
-
-    @property
-    def end_time(self) -> float:
-        """s, the time reached after n_steps steps (duration unless `limit` cuts the run)."""
-        if self.limit is None or self.limit >= self.n_steps_full:
-            return self.duration
-        return float(self.numpy_times()[-1])
+        return self.n_steps_full if self.limit is None else min(self.n_steps_full, self.limit)
 
     @property
     def n_steps_full(self) -> int:
         s = _segments(self)[-1]
         return s.k0 + s.n_grow + s.n_flat
 
+    @property
+    def end_time(self) -> float:
+        """s, the time reached after n_steps steps (duration unless `limit` cuts the run)."""
+        if self.n_steps == self.n_steps_full:
+            return self.duration
+        return float(self._times(np.asarray(self.n_steps), np))
+
     def truncated(self, n_steps: int) -> TimeGrid:
         """The same grid, run for its first n_steps steps only."""
         return dataclasses.replace(self, limit=n_steps)
 
-    def _select(self, k: Array) -> tuple[Array, Array, Array, Array, Array]:
-        """Per entry of k: (local index i, segment start, geometric step count, uniform step, k as float)."""
-        k = jnp.asarray(k)
-        fdt = jnp.result_type(float)
-        segs = _segments(self)
-        start, k0, n_grow, flat = (jnp.full(k.shape, v, fdt) for v in (segs[0].start, segs[0].k0, segs[0].n_grow, segs[0].flat))
-        for seg in segs[1:]:
-            later = k >= seg.k0
-            start = jnp.where(later, seg.start, start)
-            k0 = jnp.where(later, float(seg.k0), k0)
-            n_grow = jnp.where(later, float(seg.n_grow), n_grow)
-            flat = jnp.where(later, seg.flat, flat)
-        return k.astype(fdt) - k0, start, n_grow, flat, k
-
     def times(self, k: Array) -> Array:
         """t_k (s) for integer step indices k (any shape; k beyond the end extrapolates uniformly)."""
-        i, start, n_grow, flat, _ = self._select(k)
-        if self.is_uniform:
-            return i * flat
-        log_r = math.log(self.growth)
-        # dt_min (r^j - 1) / (r - 1) for the j = min(i, n_grow) geometric steps, through expm1
-        # so that small j keep their digits.
-        j = jnp.minimum(i, n_grow)
-        grown = (self.dt_min / math.expm1(log_r)) * jnp.expm1(j * log_r)
-        return start + grown + (i - j) * flat
+        return self._times(jnp.asarray(k), jnp)
 
     def steps(self, k: Array) -> Array:
         """h_k = t_(k+1) - t_k (s) in closed form, for integer k (any shape)."""
-        i, _, n_grow, flat, _ = self._select(k)
+        i, _, n_grow, flat = self._select(jnp.asarray(k), jnp)
         if self.is_uniform:
             return flat
         return jnp.where(i < n_grow, self.dt_min * jnp.exp(jnp.minimum(i, n_grow) * math.log(self.growth)), flat)
 
     def numpy_times(self) -> np.ndarray:
-        """(n_steps + 1,) the grid's node times in numpy float64 (same closed form)."""
-        k = np.arange(self.n_steps + 1)
-        out = np.zeros(k.shape)
-        for seg in _segments(self):
-            i = (k - seg.k0).astype(float)
-            grown = 0.0 if not seg.n_grow else self.dt_min * np.expm1(np.clip(i, 0, seg.n_grow) * math.log(self.growth)) / math.expm1(math.log(self.growth))
-            t = seg.start + grown + np.maximum(i - seg.n_grow, 0.0) * seg.flat
-            out = np.where(k >= seg.k0, t, out)
-        return out
+        """(n_steps + 1,) the grid's node times in numpy float64 (the same closed form as `times`)."""
+        return self._times(np.arange(self.n_steps + 1), np)
+
+    def _select(self, k: Any, xp: Any) -> tuple[Any, Any, Any, Any]:
+        """Per entry of k: (index within its segment, segment start, geometric step count, uniform step);
+        xp is numpy or jax.numpy."""
+        fdt = jnp.result_type(float) if xp is jnp else np.float64
+        segs = _segments(self)
+        start, k0, n_grow, flat = (xp.full(k.shape, v, fdt) for v in (segs[0].start, segs[0].k0, segs[0].n_grow, segs[0].flat))
+        for seg in segs[1:]:
+            later = k >= seg.k0
+            start = xp.where(later, seg.start, start)
+            k0 = xp.where(later, float(seg.k0), k0)
+            n_grow = xp.where(later, float(seg.n_grow), n_grow)
+            flat = xp.where(later, seg.flat, flat)
+        return k.astype(fdt) - k0, start, n_grow, flat
+
+    def _times(self, k: Any, xp: Any) -> Any:
+        i, start, n_grow, flat = self._select(k, xp)
+        if self.is_uniform:
+            return i * flat
+        log_r = math.log(self.growth)
+        # dt_min (r^j - 1) / (r - 1) for the j = min(i, n_grow) geometric steps, through expm1
+        # so that small j keep their digits.
+        j = xp.minimum(i, n_grow)
+        grown = (self.dt_min / math.expm1(log_r)) * xp.expm1(j * log_r)
+        return start + grown + (i - j) * flat
 
     def describe(self) -> str:
         if self.is_uniform:

@@ -199,8 +199,7 @@ def closed_loop(params: Params, static: Static) -> tuple[Array, Callable[[Array,
     pp, cp = params.plant, params.controller
     dtype = pp.arm.link_lengths.dtype
     x0 = plant_mod.initial_state(pp, task_start(params.trajectory, static.n_links))
-    ref0 = reference_signals(params, static, jnp.zeros((1,), dtype))
-    c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), _select(ref0, 0)))
+    c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), reference_at(params, static, 0.0)))
     y0, unravel = ravel_pytree((x0, c0, jnp.zeros(N_INTEGRANDS, dtype)))
 
     def field(y: Array, ref: Reference, on: Array) -> tuple[Array, tuple]:
@@ -390,7 +389,6 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
     """
     tab = _TABLEAUS[static.integrator]
     form = _linear_form(static)
-    ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
     grid, n_steps, n = static.grid, static.n_steps, static.n_links
     pp, cp = params.plant, params.controller
     dtype = pp.arm.link_lengths.dtype
@@ -404,11 +402,12 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
         ref = reference_signals(params, static, t5)
         return ref, form.regressor(ref.z), hk[0]
 
-    x0 = plant_mod.initial_state(pp, task_start(params.trajectory, n))
-    ref5_0, zz5_0, _ = signals(jnp.asarray(0))
-    c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), _select(ref5_0, 0)))
+    # The initial state of the closed loop, as the straightforward formulation starts it.
+    y0_flat, _, unravel0 = closed_loop(params, static)
+    x0, c0, integrals0 = unravel0(y0_flat)
+    _, zz5_0, _ = signals(jnp.asarray(0))
     low_c0, wt0_full = form.split(c0)
-    tree0 = (x0, low_c0, jnp.zeros(6, dtype))
+    tree0 = (x0, low_c0, integrals0)
     leaves0, treedef = jax.tree_util.tree_flatten(tree0)
     leaf_sizes = [leaf.size for leaf in leaves0]
     n_r, n_plant = wt0_full.shape[0], 3 * n

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from cases import passive_arm
 
-from fatjax.config import ConfigError, build, load_config
+from fatjax.config import CONVERGED_GRID, ConfigError, build, load_config
 from fatjax.grid import TimeGrid
 from fatjax.integrator import rk4
 from fatjax.rollout import rollout
 
 GRADED = TimeGrid(duration=2.0, dt_max=1e-3, dt_min=1e-6, growth=1.05, anchors=(0.0, 0.8, 1.5))
 # A converged run: 40x finer in the flat parts, 10x finer at the anchors, half the growth rate.
-FINE = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
+FINE = CONVERGED_GRID
 
 
 def test_uniform_grid_is_k_dt():

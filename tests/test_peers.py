@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from fatjax import build, load_config, rollout
+from fatjax.config import CONVERGED_GRID
 from fatjax.peers import diffrax_solve, ode, scipy_solve
 
 # 0.35 s of the paper's circle with a payload window and the first wall contact.
 OVER = {"simulation.duration": 0.35, "payload.mass": 4.0, "payload.t_on": 0.1, "payload.t_off": 0.2}
-FINE = {"simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
+FINE = CONVERGED_GRID
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-FINE = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
 METRICS = ("mse_task", "mse_current")
 
 
@@ -39,7 +38,7 @@ def _floats(text: str, key: str) -> list[float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fatjax.config import ConfigError, load_config
+    from fatjax.config import CONVERGED_GRID, ConfigError, load_config
 
     dt_maxes, growths, uniforms = _floats(args.dt_max, "--dt-max"), _floats(args.growth, "--growth"), _floats(args.uniform, "--uniform")
     base = load_config(args.config, args.overrides)  # every config error before any compilation
@@ -53,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
             configs.append((label, base.with_values(over)))
         except ConfigError as err:  # e.g. beyond the stability limit: report, do not run
             configs.append((label, str(err)))
-    fine = base.with_values(FINE)
+    fine = base.with_values(CONVERGED_GRID)
 
     import jax
 
@@ -65,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         m = rollout(params, static).metrics
         return static, {k: float(getattr(m, k)) for k in (*METRICS, "diverged")}
 
-    print(f"{args.config}: controller {base['controller']['kind']}; reference: {FINE}", file=sys.stderr)
+    print(f"{args.config}: controller {base['controller']['kind']}; reference: {CONVERGED_GRID}", file=sys.stderr)
     fstatic, ref = metrics(fine)
     jax.clear_caches()
     print(f"converged run ({fstatic.n_steps} steps): mse_task {ref['mse_task']:.10g}, mse_current {ref['mse_current']:.10g}")
