@@ -38,10 +38,6 @@ def make_parser(prog: str = "fatjax", subcommands: Sequence[str] = SUBCOMMANDS) 
 
 def run_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
     args = parser.parse_args(argv)
-    if argv is None:  # a real command line (not a test calling main(argv)): reuse compiled programs
-        from fatjax.cache import enable_persistent_cache
-
-        enable_persistent_cache()
     try:
         return int(args.func(args) or 0)
     except (ConfigError, UsageError) as err:

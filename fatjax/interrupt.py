@@ -75,6 +75,10 @@ def run_entry(prog: str, body: Callable[[Sequence[str] | None], int], argv: Sequ
     if _hard_exit and threading.current_thread() is threading.main_thread():
         old_handler = signal.signal(signal.SIGINT, _handler(prog))
     try:
+        if _hard_exit:  # a real command line (not a test calling main(argv)): reuse compiled programs
+            from fatjax.cache import enable_persistent_cache
+
+            enable_persistent_cache()
         return body(argv)
     except KeyboardInterrupt:
         return interrupted(prog)
