@@ -6,28 +6,55 @@ electrically driven robot arms (Izadbakhsh, Kheirkhahan, Khorashadizadeh, Roboti
     params, static = fatjax.build(cfg)         # arrays + static structure
     params = fatjax.replace(params, {"proposed.Kp": [900.0, 900.0]})   # by config key names
     out = fatjax.rollout(params, static)       # the pure, jit/vmap/grad-able core
+
+The names below load on first use, so `import fatjax.config` (pure Python) imports no JAX.
 """
 
-from fatjax.batch import replace, simulate_batch
-from fatjax.config import Config, ConfigError, build, load_config
-from fatjax.metrics import Metrics
-from fatjax.rollout import Params, RolloutResult, Sample, Static, rollout
-from fatjax.simulate import SimResult, simulate
+import importlib
+import sys
+import types
+from typing import Any
 
-__all__ = [
-    "Config",
-    "ConfigError",
-    "Metrics",
-    "Params",
-    "RolloutResult",
-    "Sample",
-    "SimResult",
-    "Static",
-    "build",
-    "load_config",
-    "replace",
-    "rollout",
-    "simulate",
-    "simulate_batch",
-]
+_EXPORTS = {
+    "Config": "fatjax.config",
+    "ConfigError": "fatjax.schema",
+    "Metrics": "fatjax.metrics",
+    "Params": "fatjax.rollout",
+    "RolloutResult": "fatjax.rollout",
+    "Sample": "fatjax.rollout",
+    "SimResult": "fatjax.simulate",
+    "Static": "fatjax.rollout",
+    "build": "fatjax.config",
+    "load_config": "fatjax.config",
+    "replace": "fatjax.batch",
+    "rollout": "fatjax.rollout",
+    "simulate": "fatjax.simulate",
+    "simulate_batch": "fatjax.batch",
+}
+
+__all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'fatjax' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
+
+class _Package(types.ModuleType):
+    """`rollout` and `simulate` name both a submodule and its main function. Importing the
+    submodule would bind the package attribute to the module; keep the function instead (as
+    the eager `from fatjax.rollout import rollout` of earlier versions did)."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in ("rollout", "simulate") and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -31,10 +31,11 @@ import numpy as np
 from jax import Array
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from fatjax.config import SCHEMA, Config, ConfigError, _suggest, build
-from fatjax.controllers import KINDS, ProposedGains, StandardGains
+from fatjax.config import Config, ConfigError, build, schema
+from fatjax.controllers import registry
 from fatjax.metrics import METRIC_NAMES, Metrics
 from fatjax.rollout import Params, Static, rollout
+from fatjax.schema import suggest
 
 # Config table -> the Params sub-tree its leaves live in.
 _PLANT_GROUPS = {"robot": "arm", "motor": "motor", "wall": "wall", "payload": "payload"}
@@ -43,17 +44,22 @@ _NUMERIC = ("float", "vec", "point")
 
 def _batchable() -> frozenset[str]:
     keys = set()
-    for table in (*_PLANT_GROUPS, "impedance", *KINDS):
-        keys.update(f"{table}.{k}" for k, f in SCHEMA[table].items() if f.kind in _NUMERIC)
+    full = schema()
+    for table in (*_PLANT_GROUPS, "impedance", *registry.names()):
+        keys.update(f"{table}.{k}" for k, f in full[table].items() if f.kind in _NUMERIC and k not in _static_keys(table))
     keys.add("trajectory.start")
     return frozenset(keys)
 
 
+def _static_keys(table: str) -> tuple[str, ...]:
+    return registry.get(table).options if table in registry.REGISTRY else ()
+
+
 BATCHABLE: frozenset[str] = _batchable()
 """Dotted config keys that may vary per scenario (every numeric key of [robot], [motor],
-[wall], [payload], [impedance], the numeric gains of [proposed] and [standard], and
-trajectory.start). basis_terms, reference, kind and the other [trajectory] keys are static
-or shared."""
+[wall], [payload], [impedance], the numeric gains of each registered controller's table, and
+trajectory.start). A controller's static options (basis_terms, reference), kind and the other
+[trajectory] keys are static or shared."""
 
 DEFAULT_MAX_CHUNK = 4096
 # Scenarios per device come in multiples of LANES: XLA's CPU code handles a batch in SIMD
@@ -63,11 +69,10 @@ LANES = 8
 
 
 def gains_kind(gains: Any) -> str:
-    """"proposed" or "standard", from the type of ControllerParams.gains."""
-    if isinstance(gains, ProposedGains):
-        return "proposed"
-    if isinstance(gains, StandardGains):
-        return "standard"
+    """The registered controller whose gains type ControllerParams.gains is."""
+    for name in registry.names():
+        if isinstance(gains, registry.get(name).gains):
+            return name
     raise TypeError(f"unknown controller gains type {type(gains).__name__}")
 
 
@@ -82,15 +87,15 @@ def check_keys(keys: Iterable[str], controller_kind: str) -> None:
             raise ConfigError(f"scenarios: keys must be dotted config keys (strings), got {key!r}")
         if key not in BATCHABLE:
             why = "is not a config key" if not _in_schema(key) else "cannot vary per scenario (static or shared)"
-            raise ConfigError(f"{key}: {why}{_suggest(key, BATCHABLE)}")
+            raise ConfigError(f"{key}: {why}{suggest(key, BATCHABLE)}")
         table = key.split(".")[0]
-        if table in KINDS and table != controller_kind:
+        if table in registry.REGISTRY and table != controller_kind:
             raise ConfigError(f"{key}: not a gain of the controller being run ({controller_kind})")
 
 
 def _in_schema(key: str) -> bool:
     table, _, field = key.partition(".")
-    return field in SCHEMA.get(table, {})
+    return field in schema().get(table, {})
 
 
 def _leaf(params: Params, key: str) -> Array:
@@ -138,7 +143,7 @@ def replace(params: Params, values: Mapping[str, Any]) -> Params:
     repl: dict[str, dict[str, Array]] = defaultdict(dict)
     for key, value in values.items():
         table, field = key.split(".")
-        group = _PLANT_GROUPS.get(table, "gains" if table in KINDS else table)
+        group = _PLANT_GROUPS.get(table, "gains" if table in registry.REGISTRY else table)
         repl[group][field] = _as_leaf(key, _leaf(params, key), value)
 
     def put(tree: Any, group: str) -> Any:
@@ -150,12 +155,11 @@ def replace(params: Params, values: Mapping[str, Any]) -> Params:
     return Params(plant, controller, put(params.trajectory, "trajectory"))
 
 
-with_scenario = replace  # the name batches and sweeps use for one scenario's values
 
 
 # ----------------------------------------------------------------------------- compiled batch
 def _scenario_metrics(params: Params, values: Mapping[str, Array], static: Static) -> Metrics:
-    return jax.vmap(lambda v: rollout(with_scenario(params, v), static).metrics)(values)
+    return jax.vmap(lambda v: rollout(replace(params, v), static).metrics)(values)
 
 
 @functools.lru_cache(maxsize=8)
@@ -277,7 +281,7 @@ def check_values(scenarios: Mapping[str, np.ndarray]) -> None:
     """The schema's per-key rules (finite; positive / non-negative) on every scenario value."""
     for key, a in scenarios.items():
         table, field = key.split(".")
-        check = SCHEMA[table][field].check
+        check = schema()[table][field].check
         flat = np.asarray(a, float).reshape(len(a), -1)
         bad = ~np.all(np.isfinite(flat), axis=1)
         rule = "finite"
@@ -374,8 +378,8 @@ def simulate_batch(
     Raises ConfigError (one line naming the key) on bad keys, shapes or values, and
     when the batch will not fit in memory (naming chunk).
     """
+    from fatjax.config import use_precision
     from fatjax.memory import check_batch
-    from fatjax.simulate import use_precision
 
     if not isinstance(scenarios, Mapping):
         raise ConfigError(f"scenarios: expected a mapping {{dotted key: values}}, got {type(scenarios).__name__}")

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from fatjax.config import CONVERGED_GRID
+from fatjax.controllers import registry
 
 TARGETS = {
     "single_vs_diffrax": 10.0,  # one rollout, vs diffrax Tsit5 rtol 1e-4, at equal or better accuracy
@@ -49,9 +50,12 @@ TARGETS = {
 }
 CASE = "circle_payload.toml"
 METRICS = ("mse_task", "mse_current")
-SHIPPED = [("circle.toml", "proposed"), ("circle.toml", "standard"), ("circle_payload.toml", "proposed"),
-           ("circle_payload.toml", "standard"), ("square.toml", "proposed"), ("square.toml", "standard"),
-           ("square_payload.toml", "proposed"), ("square_payload.toml", "standard"), ("circle_3link.toml", "proposed")]
+# Every shipped 2-link scenario under every registered controller; the 3-link circle under its
+# own controller.kind (None: the config's).
+SHIPPED: list[tuple[str, str | None]] = [
+    (f"{case}.toml", kind) for case in ("circle", "circle_payload", "square", "square_payload") for kind in registry.names()
+]
+SHIPPED.append(("circle_3link.toml", None))
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -172,8 +176,9 @@ def shipped_accuracy() -> list[dict[str, Any]]:
 
     rows = []
     for name, kind in SHIPPED:
-        over = {"controller.kind": kind}
+        over = {"controller.kind": kind} if kind is not None else {}
         params, static = build(_load(name, over), save_every=0)
+        kind = static.controller
         default = _metrics_of(rollout(params, static).metrics)
         fine = _metrics_of(rollout(*build(_load(name, {**over, **CONVERGED_GRID}), save_every=0)).metrics)
         rows.append({"config": name, "controller": kind, "steps": static.n_steps, "grid": static.grid.describe(),
@@ -244,9 +249,10 @@ def _payload_batch(params, batch: int):
     import jax
     import jax.numpy as jnp
 
-    pb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch,) + jnp.shape(a)), params)
-    pl = pb.plant.payload._replace(mass=jnp.linspace(0.0, 4.0, batch))
-    return pb._replace(plant=pb.plant._replace(payload=pl))
+    from fatjax.batch import replace
+
+    masses = jnp.linspace(0.0, 4.0, batch)
+    return jax.vmap(lambda m: replace(params, {"payload.mass": m}))(masses)
 
 
 def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...]) -> dict[str, Any]:

@@ -22,15 +22,15 @@ class UsageError(Exception):
     """Bad command-line input other than a config error; exits 2 with one line."""
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, no usage dump
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
 
 
 def make_parser(prog: str = "fatjax", subcommands: Sequence[str] = SUBCOMMANDS) -> argparse.ArgumentParser:
-    parser = _Parser(prog=prog, description="Differentiable simulation of FAT adaptive impedance control.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog=prog, description="Differentiable simulation of FAT adaptive impedance control.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for name in subcommands:
         importlib.import_module(f"fatjax.commands.{name}").add_parser(sub)
     return parser

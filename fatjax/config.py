@@ -8,138 +8,87 @@ message is one line naming the offending key.
 from __future__ import annotations
 
 import dataclasses
-import difflib
+import functools
 import math
 import tomllib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
-
-class ConfigError(ValueError):
-    """A bad configuration; str(err) is one line that names the key."""
-
-
-# ----------------------------------------------------------------------------- schema
-@dataclasses.dataclass(frozen=True)
-class Field:
-    kind: str  # float | int | str | vec | point | points
-    default: Any
-    check: str = ""  # positive | nonneg | odd | ""
-    choices: tuple[str, ...] = ()
-    length: str = ""  # "" | "n" | "2n" for vec
-    doc: str = ""
-
-
-def _f(default: float, check: str = "", doc: str = "") -> Field:
-    return Field("float", default, check, doc=doc)
-
-
-def _v(default: list[float], check: str = "positive", length: str = "n", doc: str = "") -> Field:
-    return Field("vec", default, check, length=length, doc=doc)
-
+from fatjax.controllers import registry
+from fatjax.schema import ConfigError, Field, check_value, number, suggest, vector
 
 # Graded grid defaults (fatjax.grid): the largest step is a share of the integrator's stability
-# limit of the fastest closed-loop mode, never above the cap. The shares are measured, per
-# controller, as the largest that keeps mse_task and mse_current of the paper's circle with the
-# payload within 1e-4 (relative) of a converged run (tests/test_grid.py checks the shipped
-# configs; `fatjax bench` prints the errors): the standard controller's mse_current is 20x
-# smaller than the proposed one's and its current loop faster, so it needs the smaller share.
-# The proposed share leaves a margin below 0.8, where sigma-modification (proposed.sigma_f =
-# 0.05) already made the paper's circle unstable: the stability estimate is approximate.
-DT_MAX_SHARE = {"proposed": 0.6, "standard": 0.3}
+# limit of the fastest closed-loop mode, never above the cap. Each controller declares its share
+# (ControllerSpec.dt_max_share), measured as the largest that keeps mse_task and mse_current of
+# the paper's circle with the payload within 1e-4 (relative) of a converged run
+# (tests/test_grid.py checks the shipped configs; `fatjax bench` prints the errors).
 DT_MAX_CAP = 1e-3
 # Overrides for a converged reference run (the own scheme, 50x finer than the defaults in the
 # flat parts, 10x at the anchors): `fatjax bench` and `fatjax convergence` measure errors against it.
 CONVERGED_GRID = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
 
+# The tables of the plant, task and simulation; each registered controller adds its own (schema()).
 SCHEMA: dict[str, dict[str, Field]] = {
     "simulation": {
-        "duration": _f(2.0, "positive", "s, simulated time T"),
+        "duration": number(2.0, "positive", "s, simulated time T"),
         "grid": Field("str", "graded", choices=("graded", "uniform"),
                       doc="step schedule: graded (fine after t = 0 and each payload switch, growing to dt_max) or uniform "
                           "(every step dt); setting dt without grid means uniform"),
         "dt": Field("float", None, "positive", doc="s, the step of a uniform grid (only with grid = uniform)"),
         "dt_max": Field("float", None, "positive", doc="s, graded grid: the largest step; default a share of the integrator's "
-                        "stability limit of the fastest closed-loop mode (the check simulation.dt gets) - "
-                        + ", ".join(f"{k} {v:g}" for k, v in DT_MAX_SHARE.items()) + f" - at most {DT_MAX_CAP:g} s"),
-        "dt_min": _f(1e-6, "positive", "s, graded grid: the first step after t = 0 and after each payload switch"),
-        "growth": _f(1.05, "positive", "graded grid: ratio of consecutive steps while they grow, 1 < growth <= 2"),
+                        "stability limit of the fastest closed-loop mode (the check simulation.dt gets), the share declared by "
+                        f"the controller (its dt_max_share), at most {DT_MAX_CAP:g} s"),
+        "dt_min": number(1e-6, "positive", "s, graded grid: the first step after t = 0 and after each payload switch"),
+        "growth": number(1.05, "positive", "graded grid: ratio of consecutive steps while they grow, 1 < growth <= 2"),
         "integrator": Field("str", "rk4", choices=("rk4", "euler"), doc="fixed-step method"),
         "save_every": Field("int", 1, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "
                             "non-uniform as the steps; a remainder of steps at the end is not recorded)"),
-        "divergence_threshold": _f(1e6, "positive", "|q|, |q'| or |I| beyond this counts as divergence"),
-        "singularity_margin": _f(0.1, "positive", "minimum |sin q2| along h_d (distance from a singular pose)"),
+        "divergence_threshold": number(1e6, "positive", "|q|, |q'| or |I| beyond this counts as divergence"),
+        "singularity_margin": number(0.1, "positive", "minimum |sin q2| along h_d (distance from a singular pose)"),
         "precision": Field("str", "float64", choices=("float64", "float32"), doc="JAX float width"),
     },
     "robot": {
-        "link_lengths": _v([0.75, 0.75], doc="m"),
-        "link_com": _v([0.375, 0.375], doc="m, joint to centre of mass"),
-        "link_masses": _v([0.5, 0.5], doc="kg"),
-        "link_inertias": _v([0.0234, 0.0234], doc="kg m^2 about the centre of mass"),
-        "gravity": _f(9.81, "nonneg", "m/s^2 along -y"),
+        "link_lengths": vector([0.75, 0.75], doc="m"),
+        "link_com": vector([0.375, 0.375], doc="m, joint to centre of mass"),
+        "link_masses": vector([0.5, 0.5], doc="kg"),
+        "link_inertias": vector([0.0234, 0.0234], doc="kg m^2 about the centre of mass"),
+        "gravity": number(9.81, "nonneg", "m/s^2 along -y"),
     },
     "motor": {
-        "torque_constant": _v([10.0, 10.0], doc="H, N m/A"),
-        "resistance": _v([1.0, 1.0], doc="R, ohm"),
-        "inductance": _v([0.025, 0.025], doc="L, H"),
-        "back_emf": _v([1.0, 1.0], "nonneg", doc="Kb, V s/rad"),
+        "torque_constant": vector([10.0, 10.0], doc="H, N m/A"),
+        "resistance": vector([1.0, 1.0], doc="R, ohm"),
+        "inductance": vector([0.025, 0.025], doc="L, H"),
+        "back_emf": vector([1.0, 1.0], "nonneg", doc="Kb, V s/rad"),
     },
     "wall": {
-        "position": _f(0.95, "", "m, x of the undeformed wall"),
-        "stiffness": _f(5000.0, "positive", "N/m"),
+        "position": number(0.95, "", "m, x of the undeformed wall"),
+        "stiffness": number(5000.0, "positive", "N/m"),
     },
     "payload": {
-        "mass": _f(0.0, "nonneg", "kg added to the last link on [t_on, t_off)"),
-        "t_on": _f(0.8, "nonneg", "s"),
-        "t_off": _f(1.5, "nonneg", "s"),
+        "mass": number(0.0, "nonneg", "kg added to the last link on [t_on, t_off)"),
+        "t_on": number(0.8, "nonneg", "s"),
+        "t_off": number(1.5, "nonneg", "s"),
     },
     "trajectory": {
         "kind": Field("str", "circle", choices=("circle", "square", "hold")),
         "start": Field("point", [0.8, 0.75], doc="m, the robot's initial end-effector point"),
         "center": Field("point", [0.8, 1.0], doc="m, circle centre (hold: the set point)"),
-        "radius": _f(0.2, "positive", "m"),
-        "period": _f(2.0, "positive", "s"),
+        "radius": number(0.2, "positive", "m"),
+        "period": number(2.0, "positive", "s"),
         "corners": Field("points", [[0.3, 0.8], [0.5, 0.8], [0.5, 1.0], [0.3, 1.0]], doc="m, square corners in order"),
-        "side_time": _f(1.0, "positive", "s per square side"),
-        "orientation": _f(0.0, "", "rad, end-effector orientation phi held constant by 3-link tasks (and their start); unused for n = 2"),
+        "side_time": number(1.0, "positive", "s per square side"),
+        "orientation": number(0.0, "", "rad, end-effector orientation phi held constant by 3-link tasks (and their start); unused for n = 2"),
     },
     "impedance": {
-        "inertia": _v([0.5, 0.5], doc="Mt, kg"),
-        "damping": _v([100.0, 100.0], doc="Bt, N s/m"),
-        "stiffness": _v([1500.0, 1500.0], doc="Kt, N/m"),
+        "inertia": vector([0.5, 0.5], doc="Mt, kg"),
+        "damping": vector([100.0, 100.0], doc="Bt, N s/m"),
+        "stiffness": vector([1500.0, 1500.0], doc="Kt, N/m"),
     },
-    "controller": {
-        "kind": Field("str", "proposed", choices=("proposed", "standard")),
-    },
-    "proposed": {
-        "Kp": _v([1200.0, 1200.0], doc="1/s^2"),
-        "Kd": _v([70.0, 70.0], doc="1/s"),
-        "Kc": _v([100.0, 100.0], doc="V/A"),
-        "gamma_xi": _f(1e-4, "positive", "Gamma_xi = gamma_xi I; adaptation rate 1/gamma_xi"),
-        "gamma_f": _f(1e-4, "positive", "Gamma_f = gamma_f I; adaptation rate 1/gamma_f"),
-        "sigma_xi": _f(0.0, "nonneg", "sigma-modification"),
-        "sigma_f": _f(0.0, "nonneg", "sigma-modification"),
-        "lyapunov_q": _v([1.0, 1.0, 1.0, 1.0], length="2n", doc="diagonal of Q (eq 27), [h entries, h' entries]"),
-        "reference": Field("str", "filtered", choices=("filtered", "exact"), doc="reference-model reading (SPEC 3)"),
-        "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
-        "basis_period": _f(2.0, "positive", "s, T_b"),
-    },
-    "standard": {
-        "Lam": _v([10.0, 10.0], doc="1/s"),
-        "Kd": _v([20.0, 20.0], doc="N s/m"),
-        "Kc": _v([100.0, 100.0], doc="V/A"),
-        "qM": _f(1.0, "positive", "adaptation rate"),
-        "qC": _f(1.0, "positive", "adaptation rate"),
-        "qg": _f(100.0, "positive", "adaptation rate"),
-        "qf": _f(1e4, "positive", "adaptation rate"),
-        "sigma": _f(0.0, "nonneg", "sigma-modification"),
-        "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
-        "basis_period": _f(2.0, "positive", "s, T_b"),
-    },
+    "controller": {},  # kind: its choices are the registry's (schema())
 }
 
 # Defaults of the per-joint vectors when robot.link_lengths has 3 entries (configs/circle_3link.toml):
@@ -155,13 +104,22 @@ DEFAULTS_3LINK: dict[str, list[float]] = {
 }
 SUPPORTED_LINKS = (2, 3)
 
-# Tables validated by their own modules (sweeps, tuning); kept as plain mappings here.
-FREE_TABLES: dict[str, Callable[[Mapping[str, Any]], None] | None] = {"sweep": None, "tune": None}
 
+@functools.cache
+def schema() -> Mapping[str, Mapping[str, Field]]:
+    """Every table's keys: SCHEMA, controller.kind (one of the registered controllers) and one
+    table per registered controller, named after it. Cached; a test that registers a controller
+    calls schema.cache_clear()."""
+    kind = Field("str", "proposed", choices=registry.names(),
+                 doc="a registered controller (fatjax.controllers.registry); its gains are the table of that name")
+    tables = {**SCHEMA, "controller": {"kind": kind}, **{name: registry.get(name).table for name in registry.names()}}
+    return MappingProxyType(tables)
 
-def register_table(name: str, validator: Callable[[Mapping[str, Any]], None] | None) -> None:
-    """Let another module own a free-form table (for example [sweep] or [tune])."""
-    FREE_TABLES[name] = validator
+# Tables owned by the layers above config (fatjax.sweep, tuning, fatjax.identify): load_config
+# keeps them as plain mappings; each owner validates its table in its entry point, right after
+# load_config and before any compilation (sweep.parse_sweep, tuning.spec.parse_tune,
+# fatjax.identify's parser). Config imports none of them, so the layering has no cycle.
+OWNED_TABLES: dict[str, str] = {"sweep": "fatjax.sweep", "tune": "tuning.spec", "identify": "fatjax.identify"}
 
 
 # ----------------------------------------------------------------------------- Config
@@ -207,12 +165,6 @@ def _split_key(dotted: str) -> tuple[str, str]:
     return table, key
 
 
-def _suggest(name: Any, options: Iterable[str]) -> str:
-    """'; did you mean X?' for the closest of `options` to `name`, or ''."""
-    close = difflib.get_close_matches(str(name), list(options), n=1, cutoff=0.5)
-    return f"; did you mean {close[0]!r}?" if close else ""
-
-
 def parse_override(text: str) -> tuple[str, Any]:
     """'TABLE.KEY=VALUE' with VALUE a TOML literal (bare words are taken as strings)."""
     if "=" not in text:
@@ -228,73 +180,23 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 # ----------------------------------------------------------------------------- validation
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _check_value(key: str, f: Field, value: Any, n: int) -> Any:
-    if f.kind == "float":
-        if not _is_number(value):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"{key}: must be finite, got {value!r}")
-        vals = [value]
-    elif f.kind == "int":
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        vals = [value]
-    elif f.kind == "str":
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        if f.choices and value not in f.choices:
-            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(f.choices)}{_suggest(value, f.choices)}")
-        return value
-    elif f.kind in ("vec", "point"):
-        want = {"n": n, "2n": 2 * n}.get(f.length, 2) if f.kind == "vec" else 2
-        if not isinstance(value, list) or not all(_is_number(x) for x in value):
-            raise ConfigError(f"{key}: expected an array of {want} numbers, got {value!r}")
-        if len(value) != want:
-            what = {"n": "one per joint", "2n": "two per joint"}.get(f.length, "x and y")
-            raise ConfigError(f"{key}: expected {want} entries ({what}), got {len(value)}")
-        value = [float(x) for x in value]
-        if not all(math.isfinite(x) for x in value):
-            raise ConfigError(f"{key}: entries must be finite, got {value!r}")
-        vals = value
-    elif f.kind == "points":
-        ok = isinstance(value, list) and len(value) >= 2 and all(
-            isinstance(p, list) and len(p) == 2 and all(_is_number(x) for x in p) for p in value
-        )
-        if not ok:
-            raise ConfigError(f"{key}: expected an array of at least two [x, y] points, got {value!r}")
-        value = [[float(x) for x in p] for p in value]
-        if not all(math.isfinite(x) for p in value for x in p):
-            raise ConfigError(f"{key}: entries must be finite, got {value!r}")
-        return value
-    else:  # pragma: no cover - schema bug
-        raise AssertionError(f.kind)
-    if f.check == "positive" and not all(x > 0 for x in vals):
-        raise ConfigError(f"{key}: must be positive, got {value!r}")
-    if f.check == "nonneg" and not all(x >= 0 for x in vals):
-        raise ConfigError(f"{key}: must be non-negative, got {value!r}")
-    if f.check == "odd" and not all(x > 0 and x % 2 == 1 for x in vals):
-        raise ConfigError(f"{key}: must be a positive odd integer, got {value!r}")
-    return value
-
-
 def validate(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
     """Check a raw nested mapping against SCHEMA and the physical rules; fill defaults."""
+    full = schema()
     for table, body in raw.items():
-        if table not in SCHEMA and table not in FREE_TABLES:
-            raise ConfigError(f"[{table}]: unknown table{_suggest(table, list(SCHEMA) + list(FREE_TABLES))}")
+        if table not in full and table not in OWNED_TABLES:
+            raise ConfigError(f"[{table}]: unknown table{suggest(table, list(full) + list(OWNED_TABLES))}")
         if not isinstance(body, Mapping):
             raise ConfigError(f"{table}: expected a table, got {body!r}")
-        if table in SCHEMA:
+        if table in full:
             for key in body:
-                if key not in SCHEMA[table]:
-                    raise ConfigError(f"{table}.{key}: unknown key{_suggest(key, SCHEMA[table])}")
+                if key not in full[table]:
+                    raise ConfigError(f"{table}.{key}: unknown key{suggest(key, full[table])}")
+    kind = raw.get("controller", {}).get("kind")
+    if isinstance(kind, str) and kind not in registry.REGISTRY:
+        registry.get(kind)  # ConfigError: controller.kind, listing the registered controllers
     robot_raw = raw.get("robot", {})
-    lengths = robot_raw.get("link_lengths", SCHEMA["robot"]["link_lengths"].default)
+    lengths = robot_raw.get("link_lengths", full["robot"]["link_lengths"].default)
     n = len(lengths) if isinstance(lengths, list) else 0
     if n not in SUPPORTED_LINKS:
         if isinstance(lengths, list) and len(lengths) > 0:
@@ -304,7 +206,7 @@ def validate(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
             )
         raise ConfigError(f"robot.link_lengths: expected an array of link lengths, got {lengths!r}")
     tables: dict[str, Any] = {}
-    for table, fields in SCHEMA.items():
+    for table, fields in full.items():
         body = dict(raw.get(table, {}))
         if table == "simulation":
             body = _resolve_grid(body)
@@ -319,14 +221,10 @@ def validate(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
                 value = list(DEFAULTS_3LINK[f"{table}.{key}"])
             elif default_vec and f.length in ("n", "2n"):
                 value = _resize(f.default, n if f.length == "n" else 2 * n)
-            out[key] = _check_value(f"{table}.{key}", f, value, n)
+            out[key] = check_value(f"{table}.{key}", f, value, n)
         tables[table] = MappingProxyType(out)
-    if "sweep" in raw and FREE_TABLES.get("sweep") is None:
-        import fatjax.sweep  # noqa: F401  (registers the [sweep] validator)
-    for table, validator in FREE_TABLES.items():
+    for table in OWNED_TABLES:
         if table in raw:
-            if validator is not None:
-                validator(raw[table])
             tables[table] = MappingProxyType(dict(raw[table]))
     cfg = Config(MappingProxyType(tables), source)
     _check_physics(cfg)
@@ -362,38 +260,11 @@ def _resize(default: list[float], length: int) -> list[float]:
 
 
 def fastest_mode(cfg: Config) -> tuple[float, str]:
-    """An estimate of the fastest closed-loop eigenvalue magnitude (1/s) and what it is (SPEC 7)."""
-    m, r = cfg["motor"], cfg["robot"]
-    kind = cfg["controller"]["kind"]
-    g = cfg[kind]
-    cand: list[tuple[float, str]] = []
-    beta = g["basis_terms"]
-    # Current loop L e' + (Kc + R) e = -f~, made second order by the f adaptation at rate 1/gamma:
-    # s^2 + a s + b with a = (Kc + R)/L, b = rate |Z|^2 / L.
-    z_sq = (beta + 1) / 2  # |z|^2 = 1 + K (cos^2 + sin^2 per harmonic)
-    if kind == "proposed":
-        rate, z_sq = 1.0 / g["gamma_f"], cfg.n_links * z_sq
-    else:
-        rate = g["qf"]
-    for i in range(cfg.n_links):
-        a = (g["Kc"][i] + m["resistance"][i]) / m["inductance"][i]
-        b = rate * z_sq / m["inductance"][i]
-        disc = a * a - 4 * b
-        lam = (a + math.sqrt(disc)) / 2 if disc > 0 else math.sqrt(b)
-        cand.append((lam, f"current loop of joint {i + 1}"))
-    # Wall spring against the lightest link mass it can meet.
-    m_eff = min(r["link_masses"])
+    """An estimate of the fastest closed-loop eigenvalue magnitude (1/s) and what it is (SPEC 7):
+    the controller's modes (ControllerSpec.modes) and the wall spring against the lightest link."""
+    cand = list(registry.get(cfg["controller"]["kind"]).modes(cfg))
+    m_eff = min(cfg["robot"]["link_masses"])
     cand.append((math.sqrt(cfg["wall"]["stiffness"] / m_eff), "wall stiffness"))
-    if kind == "proposed":
-        # Position loop with the Xi adaptation: e'' + Kd e' + Kp e + xi~ = 0, xi~' = k (p12 e + p22 e'),
-        # k = n |z|^2 / gamma_xi, so s^3 + Kd s^2 + (Kp + k p22) s + k p12 = 0.
-        k = cfg.n_links * (beta + 1) / 2 / g["gamma_xi"]
-        for i in range(cfg.n_links):
-            kp, kd = g["Kp"][i], g["Kd"][i]
-            qh, qv = g["lyapunov_q"][i], g["lyapunov_q"][cfg.n_links + i]
-            p12, p22 = qh / (2 * kp), (qv + qh / kp) / (2 * kd)
-            roots = np.roots([1.0, kd, kp + k * p22, k * p12])
-            cand.append((float(np.max(np.abs(roots))), f"position loop and Xi adaptation of axis {i + 1}"))
     return max(cand)
 
 
@@ -449,28 +320,25 @@ def time_grid(cfg: Config):
 
 
 def graded_dt_max(cfg: Config) -> float:
-    """simulation.dt_max, or its default: DT_MAX_SHARE of the stability limit, at most DT_MAX_CAP s."""
+    """simulation.dt_max, or its default: the controller's dt_max_share of the stability limit, at most DT_MAX_CAP s."""
     sim = cfg["simulation"]
     if sim["dt_max"] is not None:
         return sim["dt_max"]
     from fatjax.integrator import STABILITY_LIMIT
 
     lam, _ = fastest_mode(cfg)
-    share = DT_MAX_SHARE[cfg["controller"]["kind"]]
+    share = registry.get(cfg["controller"]["kind"]).dt_max_share
     return min(DT_MAX_CAP, share * STABILITY_LIMIT[sim["integrator"]] / lam, sim["duration"])
 
 
 def desired_path(cfg: Config, samples: int = 2001) -> np.ndarray:
-    """h_d sampled over [0, T] in numpy, shape (samples, 2) (for validation and plots)."""
-    import jax
-
+    """h_d sampled over [0, T] in numpy, shape (samples, 2) (for validation and plots; runs no JAX)."""
     from fatjax.trajectory import TrajectoryParams, desired
 
     t = cfg["trajectory"]
-    with jax.default_device(jax.local_devices(backend="cpu")[0]):
-        p = TrajectoryParams(**{k: np.asarray(t[k], float) for k in TrajectoryParams._fields})
-        times = np.linspace(0.0, cfg["simulation"]["duration"], samples)
-        return np.asarray(desired(p, t["kind"], times).pos)
+    p = TrajectoryParams(**{k: np.asarray(t[k], float) for k in TrajectoryParams._fields})
+    times = np.linspace(0.0, cfg["simulation"]["duration"], samples)
+    return np.asarray(desired(p, t["kind"], times, xp=np).pos)
 
 
 def _check_workspace(cfg: Config) -> None:
@@ -563,6 +431,20 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] | Mappi
 
 
 # ----------------------------------------------------------------------------- to arrays
+def use_precision(cfg: Config) -> None:
+    """Set JAX's float width to the config's simulation.precision (default float64).
+
+    This sets JAX's global x64 flag both ways (on for float64, off for float32), so a float32
+    config after a float64 run in the same process does run in float32; arrays built
+    afterwards have that width. `build` calls it, so every run path honours the config.
+    """
+    import jax
+
+    want = cfg["simulation"]["precision"] == "float64"
+    if bool(jax.config.jax_enable_x64) != want:
+        jax.config.update("jax_enable_x64", want)
+
+
 def build(cfg: Config, save_every: int | None = None):
     """Convert a validated Config into the rollout's (Params, Static).
 
@@ -572,12 +454,10 @@ def build(cfg: Config, save_every: int | None = None):
     """
     import jax.numpy as jnp
 
-    from fatjax.simulate import use_precision
-
     use_precision(cfg)  # simulation.precision sets JAX's float width before any array is made
     from fatjax.arm import ArmParams
     from fatjax.contact import WallParams
-    from fatjax.controllers import ControllerParams, ModelParams, ProposedGains, StandardGains
+    from fatjax.controllers import ControllerParams, ModelParams
     from fatjax.impedance import ImpedanceParams
     from fatjax.motor import MotorParams
     from fatjax.plant import PayloadParams, PlantParams
@@ -586,6 +466,9 @@ def build(cfg: Config, save_every: int | None = None):
 
     def arr(x: Any):
         return jnp.asarray(np.asarray(x, dtype=float), dtype=jnp.result_type(float))
+
+    def nested(x: Any):  # a number or list, or a NamedTuple of them (a controller's model)
+        return type(x)(*(arr(v) for v in x)) if hasattr(x, "_fields") else arr(x)
 
     def tab(cls, table: str, keys: Iterable[str] | None = None):
         t = cfg[table]
@@ -599,9 +482,10 @@ def build(cfg: Config, save_every: int | None = None):
         payload=tab(PayloadParams, "payload"),
     )
     kind = cfg["controller"]["kind"]
-    gains_cls = ProposedGains if kind == "proposed" else StandardGains
+    spec = registry.get(kind)
+    values = spec.gain_values(cfg) if spec.gain_values is not None else {k: cfg[kind][k] for k in spec.gains._fields}
     controller = ControllerParams(
-        gains=tab(gains_cls, kind),
+        gains=spec.gains(**{k: nested(v) for k, v in values.items()}),
         impedance=tab(ImpedanceParams, "impedance"),
         model=ModelParams(arr(r["link_lengths"]), arr(mo["torque_constant"])),
     )
@@ -610,8 +494,7 @@ def build(cfg: Config, save_every: int | None = None):
     static = Static(
         n_links=cfg.n_links,
         controller=kind,
-        reference=cfg["proposed"]["reference"],
-        basis_terms=cfg[kind]["basis_terms"],
+        options=tuple(sorted((k, cfg[kind][k]) for k in spec.options)),
         trajectory=cfg["trajectory"]["kind"],
         integrator=sim["integrator"],
         grid=time_grid(cfg),

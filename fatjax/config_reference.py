@@ -19,6 +19,7 @@ REGENERATE = "python -m fatjax.config_reference > docs/config.md"
 FREE_TABLE_PAGES = {
     "sweep": ("sweeps.md", "the Monte Carlo sweep of `fatjax sweep`: `samples`, `seed`, `chunk`, `controllers`, `[sweep.dist.\"KEY\"]`"),
     "tune": ("tuning.md", "the gain tuner `fatjax-tune`: gains, bounds, objective, optimiser, `[tune.dist.\"KEY\"]`"),
+    "identify": ("identification.md", "plant identification `fatjax-identify`: keys to fit, bounds, channels, noise levels, windows"),
 }
 
 _CHECKS = {"positive": "> 0", "nonneg": ">= 0", "odd": "odd"}
@@ -59,7 +60,7 @@ def render() -> str:
     out = [
         "# Config reference",
         "",
-        f"Generated from `fatjax.config.SCHEMA` by `{REGENERATE}`; do not edit by hand",
+        f"Generated from `fatjax.config.schema()` (and each registered controller's table) by `{REGENERATE}`; do not edit by hand",
         "(`tests/test_config_reference.py` fails when this page is out of date).",
         "",
         "A config is a TOML file. Every key below is optional; the defaults are the paper's circle case",
@@ -70,8 +71,20 @@ def render() -> str:
         "value out of range is a one-line `ConfigError` naming the key (exit status 2 on the command line).",
         "",
     ]
-    for table, fields in config.SCHEMA.items():
-        out += [f"## [{table}]", "", "| key | type | default | meaning |", "|---|---|---|---|"]
+    from fatjax.controllers import registry
+
+    for table, fields in config.schema().items():
+        out += [f"## [{table}]", ""]
+        if table in registry.REGISTRY:
+            spec = registry.get(table)
+            static = ", ".join(f"`{k}`" for k in spec.options) or "none"
+            out += [
+                f"The gains of `controller.kind = \"{table}\"`: {spec.summary}. Static keys (a batch cannot vary them): "
+                f"{static}. Tunable by `fatjax-tune`: {', '.join(f'`{k}`' for k in spec.tunable)}. Graded grid: "
+                f"dt_max defaults to {spec.dt_max_share:g} of the stability limit.",
+                "",
+            ]
+        out += ["| key | type | default | meaning |", "|---|---|---|---|"]
         for key, field in fields.items():
             doc = getattr(field, "doc", "") or ""
             default = "—" if field.default is None else f"`{_default(field.default)}`"
@@ -90,7 +103,7 @@ def render() -> str:
         ]
         out += [f"| `{key}` | `{_default(value)}` |" for key, value in three.items()]
         out.append("")
-    free = list(FREE_TABLE_PAGES) + [t for t in getattr(config, "FREE_TABLES", {}) if t not in FREE_TABLE_PAGES]
+    free = list(FREE_TABLE_PAGES) + [t for t in config.OWNED_TABLES if t not in FREE_TABLE_PAGES]
     out += ["## Tables documented elsewhere", ""]
     for table in free:
         page, what = FREE_TABLE_PAGES.get(table, ("", "validated by the module that owns it"))

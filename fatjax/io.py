@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from fatjax.config import ConfigError
+from fatjax.schema import ConfigError
 
 __all__ = [
     "OutputError", "atomic_savefig", "atomic_savez", "atomic_write_bytes", "atomic_write_text",

@@ -82,11 +82,11 @@ def trajectory_bytes(cfg: Config, save_every: int | None = None) -> int:
 
 def scenario_bytes(cfg: Config) -> int:
     """Working memory of one scenario inside a compiled batch (an upper estimate)."""
-    from fatjax.controllers import make_controller
+    from fatjax.controllers import make_controller, spec
 
     kind = cfg["controller"]["kind"]
     n = cfg.n_links
-    weights = make_controller(kind, n, cfg[kind]["basis_terms"]).num_weights
+    weights = make_controller(kind, n, {k: cfg[kind][k] for k in spec(kind).options}).num_weights
     state = 3 * n + weights + 8 * n + 16
     return BATCH_STATE_COPIES * (state + _PARAM_FLOATS) * _itemsize(cfg)
 

@@ -17,8 +17,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.controllers.base import ControlOutput, Measurement
 from fatjax.lanes import lane_max_abs, lane_sum
+from fatjax.signals import ControlOutput, Measurement
 
 INTEGRALS = ("mse_task", "mse_desired", "mse_reference", "mse_current", "voltage_sq", "energy")
 

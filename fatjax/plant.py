@@ -16,9 +16,9 @@ from jax import Array
 from fatjax import arm, contact, motor
 from fatjax.arm import ArmParams
 from fatjax.contact import WallParams
-from fatjax.controllers.base import Measurement
 from fatjax.lanes import as_array
 from fatjax.motor import MotorParams
+from fatjax.signals import Measurement
 
 
 class PayloadParams(NamedTuple):

@@ -78,7 +78,10 @@ def simulation_figure_names(name: str, controller: str = "proposed") -> list[str
 
 
 def _figure_parts(controller: str) -> list[str]:
-    return ["path", "force", "current", "voltage", *(["xi"] if controller == "proposed" else []), "f"]
+    from fatjax.controllers import registry
+
+    estimates = registry.get(controller).estimates if controller in registry.REGISTRY else ()
+    return ["path", "force", "current", "voltage", *(e for e in ("xi", "f") if e in estimates)]
 
 
 def simulation_figures(traj: Traj, wall_x: float, name: str, out: Path, controller: str = "proposed") -> list[Path]:
@@ -96,7 +99,8 @@ def simulation_figures(traj: Traj, wall_x: float, name: str, out: Path, controll
         time_figure(runs, [("current", "$I$"), ("current_ref", "$I_d$")], "current [A], motor", f"Current tracking — {name}, {controller}", f["current"]),
         time_figure(runs, [("voltage", "$u$")], "voltage [V], motor", f"Motor voltages — {name}, {controller}", f["voltage"]),
     ]
-    if controller == "proposed":
+    if "xi" in f:
         files.append(time_figure(runs, [("xi_true", r"true $\Xi$"), ("xi_hat", r"estimate $\hat\Xi$")], r"$\Xi$ [m/s$^2$], axis", f"Lumped uncertainty Xi — {name}, {controller}", f["xi"]))
-    files.append(time_figure(runs, [("f_true", "true $f$"), ("f_hat", r"estimate $\hat f$")], "f [V], motor", f"Current-loop term f — {name}, {controller}", f["f"]))
+    if "f" in f:
+        files.append(time_figure(runs, [("f_true", "true $f$"), ("f_hat", r"estimate $\hat f$")], "f [V], motor", f"Current-loop term f — {name}, {controller}", f["f"]))
     return files

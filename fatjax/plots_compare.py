@@ -61,6 +61,15 @@ def comparison_figures(runs: Runs, wall_x: float, name: str, title: str, out: st
     ]
 
 
+_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown")
+
+
+def _controller_index(rows: Sequence[Mapping[str, Any]]) -> list[int]:
+    """Each row's controller as an index in order of first appearance (one colour per controller)."""
+    order = list(dict.fromkeys(r["controller"] for r in rows))
+    return [order.index(r["controller"]) for r in rows]
+
+
 def summary_figure(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
     """Bars of mse_task per case: the paper's (hatched) beside ours, log scale.
 
@@ -74,7 +83,7 @@ def summary_figure(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
     x = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(rows)), 4.2))
     ax.bar(x - 0.2, paper, 0.4, label="paper", color="0.75", hatch="//", edgecolor="0.3")
-    ax.bar(x + 0.2, ours, 0.4, label="ours", color=["tab:blue" if r["controller"] == "proposed" else "tab:orange" for r in rows])
+    ax.bar(x + 0.2, ours, 0.4, label="ours", color=[_COLORS[i % len(_COLORS)] for i in _controller_index(rows)])
     ax.set_yscale("log")
     ax.set_xticks(x, labels, fontsize=7)
     ax.set_ylabel(r"mse_task = $\frac{1}{2}\int |h - h_t|^2 dt$ [m$^2$ s]")

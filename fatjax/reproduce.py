@@ -29,10 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fatjax.config import Config, ConfigError, build, load_config
-from fatjax.controllers import ControllerInputs, make_controller
-from fatjax.rollout import Static, reference_signals, rollout
-from fatjax.simulate import json_safe, metrics_dict, use_precision
+from fatjax.config import Config, ConfigError, build, load_config, use_precision
+from fatjax.controllers import ControllerInputs, registry
+from fatjax.paper import PAPER, PAPER_CONTROLLERS, paper_matrices
+from fatjax.rollout import Static, controller_of, reference_signals, rollout
+from fatjax.simulate import json_safe, metrics_dict
 
 
 class Scenario(NamedTuple):
@@ -48,31 +49,14 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("square", "square"),
     Scenario("square_payload", "square + payload (4 kg, 0.8-2.5 s)"),
 )
-CONTROLLERS: tuple[str, ...] = ("proposed", "standard")
-
-# SPEC 6 (the paper's Section 5): None where the paper gives no number.
-PAPER: dict[tuple[str, str], dict[str, float | None]] = {
-    ("circle", "proposed"): {"mse_task": 0.001534, "mse_current": 0.001317},
-    ("circle", "standard"): {"mse_task": 0.003209, "mse_current": 0.0005312},
-    ("circle_payload", "proposed"): {"mse_task": 0.001855, "mse_current": None},
-    ("circle_payload", "standard"): {"mse_task": 0.01531, "mse_current": None},
-    ("square", "proposed"): {"mse_task": 0.001696, "mse_current": 0.0005917},
-    ("square", "standard"): {"mse_task": 0.005455, "mse_current": 0.0005364},
-    ("square_payload", "proposed"): {"mse_task": 0.003487, "mse_current": None},
-    ("square_payload", "standard"): {"mse_task": 0.02476, "mse_current": None},
-}
-# The weight matrices the paper claims (Section 1 and SPEC 6), as (name, rows, cols), for n = 2, beta = 11.
-PAPER_MATRICES: dict[str, tuple[tuple[str, int, int], ...]] = {
-    "proposed": (("W_xi", 22, 2), ("W_f", 22, 2)),
-    "standard": (("W_D", 44, 2), ("W_C", 44, 2), ("W_g", 22, 2), ("W_f", 22, 2)),
-}
+CONTROLLERS: tuple[str, ...] = (*PAPER_CONTROLLERS, *(c for c in registry.names() if c not in PAPER_CONTROLLERS))
 PAPER_COMPARED = ("mse_task", "mse_current")
 DASH = "—"
 
 
 @dataclasses.dataclass(frozen=True)
 class Case:
-    """One of the 8 runs: a scenario under a controller, with its validated config."""
+    """One run: a scenario under a controller, with its validated config."""
 
     scenario: str
     controller: str
@@ -109,7 +93,7 @@ def load_cases(
     overrides: Iterable[str] | Mapping[str, Any] | None = None,
     scenarios: Sequence[str] | None = None,
 ) -> list[Case]:
-    """The 8 cases in table order (scenario major, proposed first), from config_dir/<scenario>.toml.
+    """The cases in table order (scenario major, then CONTROLLERS: the paper's two, then the baselines), from config_dir/<scenario>.toml.
 
     overrides ("TABLE.KEY=VALUE" strings or a {dotted key: value} mapping) apply to every case;
     controller.kind is set per case and may not be overridden. Raises ConfigError.
@@ -122,7 +106,7 @@ def load_cases(
         items = overrides.items() if isinstance(overrides, Mapping) else (parse_override(o) for o in overrides)
         over = dict(items)
     if "controller.kind" in over:
-        raise ConfigError("controller.kind: set per case by reproduce (both controllers run); do not override it")
+        raise ConfigError("controller.kind: set per case by reproduce (every registered controller runs); do not override it")
     names = [s.name for s in SCENARIOS]
     chosen = list(scenarios) if scenarios is not None else names
     for name in chosen:
@@ -196,7 +180,7 @@ def weight_shapes(case: Case) -> dict[str, tuple[int, ...]]:
     from fatjax.trajectory import task_start
 
     params, static = build(case.config, save_every=0)
-    ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
+    ctrl = controller_of(static)
 
     def init() -> Any:
         x0 = initial_state(params.plant, task_start(params.trajectory, static.n_links))
@@ -218,15 +202,15 @@ def independent_weights(case: Case, samples: int = 64, seed: int = 0) -> int:
     """
     from jax.flatten_util import ravel_pytree
 
-    from fatjax.controllers.base import Measurement
     from fatjax.plant import initial_state, measure
+    from fatjax.signals import Measurement
     from fatjax.trajectory import task_start
 
     params, static = build(case.config, save_every=0)
     key = (static, samples, seed, repr(dict(case.config[static.controller])), repr(dict(case.config["trajectory"])))
     if key in _RANKS:
         return _RANKS[key]
-    ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
+    ctrl = controller_of(static)
     n, cp, pp = static.n_links, params.controller, params.plant
     rng = np.random.default_rng(seed)
     dtype = params.plant.arm.link_lengths.dtype
@@ -244,6 +228,8 @@ def independent_weights(case: Case, samples: int = 64, seed: int = 0) -> int:
         s0 = ctrl.init(cp, ControllerInputs(measure(pp, x0), ref0))
         weights = {k: v for k, v in s0._asdict().items() if k.startswith("w_")}
         flat, unravel = ravel_pytree(weights)
+        if flat.size == 0:  # a controller without adaptive weights
+            return jnp.zeros((1, 0), dtype)
 
         def outputs(w: Any) -> Any:
             def one(t: Any, dq: Any, qd: Any, cur: Any, force: Any, dht: Any, ht_dot: Any) -> Any:
@@ -260,8 +246,8 @@ def independent_weights(case: Case, samples: int = 64, seed: int = 0) -> int:
         return jax.jacfwd(outputs)(flat)
 
     jac = np.asarray(rank_matrix())
-    sv = np.linalg.svd(jac, compute_uv=False)
-    _RANKS[key] = int(np.sum(sv > sv[0] * 1e-9))
+    sv = np.linalg.svd(jac, compute_uv=False) if jac.size else np.zeros(0)
+    _RANKS[key] = int(np.sum(sv > sv[0] * 1e-9)) if sv.size else 0
     return _RANKS[key]
 
 
@@ -272,7 +258,7 @@ def _controller_only(case: Case, n_evals: int) -> Callable[[], Any]:
     """A compiled loop of n_evals evaluations of the controller alone (no plant), at fixed
     measurements and the scenario's time-only signals; returns a thunk that runs it once."""
     params, static = build(case.config, save_every=0)
-    ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
+    ctrl = controller_of(static)
     from fatjax.plant import initial_state, measure
     from fatjax.trajectory import task_start
 
@@ -383,10 +369,11 @@ def build_report(results: Sequence[CaseResult], costs: Mapping[str, Mapping[str,
         if kind in controllers:
             continue
         params, static = build(r.case.config, save_every=0)
-        ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
+        ctrl = controller_of(static)
         shapes = weight_shapes(r.case)
-        mats = PAPER_MATRICES[kind]
+        mats = paper_matrices(kind, static.n_links, static.basis_terms)
         controllers[kind] = {
+            "summary": registry.get(kind).summary,
             "num_weights": ctrl.num_weights,
             "independent_weights": independent_weights(r.case),
             "weights": {k: list(v) for k, v in shapes.items()},
@@ -437,14 +424,29 @@ def format_markdown(report: Mapping[str, Any]) -> str:
         "| case | controller | mse_task paper | mse_task ours | ratio | mse_current paper | mse_current ours | ratio | peak voltage [V] | peak force [N] |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    baselines = list(dict.fromkeys(r["controller"] for r in report["cases"] if r["controller"] not in PAPER_CONTROLLERS))
+    if baselines:  # extra columns: the baselines on the same scenario (the paper has no such rows)
+        lines[-2] = lines[-2] + "".join(f" mse_task {b} (ours, no paper value) |" for b in baselines)
+        lines[-1] = lines[-1] + "---|" * len(baselines)
+    base = {(r["scenario"], r["controller"]): r for r in report["cases"]}
     for r in report["cases"]:
+        if r["controller"] not in PAPER_CONTROLLERS:
+            continue
         o, p, q = r["ours"], r["paper"], r["ratio"]
         div = " (diverged)" if r["diverged"] else ""
+        extra = ""
+        for b in baselines:
+            br = base.get((r["scenario"], b))
+            extra += f" {_fmt(br['ours']['mse_task']) + (' (diverged)' if br['diverged'] else '') if br else DASH} |"
         lines.append(
             f"| {r['title']} | {r['controller']}{div} | {_fmt(p['mse_task'])} | {_fmt(o['mse_task'])} | {_fmt(q['mse_task'], '.3g')} "
             f"| {_fmt(p['mse_current'])} | {_fmt(o['mse_current'])} | {_fmt(q['mse_current'], '.3g')} "
-            f"| {_fmt(r['peak_voltage'], '.4g')} | {_fmt(r['peak_force'], '.4g')} |"
+            f"| {_fmt(r['peak_voltage'], '.4g')} | {_fmt(r['peak_force'], '.4g')} |{extra}"
         )
+    summaries = [(k, c.get("summary")) for k, c in report["controllers"].items() if c.get("summary")]
+    if summaries:
+        lines += ["", "What each controller is and knows of the plant:", ""]
+        lines += [f"- {k}: {text}." for k, text in summaries]
     if report["comparison"]:
         lines += ["", "Who wins (mse_task of standard / proposed; above 1: the proposed controller tracks better):", ""]
         lines += ["| case | paper | ours |", "|---|---|---|"]
@@ -511,7 +513,7 @@ def output_names(cases: Sequence[Case], figures: bool = True) -> list[str]:
 
 def make_figures(results: Sequence[CaseResult], out: str | Path, stream: TextIO | None = sys.stderr) -> list[Path]:
     """One PNG per figure: each case's Figs 1-6 / 7-14 style set, and per scenario the
-    comparison figures overlaying both controllers (Figs 15, 24 style)."""
+    comparison figures overlaying the controllers (Figs 15, 24 style)."""
     from fatjax.plots import simulation_figures
     from fatjax.plots_compare import comparison_figures, summary_figure
 
@@ -543,7 +545,7 @@ def reproduce(
     stream: TextIO | None = sys.stderr,
     out_key: str = "out",
 ) -> dict[str, Any]:
-    """Run the 8 cases, measure the costs, write report.md, report.json and the figures into `out`.
+    """Run every scenario under every registered controller, measure the costs, write report.md, report.json and the figures into `out`.
 
     Every input, `out` and the memory of the trajectories are checked before the first case runs
     (ConfigError naming the key or "out")."""

@@ -24,10 +24,8 @@ from jax.flatten_util import ravel_pytree
 
 from fatjax import plant as plant_mod
 from fatjax.basis import fourier_basis
-from fatjax.controllers import ControllerInputs, ControllerParams, Measurement, Reference, make_controller
-from fatjax.controllers.proposed import LinearForm
-from fatjax.controllers.proposed import linear_form as proposed_linear_form
-from fatjax.controllers.standard import linear_form as standard_linear_form
+from fatjax.controllers import Controller, ControllerInputs, ControllerParams, LinearForm, Measurement, Reference, make_controller
+from fatjax.controllers import spec as controller_spec
 from fatjax.grid import TimeGrid
 from fatjax.integrator import INTEGRATORS
 from fatjax.lanes import Lanes, as_array, as_arrays, lane_max_abs
@@ -40,8 +38,10 @@ from fatjax.trajectory import Desired, TrajectoryParams, desired, task_start
 class Static:
     """Static structure: changing any field recompiles.
 
-    n_links; controller ("proposed" | "standard"); reference (proposed reading,
-    "filtered" | "exact"); basis_terms (beta); trajectory kind; integrator ("rk4" | "euler");
+    n_links; controller: a registered name (fatjax.controllers.registry); options: the
+    controller's static table keys as sorted (key, value) pairs (ControllerSpec.options,
+    for example (("basis_terms", 11), ("reference", "filtered"))); trajectory kind;
+    integrator ("rk4" | "euler");
     grid: the static step schedule (fatjax.grid.TimeGrid; uniform or graded);
     save_every: record a trajectory sample every this many steps (0: none, the cheapest
     for optimisation; a grid whose step count it does not divide runs the remainder
@@ -51,13 +51,17 @@ class Static:
 
     n_links: int = 2
     controller: str = "proposed"
-    reference: str = "filtered"
-    basis_terms: int = 11
+    options: tuple[tuple[str, Any], ...] = (("basis_terms", 11), ("reference", "filtered"))
     trajectory: str = "circle"
     integrator: str = "rk4"
     grid: TimeGrid = TimeGrid()
     save_every: int = 0
     divergence_threshold: float = 1e6
+
+    @property
+    def basis_terms(self) -> int:
+        """beta, the size of the Fourier basis z of Reference (0: the controller uses none)."""
+        return int(dict(self.options).get("basis_terms", 0))
 
     @property
     def duration(self) -> float:
@@ -119,8 +123,16 @@ class RolloutResult(NamedTuple):
 def reference_signals(params: Params, static: Static, t: Array) -> Reference:
     """Time-only signals at times t: the same for every scenario that shares the task and basis."""
     d = desired(params.trajectory, static.trajectory, t, static.n_links)
-    z = fourier_basis(t, params.controller.gains.basis_period, static.basis_terms)
+    if static.basis_terms:
+        z = fourier_basis(t, params.controller.gains.basis_period, static.basis_terms)
+    else:  # a controller without a Fourier basis: z is empty
+        z = jnp.zeros(jnp.shape(t) + (0,), jnp.result_type(t, float))
     return Reference(t, d, z)
+
+
+def controller_of(static: Static) -> Controller:
+    """The (init, step) pair of the static's registered controller."""
+    return make_controller(static.controller, static.n_links, dict(static.options))
 
 
 def reference_at(params: Params, static: Static, t: Array) -> Reference:
@@ -195,7 +207,7 @@ def closed_loop(params: Params, static: Static) -> tuple[Array, Callable[[Array,
     controller state, (6,) integrals). The reference rollout integrates exactly this
     field, and so do the peers of `fatjax bench` (fatjax.peers: diffrax, scipy).
     """
-    ctrl = make_controller(static.controller, static.n_links, static.basis_terms, static.reference)
+    ctrl = controller_of(static)
     pp, cp = params.plant, params.controller
     dtype = pp.arm.link_lengths.dtype
     x0 = plant_mod.initial_state(pp, task_start(params.trajectory, static.n_links))
@@ -296,11 +308,7 @@ _TABLEAUS = {
 
 
 def _linear_form(static: Static) -> LinearForm:
-    if static.controller == "proposed":
-        return proposed_linear_form(static.n_links, static.basis_terms, static.reference)
-    if static.controller == "standard":
-        return standard_linear_form(static.n_links, static.basis_terms)
-    raise ValueError(f"controller.kind: unknown controller {static.controller!r}")
+    return controller_spec(static.controller).linear_form(static.n_links, dict(static.options))
 
 
 def _combine(terms: list[tuple[float, Array]]) -> Array | None:
@@ -582,7 +590,7 @@ _rollout_fast_primal.defjvp(_rollout_fast_jvp, symbolic_zeros=True)
 def _rollout(params: Params, static: Static) -> RolloutResult:
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
-    if static.integrator in _TABLEAUS and static.controller in ("proposed", "standard"):
+    if static.integrator in _TABLEAUS and controller_spec(static.controller).linear_form is not None:
         return _rollout_fast_primal(params, static)
     return _rollout_reference(params, static)
 

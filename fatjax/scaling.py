@@ -34,19 +34,19 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array
-from jax.flatten_util import ravel_pytree
 
 from fatjax import plant as plant_mod
+from fatjax.batch import replace
 from fatjax.config import Config, build, load_config
-from fatjax.controllers import ControllerInputs, make_controller
+from fatjax.controllers import ControllerInputs, make_controller, spec
 from fatjax.integrator import INTEGRATORS
-from fatjax.metrics import integrands
-from fatjax.rollout import Params, Static, reference_signals, rollout
+from fatjax.paper import PAPER_CONTROLLERS, paper_entries, paper_matrices
+from fatjax.rollout import Params, Static, closed_loop, controller_of, reference_signals, rollout
 from fatjax.simulate import json_safe
 from fatjax.trajectory import task_start
 
 SUPPORTED_N = (2, 3)
-CONTROLLERS = ("proposed", "standard")
+CONTROLLERS = PAPER_CONTROLLERS  # the paper's claim is about its two controllers
 # Link lengths of the scaling scenarios; every other value is the config default for that n.
 LINKS = {2: [0.75, 0.75], 3: [0.75, 0.75, 0.3]}
 
@@ -72,20 +72,6 @@ class Row(NamedTuple):
     wall_grad_time_per_step: float = math.nan
 
 
-def paper_matrices(kind: str, n: int, beta: int) -> list[tuple[str, int, int]]:
-    """The paper's weight matrices (name, rows, cols) for n joints and beta basis terms each."""
-    if kind == "proposed":
-        return [("W_xi", n * beta, n), ("W_f", n * beta, n)]
-    if kind == "standard":
-        return [("W_D", n * n * beta, n), ("W_C", n * n * beta, n), ("W_g", n * beta, n), ("W_f", n * beta, n)]
-    raise ValueError(f"controller.kind: unknown controller {kind!r}; expected one of {CONTROLLERS}")
-
-
-def paper_entries(kind: str, n: int, beta: int) -> int:
-    """Total entries of the paper's matrices: 2 n^2 beta (proposed), 2 n^3 beta + 2 n^2 beta (standard)."""
-    return sum(r * c for _, r, c in paper_matrices(kind, n, beta))
-
-
 def scenario(n: int, kind: str, duration: float = 0.5) -> Config:
     """The circle scenario for n links and controller `kind`, `duration` s long."""
     if n not in SUPPORTED_N:
@@ -101,23 +87,14 @@ def rk4_step(params: Params, static: Static) -> tuple[Callable[[Array, Any], Arr
     Returns (step, y0, stage_inputs): the flat state y0 (n_state,) at t = 0 and the
     stage inputs ((Reference, payload_on) at t, t + dt/2, t + dt) for the first step.
     """
-    n = static.n_links
-    pp, cp = params.plant, params.controller
-    ctrl = make_controller(static.controller, n, static.basis_terms, static.reference)
+    pp = params.plant
     t = jnp.asarray([0.0, 0.5 * static.dt, static.dt], pp.arm.link_lengths.dtype)
     ref = reference_signals(params, static, t)
     stages = tuple((jax.tree_util.tree_map(lambda a, i=i: a[i], ref), jnp.asarray(False)) for i in range(3))
-    x0 = plant_mod.initial_state(pp, task_start(params.trajectory, n))
-    c0 = ctrl.init(cp, ControllerInputs(plant_mod.measure(pp, x0), stages[0][0]))
-    y0, unravel = ravel_pytree((x0, c0, jnp.zeros(6, t.dtype)))
+    y0, closed, _ = closed_loop(params, static)  # the rollout's vector field, written once
 
     def field(y: Array, stage: tuple) -> tuple[Array, None]:
-        r, on = stage
-        x, cs, _ = unravel(y)
-        meas = plant_mod.measure(pp, x)
-        cs_dot, out = ctrl.step(cp, cs, ControllerInputs(meas, r))
-        x_dot, _ = plant_mod.derivative(pp, x, out.voltage, on, meas)
-        return ravel_pytree((x_dot, cs_dot, integrands(meas, out, r.desired.pos)))[0], None
+        return closed(y, *stage)[0], None
 
     def step(y: Array, stage_inputs: Any) -> Array:
         return INTEGRATORS[static.integrator](field, y, stage_inputs, static.dt)[0]
@@ -137,7 +114,7 @@ def step_flops(params: Params, static: Static) -> tuple[float, float]:
     step, y0, stages = rk4_step(params, static)
     n = static.n_links
     pp, cp = params.plant, params.controller
-    ctrl = make_controller(static.controller, n, static.basis_terms, static.reference)
+    ctrl = controller_of(static)
     x0 = plant_mod.initial_state(pp, task_start(params.trajectory, n))
     inputs = ControllerInputs(plant_mod.measure(pp, x0), stages[0][0])
     c0 = ctrl.init(cp, inputs)
@@ -147,7 +124,7 @@ def step_flops(params: Params, static: Static) -> tuple[float, float]:
 
 def _gain_loss(params: Params, static: Static) -> Callable[[Any], Array]:
     def loss(gains: Any) -> Array:
-        p = params._replace(controller=params.controller._replace(gains=gains))
+        p = replace(params, {f"{static.controller}.{k}": v for k, v in gains._asdict().items()})  # every gain
         return rollout(p, static).metrics.mse_task
 
     return loss
@@ -217,7 +194,7 @@ def run_scaling(
     rows = []
     for c, tf, tb in zip(cases, fwd, bwd, strict=True):
         beta = c.static.basis_terms
-        weights = make_controller(c.kind, c.n, beta, c.static.reference).num_weights
+        weights = controller_of(c.static).num_weights
         n_steps = c.static.n_steps
 
         def per_step(samples: list[tuple[float, float]], which: int, n_steps: int = n_steps) -> float:
@@ -318,13 +295,18 @@ def save(rows: list[Row], out: Path, meta: dict[str, Any]) -> list[Path]:
 OUTPUT_FILES = ("scaling.md", "scaling.json", "scaling.png")
 
 
+def _num_weights(kind: str, n: int, beta: int) -> int:
+    """The controller's adaptive scalars at its default options with basis_terms = beta."""
+    options = {k: spec(kind).table[k].default for k in spec(kind).options} | {"basis_terms": beta}
+    return make_controller(kind, n, options).num_weights
+
+
 def formula_table(ns: tuple[int, ...] = (2, 3, 4, 6), beta: int = 11) -> str:
     """The paper's entry counts and our adaptive-scalar counts by formula only (no n > 3 plant exists)."""
     lines = ["| n | paper: proposed | paper: standard | ratio | ours: proposed | ours: standard | ratio |", "|---|---|---|---|---|---|---|"]
     for n in ns:
         pp, ps = paper_entries("proposed", n, beta), paper_entries("standard", n, beta)
-        op = make_controller("proposed", n, beta).num_weights
-        os_ = make_controller("standard", n, beta).num_weights
+        op, os_ = (_num_weights(kind, n, beta) for kind in ("proposed", "standard"))
         lines.append(f"| {n} | {pp} | {ps} | {ps / pp:.2f} | {op} | {os_} | {os_ / op:.2f} |")
     return "\n".join(lines) + "\n"
 

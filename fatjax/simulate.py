@@ -8,24 +8,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
-from fatjax.config import Config, build
+from fatjax.config import Config, build, use_precision
 from fatjax.metrics import METRIC_NAMES
 from fatjax.rollout import rollout
-
-
-def use_precision(cfg: Config) -> None:
-    """Set JAX's float width to the config's simulation.precision (default float64).
-
-    This sets JAX's global x64 flag both ways (on for float64, off for float32), so a float32
-    config after a float64 run in the same process does run in float32; arrays built
-    afterwards have that width. `build` calls it, so every run path honours the config.
-    """
-    want = cfg["simulation"]["precision"] == "float64"
-    if bool(jax.config.jax_enable_x64) != want:
-        jax.config.update("jax_enable_x64", want)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Monte Carlo robustness sweeps: sample scenario parameters from distributions, run them batched.
 
-The [sweep] table of a config (validated by this module through register_table):
+The [sweep] table of a config (kept raw by load_config and validated here, by sweep_spec, before any compilation):
 
     [sweep]
     samples = 256                            # N scenarios
@@ -34,9 +34,10 @@ from typing import Any
 import numpy as np
 
 from fatjax.batch import BATCHABLE, INFEASIBLE, chunk_size, infeasible_scenarios, simulate_batch
-from fatjax.config import Config, ConfigError, _suggest, register_table, time_grid
-from fatjax.controllers import KINDS
+from fatjax.config import Config, ConfigError, schema, time_grid
+from fatjax.controllers.registry import REGISTRY as KINDS
 from fatjax.metrics import METRIC_NAMES
+from fatjax.schema import suggest
 
 DISTRIBUTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "uniform": (("low", "high"), ()),
@@ -88,7 +89,6 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
     an unknown distribution, a missing or extra parameter, a negative std, low > high,
     mismatched entry counts, or bad choice weights.
     """
-    from fatjax.config import SCHEMA
 
     if not isinstance(table, Mapping):
         raise ConfigError(f"{where}: expected a table of distributions, got {table!r}")
@@ -96,18 +96,18 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
     for key, body in table.items():
         name = f"{where}.{key}"
         if key not in BATCHABLE:
-            raise ConfigError(f"{name}: not a config key that can vary per scenario{_suggest(key, BATCHABLE)}")
+            raise ConfigError(f"{name}: not a config key that can vary per scenario{suggest(key, BATCHABLE)}")
         if not isinstance(body, Mapping):
             raise ConfigError(f"{name}: expected a table like {{kind = \"uniform\", low = 0.0, high = 1.0}}, got {body!r}")
         kind = body.get("kind")
         if kind is None:
             raise ConfigError(f"{name}.kind: missing; expected one of {', '.join(DISTRIBUTIONS)}")
         if kind not in DISTRIBUTIONS:
-            raise ConfigError(f"{name}.kind: unknown distribution {kind!r}; expected one of {', '.join(DISTRIBUTIONS)}{_suggest(str(kind), DISTRIBUTIONS)}")
+            raise ConfigError(f"{name}.kind: unknown distribution {kind!r}; expected one of {', '.join(DISTRIBUTIONS)}{suggest(str(kind), DISTRIBUTIONS)}")
         required, optional = DISTRIBUTIONS[kind]
         for p in body:
             if p != "kind" and p not in required + optional:
-                raise ConfigError(f"{name}.{p}: not a parameter of {kind} (takes {', '.join(required + optional)}){_suggest(p, required + optional)}")
+                raise ConfigError(f"{name}.{p}: not a parameter of {kind} (takes {', '.join(required + optional)}){suggest(p, required + optional)}")
         for p in required:
             if p not in body:
                 raise ConfigError(f"{name}.{p}: missing parameter of {kind}")
@@ -132,7 +132,7 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
             if kind == "uniform" and np.any(a > b):
                 raise ConfigError(f"{name}: low {body['low']!r} exceeds high {body['high']!r}")
         table_name, field = key.split(".")
-        if shape and SCHEMA[table_name][field].kind == "float":
+        if shape and schema()[table_name][field].kind == "float":
             raise ConfigError(f"{name}: {key} is a scalar, but the distribution draws {shape[0]} entries")
         out[key] = Distribution(kind, params, shape)
     return out
@@ -234,7 +234,7 @@ def parse_sweep(table: Mapping[str, Any], default_controller: str = "proposed") 
         raise ConfigError(f"sweep: expected a table, got {table!r}")
     for k in table:
         if k not in SWEEP_KEYS:
-            raise ConfigError(f"sweep.{k}: unknown key{_suggest(k, SWEEP_KEYS)}")
+            raise ConfigError(f"sweep.{k}: unknown key{suggest(k, SWEEP_KEYS)}")
     samples = _int("sweep.samples", table.get("samples", 256), 1)
     seed = _int("sweep.seed", table.get("seed", 0), 0)
     if seed >= 2**32:
@@ -247,7 +247,7 @@ def parse_sweep(table: Mapping[str, Any], default_controller: str = "proposed") 
         raise ConfigError(f"sweep.controllers: expected a non-empty list of controller names, got {ctrls!r}")
     for c in ctrls:
         if c not in KINDS:
-            raise ConfigError(f"sweep.controllers: unknown controller {c!r}; expected {', '.join(KINDS)}{_suggest(c, KINDS)}")
+            raise ConfigError(f"sweep.controllers: unknown controller {c!r}; expected one of the registered {', '.join(KINDS)}{suggest(c, KINDS)}")
     if len(set(ctrls)) != len(ctrls):
         raise ConfigError(f"sweep.controllers: lists a controller twice: {ctrls!r}")
     if "dist" not in table or not table["dist"]:
@@ -258,13 +258,6 @@ def parse_sweep(table: Mapping[str, Any], default_controller: str = "proposed") 
         if t in KINDS and t not in ctrls:
             raise ConfigError(f"sweep.dist.{key}: a gain of {t}, which is not in sweep.controllers {ctrls!r}")
     return SweepSpec(samples, seed, chunk, tuple(ctrls), dists)
-
-
-def _validate_table(table: Mapping[str, Any]) -> None:
-    parse_sweep(table)
-
-
-register_table("sweep", _validate_table)
 
 
 def sweep_spec(cfg: Config, samples: int | None = None, seed: int | None = None, chunk: int | None = None) -> SweepSpec:
@@ -320,8 +313,8 @@ def run_sweep(cfg: Config, spec: SweepSpec, show_progress: bool = True) -> Sweep
     """Sample spec.dists and run every scenario for every controller of spec.controllers."""
     import jax
 
+    from fatjax.config import use_precision
     from fatjax.progress import Progress
-    from fatjax.simulate import use_precision
 
     check_shapes(spec.dists, cfg, "sweep.dist")
     n_dev = len(jax.devices())
@@ -366,7 +359,7 @@ def measure_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: 
     """
     import time
 
-    from fatjax.simulate import use_precision
+    from fatjax.config import use_precision
 
     use_precision(cfg)
     values = sample(spec.dists, max(sizes), spec.seed)

@@ -11,6 +11,7 @@ n = 3, h_d = (x, y, phi) with the end-effector orientation phi held at the const
 
 from __future__ import annotations
 
+from types import ModuleType
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -45,25 +46,29 @@ class Desired(NamedTuple):
     jerk: Array
 
 
-def _circle(p: TrajectoryParams, t: Array) -> Desired:
-    w = 2.0 * jnp.pi / p.period
-    s, c = trig.sincos(w * t)
+def _sincos(x: Array, xp: ModuleType) -> tuple[Array, Array]:
+    return trig.sincos(x) if xp is jnp else (xp.sin(x), xp.cos(x))
+
+
+def _circle(p: TrajectoryParams, t: Array, xp: ModuleType) -> Desired:
+    w = 2.0 * xp.pi / p.period
+    s, c = _sincos(w * t, xp)
     s, c = s[..., None], c[..., None]
     r = p.radius
     return Desired(
-        pos=p.center + r * jnp.concatenate([s, -c], -1),
-        vel=r * w * jnp.concatenate([c, s], -1),
-        acc=r * w**2 * jnp.concatenate([-s, c], -1),
-        jerk=r * w**3 * jnp.concatenate([-c, -s], -1),
+        pos=p.center + r * xp.concatenate([s, -c], -1),
+        vel=r * w * xp.concatenate([c, s], -1),
+        acc=r * w**2 * xp.concatenate([-s, c], -1),
+        jerk=r * w**3 * xp.concatenate([-c, -s], -1),
     )
 
 
-def _square(p: TrajectoryParams, t: Array) -> Desired:
+def _square(p: TrajectoryParams, t: Array, xp: ModuleType) -> Desired:
     corners = p.corners
     n_sides = corners.shape[0]
     ts = p.side_time
-    seg = jnp.clip(jnp.floor(t / ts), 0, n_sides - 1).astype(jnp.int32)
-    tau = jnp.clip(t / ts - seg, 0.0, 1.0)
+    seg = xp.clip(xp.floor(t / ts), 0, n_sides - 1).astype(xp.int32)
+    tau = xp.clip(t / ts - seg, 0.0, 1.0)
     moving = (t < n_sides * ts)[..., None]
     start = corners[seg]
     delta = corners[(seg + 1) % n_sides] - start
@@ -74,38 +79,37 @@ def _square(p: TrajectoryParams, t: Array) -> Desired:
     s3 = 60.0 - 360.0 * tau + 360.0 * tau**2
     return Desired(
         pos=start + delta * s[..., None],
-        vel=jnp.where(moving, delta * (s1 / ts)[..., None], 0.0),
-        acc=jnp.where(moving, delta * (s2 / ts**2)[..., None], 0.0),
-        jerk=jnp.where(moving, delta * (s3 / ts**3)[..., None], 0.0),
+        vel=xp.where(moving, delta * (s1 / ts)[..., None], 0.0),
+        acc=xp.where(moving, delta * (s2 / ts**2)[..., None], 0.0),
+        jerk=xp.where(moving, delta * (s3 / ts**3)[..., None], 0.0),
     )
 
 
-def _hold(p: TrajectoryParams, t: Array) -> Desired:
-    pos = jnp.broadcast_to(p.center, t.shape + (2,))
-    zero = jnp.zeros_like(pos)
+def _hold(p: TrajectoryParams, t: Array, xp: ModuleType) -> Desired:
+    pos = xp.broadcast_to(p.center, xp.shape(t) + (2,))
+    zero = xp.zeros_like(pos)
     return Desired(pos, zero, zero, zero)
 
 
-def desired(p: TrajectoryParams, kind: str, t: Array, task_dim: int = 2) -> Desired:
+_KINDS = {"circle": _circle, "square": _square, "hold": _hold}
+
+
+def desired(p: TrajectoryParams, kind: str, t: Array, task_dim: int = 2, xp: ModuleType = jnp) -> Desired:
     """Evaluate the desired trajectory of static `kind` at times t (any shape).
 
     task_dim (static): 2 gives (..., 2) positions; 3 appends the constant orientation
-    entry (p.orientation, derivatives 0), giving (..., 3).
+    entry (p.orientation, derivatives 0), giving (..., 3). xp: jax.numpy (the rollout) or
+    numpy (config validation and plots, which must not run JAX), with p's leaves of that kind.
     """
-    if kind == "circle":
-        d = _circle(p, t)
-    elif kind == "square":
-        d = _square(p, t)
-    elif kind == "hold":
-        d = _hold(p, t)
-    else:
+    if kind not in _KINDS:
         raise ValueError(f"trajectory.kind: unknown kind {kind!r}; expected one of {KINDS}")
+    d = _KINDS[kind](p, t, xp)
     if task_dim == 2:
         return d
     if task_dim == 3:
-        phi = jnp.broadcast_to(jnp.asarray(p.orientation, d.pos.dtype), d.pos.shape[:-1])[..., None]
-        zero = jnp.zeros_like(phi)
-        return Desired(*(jnp.concatenate([a, b], -1) for a, b in zip(d, (phi, zero, zero, zero), strict=True)))
+        phi = xp.broadcast_to(xp.asarray(p.orientation, d.pos.dtype), d.pos.shape[:-1])[..., None]
+        zero = xp.zeros_like(phi)
+        return Desired(*(xp.concatenate([a, b], -1) for a, b in zip(d, (phi, zero, zero, zero), strict=True)))
     raise ValueError(f"task_dim: {task_dim} is not a supported task dimension (2 or 3)")
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fatjax import build, load_config, rollout, simulate_batch
-from fatjax.batch import BATCHABLE, batch_function, check_keys, chunk_size, with_scenario
+from fatjax.batch import BATCHABLE, batch_function, check_keys, chunk_size, replace
 from fatjax.config import ConfigError
 from fatjax.metrics import METRIC_NAMES
 
@@ -159,7 +159,7 @@ def test_two_forced_host_devices_equal_one(tmp_path):
 
 def test_plant_keys_leave_the_controller_model_alone():
     params, _ = build(_cfg(), save_every=0)
-    new = with_scenario(params, {
+    new = replace(params, {
         "robot.link_lengths": jnp.array([0.7, 0.8]),
         "motor.torque_constant": 12.0,
         "proposed.Kp": 900.0,

@@ -28,7 +28,7 @@ BAD = [
     ({"trajectory.center": [0.8, 1.0235]}, "trajectory.center: the path comes within the singularity margin"),
     ({"trajectory.start": [2.0, 0.0]}, "trajectory.start: the path leaves the reachable workspace"),
     ({"trajectory.kind": "triangle"}, "trajectory.kind: 'triangle' is not one of circle, square, hold"),
-    ({"controller.kind": "standart"}, "controller.kind: 'standart' is not one of proposed, standard; did you mean 'standard'"),
+    ({"controller.kind": "standart"}, "controller.kind: 'standart' is not a registered controller (registered: proposed, standard, nominal); did you mean 'standard'"),
     ({"proposed.basis_terms": 10}, "proposed.basis_terms: must be a positive odd integer"),
     ({"proposed.basis_terms": 11.0}, "proposed.basis_terms: expected an integer"),
 ]
@@ -53,7 +53,7 @@ def test_overrides_are_toml_literals():
     cfg = load_config("configs/circle.toml", ["proposed.Kp=[900.0, 900.0]", "proposed.reference='exact'"])
     params, static = build(cfg)
     assert params.controller.gains.Kp.tolist() == [900.0, 900.0]
-    assert static.reference == "exact"
+    assert dict(static.options)["reference"] == "exact"
 
 
 def test_include_merges_fragments(tmp_path):

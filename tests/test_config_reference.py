@@ -11,13 +11,13 @@ def test_docs_config_md_is_up_to_date():
     expected = config_reference.render()
     actual = PAGE.read_text(encoding="utf-8") if PAGE.exists() else ""
     assert actual == expected, (
-        f"docs/config.md is out of date with fatjax.config.SCHEMA; regenerate it with `{config_reference.REGENERATE}`"
+        f"docs/config.md is out of date with fatjax.config.schema(); regenerate it with `{config_reference.REGENERATE}`"
     )
 
 
 def test_every_schema_key_is_documented():
     page = config_reference.render()
-    for table, fields in config.SCHEMA.items():
+    for table, fields in config.schema().items():
         assert f"## [{table}]" in page
         for key in fields:
             assert f"| `{table}.{key}` |" in page, f"{table}.{key}"

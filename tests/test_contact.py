@@ -29,6 +29,8 @@ HOLD = {
         # The proposed law's static error is (Xi - Xi_hat)/Kp; with the paper's Q = I the Xi
         # estimate adapts too slowly to remove it in 3 s, so weight the position error in Q.
         ({"proposed.lyapunov_q": [1000.0, 1000.0, 1.0, 1.0], "proposed.gamma_xi": 1e-5}, 0.03),
+        # The nominal computed torque cancels the measured force: h tracks h_t up to the current lag.
+        ({"controller.kind": "nominal"}, 0.03),
     ],
 )
 @pytest.mark.slow

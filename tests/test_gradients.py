@@ -3,7 +3,7 @@
 import pytest
 from fdcheck import fd_check
 
-from fatjax import build, rollout
+from fatjax import build, replace, rollout
 
 PROPOSED = ("Kp", "Kd", "Kc", "gamma_xi", "gamma_f")
 
@@ -14,7 +14,6 @@ def test_proposed_gain_gradients(short_cfg):
     gains = params.controller.gains
 
     def loss(x):
-        p = params._replace(controller=params.controller._replace(gains=gains._replace(**x)))
-        return rollout(p, static).metrics.mse_task
+        return rollout(replace(params, {f"proposed.{k}": v for k, v in x.items()}), static).metrics.mse_task
 
     fd_check(loss, {k: getattr(gains, k) for k in PROPOSED})

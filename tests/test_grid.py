@@ -95,7 +95,7 @@ def test_closed_loop_converges_at_fourth_order_on_graded_grids():
 SHIPPED = [
     ("configs/circle_payload.toml", "proposed"), ("configs/circle_payload.toml", "standard"),
     ("configs/square_payload.toml", "proposed"), ("configs/square_payload.toml", "standard"),
-    ("configs/circle_3link.toml", "proposed"),
+    ("configs/circle_3link.toml", "proposed"), ("configs/circle_payload.toml", "nominal"),
 ]
 
 

@@ -10,9 +10,9 @@ import pytest
 from fatjax import arm, plant, scaling
 from fatjax.arm import ArmParams
 from fatjax.config import ConfigError, build, desired_path, load_config
-from fatjax.controllers import ControllerInputs, make_controller
+from fatjax.controllers import ControllerInputs
 from fatjax.integrator import rk4
-from fatjax.rollout import rollout
+from fatjax.rollout import controller_of, rollout
 from fatjax.trajectory import TrajectoryParams, desired, task_start
 
 
@@ -236,7 +236,7 @@ def test_paper_matrix_sizes_and_weight_counts():
         for kind in ("proposed", "standard"):
             cfg = scaling.scenario(n, kind, 0.01)
             params, static = build(cfg, save_every=0)
-            ctrl = make_controller(kind, n, 11)
+            ctrl = controller_of(static)
             x0 = plant.initial_state(params.plant, task_start(params.trajectory, n))
             ref0 = scaling.rk4_step(params, static)[2][0][0]  # the Reference at t = 0
             state = ctrl.init(params.controller, ControllerInputs(plant.measure(params.plant, x0), ref0))
@@ -250,7 +250,7 @@ def test_controller_flops_grow_with_n_and_standard_costs_more():
     for n in (2, 3):
         for kind in ("proposed", "standard"):
             params, static = build(scaling.scenario(n, kind, 0.01), save_every=0)
-            ctrl = make_controller(kind, n, 11)
+            ctrl = controller_of(static)
             step, y0, stages = scaling.rk4_step(params, static)
             x0 = plant.initial_state(params.plant, task_start(params.trajectory, n))
             inputs = ControllerInputs(plant.measure(params.plant, x0), stages[0][0])

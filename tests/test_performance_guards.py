@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fatjax import build, load_config
+from fatjax import build, load_config, replace
 from fatjax.rollout import rollout, rollout_reference
 
 R = sys.modules["fatjax.rollout"]  # the module (fatjax.rollout is also the function's name)
@@ -42,8 +42,7 @@ def test_optimised_rollout_equals_straightforward(case):
     over = {"simulation.duration": 0.3, **CASES[case]}
     params, static = build(load_config("configs/circle.toml", over), save_every=20 if case == "standard-recorded" else 0)
     if case == "proposed-weights-overflow":
-        gains = params.controller.gains._replace(gamma_f=jnp.asarray(1e-300))
-        params = params._replace(controller=params.controller._replace(gains=gains))
+        params = replace(params, {"proposed.gamma_f": 1e-300})
     fast, ref = rollout(params, static), rollout_reference(params, static)
     for name in fast.metrics._fields:
         a, b = float(getattr(fast.metrics, name)), float(getattr(ref.metrics, name))
@@ -74,8 +73,8 @@ def test_rollout_traces_once_per_shape(monkeypatch, short_cfg):
     monkeypatch.setattr(R, "_rollout_fast", counted)
     params, static = build(short_cfg(**{"simulation.duration": 0.004}), save_every=0)  # a Static no other test uses
     a = rollout(params, static).metrics.mse_task
-    gains = params.controller.gains._replace(Kp=params.controller.gains.Kp * 1.1, gamma_f=params.controller.gains.gamma_f * 2.0)
-    b = rollout(params._replace(controller=params.controller._replace(gains=gains)), static).metrics.mse_task
+    g = params.controller.gains
+    b = rollout(replace(params, {"proposed.Kp": g.Kp * 1.1, "proposed.gamma_f": g.gamma_f * 2.0}), static).metrics.mse_task
     assert len(traces) == 1
     assert float(a) != float(b)  # the second call did run, with the new values
 
@@ -87,8 +86,7 @@ def test_vmapped_batch_traces_once(short_cfg):
 
     def one(mass):
         traces.append(1)
-        pl = params.plant.payload._replace(mass=mass, t_on=jnp.asarray(0.0), t_off=jnp.asarray(0.002))
-        return rollout(params._replace(plant=params.plant._replace(payload=pl)), static).metrics.mse_task
+        return rollout(replace(params, {"payload.mass": mass, "payload.t_on": 0.0, "payload.t_off": 0.002}), static).metrics.mse_task
 
     batch = jax.jit(jax.vmap(one))
     first = batch(jnp.array([0.0, 1.0, 2.0, 3.0]))
@@ -106,8 +104,7 @@ def test_gradient_traces_once(short_cfg):
 
     def loss(kp):
         traces.append(1)
-        p = params._replace(controller=params.controller._replace(gains=params.controller.gains._replace(Kp=kp)))
-        return rollout(p, static).metrics.mse_task
+        return rollout(replace(params, {"proposed.Kp": kp}), static).metrics.mse_task
 
     grad = jax.jit(jax.grad(loss))
     kp = params.controller.gains.Kp

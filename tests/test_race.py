@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from cases import short_tune
 
-import tuning  # noqa: F401  (registers [tune])
 from fatjax.cli import UsageError
 from fatjax.config import ConfigError, load_config
 from tuning.methods import Box, Cmaes, Lbfgs, Objective, RandomSearch, make_method
@@ -272,12 +271,12 @@ def test_foreign_checkpoint_is_refused(tmp_path, capsys):
 
 
 def test_report_ratio_with_zero_initial_mse_task_is_not_a_crash():
-    from tuning.report import _fmt, mse_task_ratio
+    from tuning.report import fmt, mse_task_ratio
 
     assert math.isnan(mse_task_ratio({"mse_task": {"mean": 0.0}}, {"mse_task": {"mean": 0.0}}))
     assert math.isnan(mse_task_ratio({"mse_task": {"mean": 1e-3}}, {"mse_task": {"mean": math.nan}}))
     assert mse_task_ratio({"mse_task": {"mean": 1.0}}, {"mse_task": {"mean": 4.0}}) == 0.25
-    assert _fmt(math.nan) == "—"
+    assert fmt(math.nan) == "—"
 
 
 # ----------------------------------------------------------------------------- the real objective (slow)

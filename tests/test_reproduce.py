@@ -1,18 +1,18 @@
-"""`fatjax reproduce`: the paper's configs, the payload window, all 8 cases bounded, the report."""
+"""`fatjax reproduce`: the paper's configs, the payload window, every case bounded, the report."""
 
 import json
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fatjax import Sample, build, load_config, rollout
+from fatjax import Sample, build, load_config, replace, rollout
 from fatjax.cli import main
 from fatjax.config import desired_path
+from fatjax.paper import paper_matrices
 from fatjax.reproduce import (
     CONTROLLERS,
     PAPER,
-    PAPER_MATRICES,
+    PAPER_CONTROLLERS,
     SCENARIOS,
     CaseResult,
     build_report,
@@ -26,8 +26,8 @@ from fatjax.reproduce import (
 
 @pytest.fixture(scope="module")
 def results():
-    """The 8 full-length cases, run once without recording (4 compiles: circle and circle_payload
-    share a Static, and so do square and square_payload)."""
+    """The full-length cases (4 scenarios x every registered controller), run once without
+    recording (circle and circle_payload share a Static, and so do square and square_payload)."""
     return run_cases(load_cases(), save_every=0, stream=None)
 
 
@@ -85,8 +85,8 @@ def test_payload_window_is_exactly_the_step_window():
     assert (k_on, k_off) == (100, 200)
 
     def run(mass, off):
-        pay = params.plant.payload._replace(mass=jnp.asarray(mass), t_on=jnp.asarray(t_on), t_off=jnp.asarray(off))
-        tr = trajectory_dict(rollout(params._replace(plant=params.plant._replace(payload=pay)), static).trajectory, cfg)
+        p = replace(params, {"payload.mass": mass, "payload.t_on": t_on, "payload.t_off": off})
+        tr = trajectory_dict(rollout(p, static).trajectory, cfg)
         assert tr["f_true"].shape == tr["current"].shape == (static.n_steps, 2)
         return np.concatenate([tr["q"], tr["qd"], tr["current"]], axis=1), tr["payload_on"]
 
@@ -104,7 +104,7 @@ def test_payload_window_is_exactly_the_step_window():
 
 @pytest.mark.slow
 def test_both_controllers_stay_bounded_on_all_cases(results):
-    """No divergence on any of the 8 cases (no state beyond simulation.divergence_threshold, no
+    """No divergence on any case (no state beyond simulation.divergence_threshold, no
     NaN), and physically bounded signals: the contact force stays below ke times the depth h_d
     reaches past the wall (the force of a robot that tracked h_d rigidly; the impedance makes the
     contact softer); the RMS distance to h_d, sqrt(2 mse_desired / T), stays below 5 cm; the
@@ -128,12 +128,15 @@ def test_both_controllers_stay_bounded_on_all_cases(results):
 def test_report_beside_the_paper(results):
     report = build_report(results)
     rows = report["cases"]
-    assert len(rows) == 8
+    assert len(rows) == len(SCENARIOS) * len(CONTROLLERS) and set(PAPER_CONTROLLERS) < set(CONTROLLERS)
     for row, r in zip(rows, results, strict=True):
-        paper = PAPER[(r.case.scenario, r.case.controller)]
+        paper = PAPER.get((r.case.scenario, r.case.controller), {"mse_task": None, "mse_current": None})
         assert row["paper"] == {"mse_task": paper["mse_task"], "mse_current": paper["mse_current"]}
         assert row["ours"]["mse_task"] == r.metrics["mse_task"]
-        assert row["ratio"]["mse_task"] == pytest.approx(r.metrics["mse_task"] / paper["mse_task"], rel=1e-15)
+        if paper["mse_task"] is None:  # a baseline the paper does not run
+            assert r.case.controller not in PAPER_CONTROLLERS and row["ratio"]["mse_task"] is None
+        else:
+            assert row["ratio"]["mse_task"] == pytest.approx(r.metrics["mse_task"] / paper["mse_task"], rel=1e-15)
         if paper["mse_current"] is None:
             assert row["ratio"]["mse_current"] is None
     n, beta = 2, 11
@@ -144,10 +147,11 @@ def test_report_beside_the_paper(results):
     assert c["proposed"]["independent_weights"] == 2 * n * beta
     assert c["standard"]["independent_weights"] == c["standard"]["num_weights"]
     for kind in CONTROLLERS:
-        assert c[kind]["paper_matrix_entries"] == sum(a * b for _, a, b in PAPER_MATRICES[kind])
+        assert c[kind]["paper_matrix_entries"] == sum(a * b for _, a, b in paper_matrices(kind, n, beta))
         assert sum(np.prod(s) for s in c[kind]["weights"].values()) == c[kind]["num_weights"]
     md = format_markdown(report)
     assert md.count("| circle + payload (4 kg, 0.8-1.5 s) |") == 3  # 2 table rows + the comparison row
+    assert c["nominal"]["num_weights"] == 0 and "mse_task nominal" in md  # the baseline: an extra column
     assert "—" in md  # the paper's missing payload mse_current
     for row in rows:
         assert f"{row['ours']['mse_task']:.4g}" in md
@@ -170,8 +174,9 @@ def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
     assert [c["ours"]["mse_task"] for c in data["cases"]] == [r.metrics["mse_task"] for r in circle]
     assert data["controllers"]["standard"]["cost"]["rollout_us_per_step"] == 7.0
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
-    # 6 (proposed: path, force, current, voltage, xi, f) + 5 (standard: no xi) + 4 comparison + summary
-    assert len(pngs) == 16 and len(data["figures"]) == 16
+    # 6 (proposed: path, force, current, voltage, xi, f) + 5 (standard: no xi) + 4 (nominal: no
+    # estimates) + 4 comparison + summary
+    assert len(pngs) == 20 and len(data["figures"]) == 20
     assert "circle_compare_path.png" in pngs and "circle_standard_f.png" in pngs
     assert all((tmp_path / p).stat().st_size > 10_000 for p in pngs)
     assert (tmp_path / "report.md").read_text().startswith("# Reproduction")

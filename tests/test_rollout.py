@@ -3,8 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fatjax import build, rollout
-from fatjax.rollout import _rollout
+from fatjax import build, replace, rollout
 
 
 def _metrics_close(a, b, rtol):
@@ -20,7 +19,7 @@ def test_jit_equals_eager(short_cfg):
         params, static = build(cfg.with_values({"controller.kind": kind}), save_every=0)
         jitted = rollout(params, static)
         with jax.disable_jit():
-            eager = _rollout(params, static)
+            eager = rollout(params, static)  # the jitted function, run op by op
         _metrics_close(jitted.metrics, eager.metrics, 1e-12)
         np.testing.assert_allclose(jitted.final_state, eager.final_state, rtol=1e-12, atol=1e-14)
 
@@ -29,8 +28,7 @@ def test_second_call_does_not_recompile(short_cfg):
     params, static = build(short_cfg(), save_every=0)
     rollout(params, static)
     size = rollout._cache_size()
-    gains = params.controller.gains._replace(Kp=params.controller.gains.Kp * 1.1)
-    params2 = params._replace(controller=params.controller._replace(gains=gains))
+    params2 = replace(params, {"proposed.Kp": params.controller.gains.Kp * 1.1})
     out = rollout(params2, static)
     jax.block_until_ready(out)
     assert rollout._cache_size() == size
@@ -51,8 +49,7 @@ def test_recording_does_not_change_the_result(short_cfg):
 def test_divergence_is_flagged_without_nan(short_cfg):
     params, static = build(short_cfg(**{"simulation.duration": 0.05}), save_every=10)
     # A negative current-loop gain makes (Kc + R)/L < 0: the currents grow at ~ 2e4 1/s.
-    gains = params.controller.gains._replace(Kc=jnp.array([-600.0, -600.0]))
-    bad = params._replace(controller=params.controller._replace(gains=gains))
+    bad = replace(params, {"proposed.Kc": [-600.0, -600.0]})
     res = rollout(bad, static)
     m = res.metrics
     assert bool(m.diverged)
@@ -63,7 +60,7 @@ def test_divergence_is_flagged_without_nan(short_cfg):
     assert np.all(np.isfinite(res.final_state))
     assert all(np.all(np.isfinite(np.asarray(v))) for v in res.trajectory)
     # and the gradient through a diverged rollout is finite too (double where)
-    g = jax.grad(lambda kc: rollout(bad._replace(controller=bad.controller._replace(gains=gains._replace(Kc=kc))), static).metrics.mse_task)(gains.Kc)
+    g = jax.grad(lambda kc: rollout(replace(bad, {"proposed.Kc": kc}), static).metrics.mse_task)(bad.controller.gains.Kc)
     assert np.all(np.isfinite(g))
 
 
@@ -81,9 +78,7 @@ def test_vmap_equals_loop(short_cfg):
     masses = jnp.array([0.0, 2.0, 4.0])
 
     def with_(p, kp, mass):
-        c = p.controller._replace(gains=p.controller.gains._replace(Kp=kp))
-        pl = p.plant._replace(payload=p.plant.payload._replace(mass=mass, t_on=jnp.array(0.05), t_off=jnp.array(0.15)))
-        return p._replace(controller=c, plant=pl)
+        return replace(p, {"proposed.Kp": kp, "payload.mass": mass, "payload.t_on": 0.05, "payload.t_off": 0.15})
 
     batched = jax.vmap(lambda kp, m: rollout(with_(params, kp, m), static).metrics)(kps, masses)
     for i in range(3):

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from fdcheck import fd_check
 
-from fatjax import arm, build, load_config, rollout
-from fatjax.controllers import ControllerInputs, make_standard
+from fatjax import arm, build, load_config, replace, rollout
+from fatjax.controllers import ControllerInputs
+from fatjax.controllers.standard import make_standard
 from fatjax.impedance import target_acceleration
 from fatjax.plant import initial_state, measure
 from fatjax.rollout import reference_signals
@@ -73,8 +74,7 @@ def test_lyapunov_nonadaptive_part_decays_and_stays_bounded():
     assert late.max() < mid.max()  # and not growing
 
     g = params.controller.gains
-    flipped = g._replace(qM=-g.qM, qC=-g.qC, qg=-g.qg, qf=-g.qf)
-    bad_params = params._replace(controller=params.controller._replace(gains=flipped))
+    bad_params = replace(params, {f"standard.{k}": -getattr(g, k) for k in ("qM", "qC", "qg", "qf")})
     bad = rollout(bad_params, static).trajectory  # same Static: no recompile
     v_bad = _nonadaptive_v(bad_params, bad)
     assert not np.all(np.isfinite(v_bad)) or np.nanmax(v_bad[t >= 1.0]) > 0.2 * v_init
@@ -89,8 +89,7 @@ def test_standard_gain_gradients(short_cfg):
     gains = params.controller.gains
 
     def loss(x):
-        p = params._replace(controller=params.controller._replace(gains=gains._replace(**x)))
-        return rollout(p, static).metrics.mse_task
+        return rollout(replace(params, {f"standard.{k}": v for k, v in x.items()}), static).metrics.mse_task
 
     fd_check(loss, {k: getattr(gains, k) for k in STANDARD})
 

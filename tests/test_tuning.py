@@ -10,11 +10,11 @@ import pytest
 from cases import short_tune
 from fdcheck import fd_check
 
-import tuning  # noqa: F401  (registers [tune])
 from fatjax.config import ConfigError, load_config
+from tuning.methods import apply_update, make_optimizer, skipped_steps
 from tuning.objective import initial_theta, make_batch_loss
 from tuning.spec import parse_tune
-from tuning.train import apply_update, make_optimizer, setup, skipped_steps, train
+from tuning.train import setup, train
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,6 @@
     fatjax-tune configs/tune_proposed.toml --out out/tune_proposed
 """
 
-from fatjax.config import register_table
 from tuning.spec import TuneSpec, parse_tune, validate_tune_table
-
-register_table("tune", validate_tune_table)
 
 __all__ = ["TuneSpec", "parse_tune", "validate_tune_table"]

@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from fatjax.cli import UsageError, _Parser, run_main
+from fatjax.cli import Parser, UsageError, run_main
 from fatjax.config import ConfigError, load_config
 from fatjax.interrupt import entry_point
 from fatjax.simulate import json_safe
@@ -20,7 +20,7 @@ from tuning.spec import METHODS
 
 
 def _tune_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="fatjax-tune", description="Tune controller gains by gradient descent through the rollout.")
+    p = Parser(prog="fatjax-tune", description="Tune controller gains by gradient descent through the rollout.")
     p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
     p.add_argument("--out", type=Path, required=True, help="output and checkpoint directory")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
@@ -33,7 +33,7 @@ def _tune_parser() -> argparse.ArgumentParser:
 def _race_parser() -> argparse.ArgumentParser:
     from tuning.race import DEFAULT_BUDGET_S
 
-    p = _Parser(prog="fatjax-tune race", description="Race adam, lbfgs, cmaes and random search from the same gains under the same budget.")
+    p = Parser(prog="fatjax-tune race", description="Race adam, lbfgs, cmaes and random search from the same gains under the same budget.")
     p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
     p.add_argument("--out", type=Path, required=True, help="directory for race.csv, race.json, race.md, race.png")
     budget = p.add_mutually_exclusive_group()
@@ -57,7 +57,7 @@ TUNE_FILES = ("best_gains.toml", "history.csv", "loss_curve.png", "report.md", "
 
 
 def _compare_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="fatjax-tune compare", description="Tune both controllers with the same budget and scenarios, then compare.")
+    p = Parser(prog="fatjax-tune compare", description="Tune both controllers with the same budget and scenarios, then compare.")
     p.add_argument("configs", nargs="*", default=["configs/tune_proposed.toml", "configs/tune_standard.toml"], help="two tune configs")
     p.add_argument("--out", type=Path, default=Path("out/compare"))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE", help="applied to both")
@@ -67,7 +67,6 @@ def _compare_parser() -> argparse.ArgumentParser:
 
 def _load(path: str, overrides: list[str], seed: int | None = None):
     """The config and its parsed [tune] table; every check that needs no compilation."""
-    import tuning  # noqa: F401  (registers the [tune] validator)
     from tuning.spec import check_seed, parse_tune
 
     extra = []
@@ -102,14 +101,14 @@ def run_tune(args: argparse.Namespace) -> int:
 
 
 def parse_methods(text: str) -> list[str]:
-    from fatjax.config import _suggest
+    from fatjax.schema import suggest
 
     names = [m.strip() for m in text.split(",")]
     if not text.strip() or any(not m for m in names):
         raise UsageError(f"--methods: expected a comma-separated list of {', '.join(METHODS)}, got {text!r}")
     for m in names:
         if m not in METHODS:
-            raise UsageError(f"--methods: unknown method {m!r} (known: {', '.join(METHODS)}){_suggest(m, METHODS)}")
+            raise UsageError(f"--methods: unknown method {m!r} (known: {', '.join(METHODS)}){suggest(m, METHODS)}")
     if len(set(names)) != len(names):
         raise UsageError(f"--methods: {text!r} names a method twice")
     return names
@@ -167,7 +166,7 @@ def run_compare(args: argparse.Namespace) -> int:
 
 
 def compare_markdown(reports: list[dict]) -> str:
-    from tuning.report import REPORT_METRICS, _fmt
+    from tuning.report import REPORT_METRICS, fmt
 
     head = "| metric (held-out mean) | " + " | ".join(f"{r['controller']} initial | {r['controller']} tuned" for r in reports) + " |"
     lines = [
@@ -182,7 +181,7 @@ def compare_markdown(reports: list[dict]) -> str:
         cells = []
         for r in reports:
             v = r["validation"]
-            cells += [_fmt(v["initial"][name]["mean"]), _fmt(v["tuned"][name]["mean"])]
+            cells += [fmt(v["initial"][name]["mean"]), fmt(v["tuned"][name]["mean"])]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     cells = []
     for r in reports:
@@ -191,7 +190,7 @@ def compare_markdown(reports: list[dict]) -> str:
     lines.append("| diverged | " + " | ".join(cells) + " |")
     lines.append("")
     for r in reports:
-        lines.append(f"- {r['controller']}: mse_task tuned/initial {_fmt(r['mse_task_ratio'])}, largest peak-voltage ratio {_fmt(r['max_peak_voltage_ratio'])}, {r['wall_time_s']:.0f} s")
+        lines.append(f"- {r['controller']}: mse_task tuned/initial {fmt(r['mse_task_ratio'])}, largest peak-voltage ratio {fmt(r['max_peak_voltage_ratio'])}, {r['wall_time_s']:.0f} s")
     return "\n".join(lines) + "\n"
 
 

@@ -35,8 +35,30 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
-from tuning.objective import Theta
+from tuning.objective import Theta, project
 from tuning.spec import TuneSpec
+
+
+# Adam (the `adam` method): clip, adam(schedule), skip non-finite steps, project into the bounds.
+def make_optimizer(spec: TuneSpec) -> optax.GradientTransformation:
+    """clip_by_global_norm -> adam(schedule), skipping non-finite updates (counted in the state)."""
+    if spec.schedule == "cosine":
+        lr: Any = optax.cosine_decay_schedule(spec.learning_rate, spec.iterations, alpha=0.05)
+    else:
+        lr = spec.learning_rate
+    opt = optax.chain(optax.clip_by_global_norm(spec.clip_norm), optax.adam(lr))
+    return optax.apply_if_finite(opt, max_consecutive_errors=10**9)
+
+
+def apply_update(opt: optax.GradientTransformation, spec: TuneSpec, theta: Theta, grads: Theta, state: Any) -> tuple[Theta, Any]:
+    """One optimiser step then projection into the bounds; a non-finite gradient leaves theta unchanged."""
+    updates, state = opt.update(grads, state, theta)
+    return project(optax.apply_updates(theta, updates), spec), state
+
+
+def skipped_steps(state: Any) -> int:
+    return int(state.total_notfinite)
+
 
 __all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Method", "Objective", "RandomSearch", "StepInfo", "make_method"]
 
@@ -177,7 +199,6 @@ class Adam(Method):
     name, gradient = "adam", True
 
     def __init__(self, spec: TuneSpec, objective: Objective, seed: int):
-        from tuning.train import apply_update, make_optimizer
 
         super().__init__(spec, objective, seed)
         self.opt = make_optimizer(spec)
@@ -197,7 +218,6 @@ class Adam(Method):
         return (theta0, self.opt.init(theta0))
 
     def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
-        from tuning.train import skipped_steps
 
         theta, opt_state = state
         data = self.obj.data

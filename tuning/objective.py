@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.batch import with_scenario
+from fatjax.batch import replace
 from fatjax.rollout import Params, Static, rollout
 from tuning.spec import TuneSpec
 
@@ -40,9 +40,9 @@ def gains_of(theta: Theta) -> dict[str, Array]:
     return {k: jnp.exp(v) for k, v in theta.items()}
 
 
-def with_gains(params: Params, theta: Theta) -> Params:
-    gains = params.controller.gains._replace(**gains_of(theta))
-    return params._replace(controller=params.controller._replace(gains=gains))
+def with_gains(params: Params, theta: Theta, controller: str) -> Params:
+    """params with the tuned gains exp(theta) of `controller` (its config table's names)."""
+    return replace(params, {f"{controller}.{k}": v for k, v in gains_of(theta).items()})
 
 
 def effort_of(metrics: Any, spec: TuneSpec) -> Array:
@@ -61,7 +61,7 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
     """loss(theta, params, scenarios, limits) -> (batch loss, (per-scenario losses (B,), Metrics (B,)))."""
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Any]:
-        m = rollout(with_scenario(with_gains(params, theta), scenario), static).metrics
+        m = rollout(replace(with_gains(params, theta, static.controller), scenario), static).metrics
         penalty = jnp.square(jax.nn.relu(effort_of(m, spec) / limit - 1.0))
         loss = m.mse_task + spec.weight_current * m.mse_current + spec.weight_effort * penalty
         return jnp.where(m.diverged, spec.divergence_loss, loss), m

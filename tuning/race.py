@@ -32,7 +32,7 @@ from fatjax.config import Config
 from fatjax.simulate import json_safe
 from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
-from tuning.report import _fmt, mse_task_ratio, summarize
+from tuning.report import fmt, mse_task_ratio, summarize
 from tuning.spec import METHODS
 from tuning.train import drive, make_evaluator, objective_of, problem_method, setup
 
@@ -213,8 +213,8 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
         t_reach = "—" if reach is None else f"{reach['wall_s']:.1f} s"
         c_reach = "—" if reach is None else f"{reach['rollout_equiv']:.0f}"
         lines.append(
-            f"| {name} | {_fmt(r['final_val_loss'])} | {_fmt(r['final_val_loss'] / r['initial_val_loss'])} | {_fmt(r['mse_task_ratio'])} "
-            f"| {_fmt(r['max_peak_voltage_ratio'])} | {r['iterations']} | {r['wall_s']:.1f} | {r['rollouts']} | {r['grad_evals']} "
+            f"| {name} | {fmt(r['final_val_loss'])} | {fmt(r['final_val_loss'] / r['initial_val_loss'])} | {fmt(r['mse_task_ratio'])} "
+            f"| {fmt(r['max_peak_voltage_ratio'])} | {r['iterations']} | {r['wall_s']:.1f} | {r['rollouts']} | {r['grad_evals']} "
             f"| {r['rollout_equiv']:.0f} | {t_reach} | {c_reach} | {_gains_text(r['best_gains'])} |"
         )
     lines += ["", "Goals:"]

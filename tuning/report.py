@@ -104,7 +104,7 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     return report
 
 
-def _fmt(v: Any) -> str:
+def fmt(v: Any) -> str:
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4g}"
 
 
@@ -121,18 +121,18 @@ def report_markdown(r: dict[str, Any]) -> str:
     ]
     for name in REPORT_METRICS:
         a, b = v["initial"][name], v["tuned"][name]
-        lines.append(f"| {name} | {_fmt(a['mean'])} | {_fmt(b['mean'])} | {_fmt(a['p95'])} | {_fmt(b['p95'])} |")
+        lines.append(f"| {name} | {fmt(a['mean'])} | {fmt(b['mean'])} | {fmt(a['p95'])} | {fmt(b['p95'])} |")
     lines += [
         f"| diverged | {v['initial']['diverged']['count']}/{v['initial']['diverged']['of']} | {v['tuned']['diverged']['count']}/{v['tuned']['diverged']['of']} | | |",
         "",
-        f"mean mse_task, tuned / initial: **{_fmt(r['mse_task_ratio'])}**; "
-        f"largest per-scenario peak-voltage ratio, tuned / initial: **{_fmt(r['max_peak_voltage_ratio'])}**.",
+        f"mean mse_task, tuned / initial: **{fmt(r['mse_task_ratio'])}**; "
+        f"largest per-scenario peak-voltage ratio, tuned / initial: **{fmt(r['max_peak_voltage_ratio'])}**.",
         "",
         "| gain | initial | tuned |",
         "|---|---|---|",
     ]
     for k, init in r["gains"]["initial"].items():
         tuned = r["gains"]["tuned"][k]
-        fmt = (lambda x: ", ".join(f"{y:.4g}" for y in x)) if isinstance(init, list) else (lambda x: f"{x:.4g}")
-        lines.append(f"| {k} | {fmt(init)} | {fmt(tuned)} |")
+        show = (lambda x: ", ".join(f"{y:.4g}" for y in x)) if isinstance(init, list) else (lambda x: f"{x:.4g}")
+        lines.append(f"| {k} | {show(init)} | {show(tuned)} |")
     return "\n".join(lines) + "\n"

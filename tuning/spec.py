@@ -47,12 +47,9 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from fatjax.config import Config, ConfigError, _suggest
-
-TUNABLE = {
-    "proposed": ("Kp", "Kd", "Kc", "gamma_xi", "gamma_f", "sigma_xi", "sigma_f", "lyapunov_q"),
-    "standard": ("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf", "sigma"),
-}
+from fatjax.config import Config
+from fatjax.controllers import registry
+from fatjax.schema import ConfigError, suggest
 
 METHODS = ("adam", "lbfgs", "cmaes", "random")
 
@@ -146,7 +143,7 @@ def validate_tune_table(table: Mapping[str, Any]) -> None:
     """Structural checks that need no other table (run by load_config)."""
     for key in table:
         if key not in _DEFAULTS:
-            raise ConfigError(f"tune.{key}: unknown key{_suggest(key, _DEFAULTS)}")
+            raise ConfigError(f"tune.{key}: unknown key{suggest(key, _DEFAULTS)}")
     for key in _POS_INT:
         if key in table:
             v = table[key]
@@ -167,7 +164,7 @@ def validate_tune_table(table: Mapping[str, Any]) -> None:
         raise ConfigError(f"tune.voltage_margin: must be positive, got {table['voltage_margin']!r}")
     for key, options in _CHOICES.items():
         if key in table and table[key] not in options:
-            raise ConfigError(f"tune.{key}: {table[key]!r} is not one of {', '.join(options)}{_suggest(table[key], options)}")
+            raise ConfigError(f"tune.{key}: {table[key]!r} is not one of {', '.join(options)}{suggest(table[key], options)}")
     vl = table.get("voltage_limit", "initial")
     if not (vl == "initial" or (_num(vl) and vl > 0)):
         raise ConfigError(f"tune.voltage_limit: expected a positive number of volts or \"initial\", got {vl!r}")
@@ -197,7 +194,7 @@ def method_options(method: str, table: Any) -> dict[str, Any]:
     for key in table:
         if key not in keys:
             known = ", ".join(keys) or "none"
-            raise ConfigError(f"{where}.{key}: unknown key (known: {known}){_suggest(key, keys)}")
+            raise ConfigError(f"{where}.{key}: unknown key (known: {known}){suggest(key, keys)}")
     out: dict[str, Any] = {}
     for key, (default, kind, minimum) in keys.items():
         v = table.get(key, default)
@@ -224,13 +221,14 @@ def parse_tune(cfg: Config) -> TuneSpec:
     validate_tune_table(raw)
     t = {**_DEFAULTS, **raw}
     kind = cfg["controller"]["kind"]
-    allowed = TUNABLE[kind]
-    gains = t["gains"] if t["gains"] is not None else list(allowed[:5] if kind == "proposed" else allowed[:7])
+    spec = registry.get(kind)
+    allowed = spec.tunable
+    gains = t["gains"] if t["gains"] is not None else list(spec.default_tuned)
     if not isinstance(gains, list) or not gains or not all(isinstance(g, str) for g in gains):
         raise ConfigError(f"tune.gains: expected a non-empty array of gain names, got {gains!r}")
     for g in gains:
         if g not in allowed:
-            raise ConfigError(f"tune.gains: {g!r} is not a tunable gain of the {kind} controller ({', '.join(allowed)}){_suggest(g, allowed)}")
+            raise ConfigError(f"tune.gains: {g!r} is not a tunable gain of the {kind} controller ({', '.join(allowed)}){suggest(g, allowed)}")
     if len(set(gains)) != len(gains):
         raise ConfigError(f"tune.gains: duplicate names in {gains!r}")
     bounds_raw = t["bounds"]
@@ -239,7 +237,7 @@ def parse_tune(cfg: Config) -> TuneSpec:
     bounds: dict[str, tuple[float, float]] = {}
     for name in bounds_raw:
         if name not in gains:
-            raise ConfigError(f"tune.bounds.{name}: not among tune.gains{_suggest(name, gains)}")
+            raise ConfigError(f"tune.bounds.{name}: not among tune.gains{suggest(name, gains)}")
     for g in gains:
         init = cfg[kind][g]
         init_vals = init if isinstance(init, list) else [init]

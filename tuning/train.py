@@ -15,35 +15,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
-from fatjax.config import Config, build
+from fatjax.config import Config, build, use_precision
 from fatjax.rollout import Params, Static
-from fatjax.simulate import use_precision
 from fatjax.sweep import sample
 from tuning.methods import Method, Objective, StepInfo, make_method
 from tuning.objective import Theta, effort_of, gains_of, initial_theta, make_batch_loss, project
 from tuning.spec import TuneSpec, parse_tune
-
-
-def make_optimizer(spec: TuneSpec) -> optax.GradientTransformation:
-    """clip_by_global_norm -> adam(schedule), skipping non-finite updates (counted in the state)."""
-    if spec.schedule == "cosine":
-        lr: Any = optax.cosine_decay_schedule(spec.learning_rate, spec.iterations, alpha=0.05)
-    else:
-        lr = spec.learning_rate
-    opt = optax.chain(optax.clip_by_global_norm(spec.clip_norm), optax.adam(lr))
-    return optax.apply_if_finite(opt, max_consecutive_errors=10**9)
-
-
-def apply_update(opt: optax.GradientTransformation, spec: TuneSpec, theta: Theta, grads: Theta, state: Any) -> tuple[Theta, Any]:
-    """One optimiser step then projection into the bounds; a non-finite gradient leaves theta unchanged."""
-    updates, state = opt.update(grads, state, theta)
-    return project(optax.apply_updates(theta, updates), spec), state
-
-
-def skipped_steps(state: Any) -> int:
-    return int(state.total_notfinite)
 
 
 @dataclasses.dataclass
@@ -340,6 +318,6 @@ def _row(step: int, loss: float, gnorm: float, val: float, best: float, counters
 
 
 __all__ = [
-    "CHECKPOINT", "Problem", "StepInfo", "TuneResult", "apply_update", "check_resume", "drive", "make_evaluator",
-    "make_optimizer", "objective_of", "problem_method", "project", "read_checkpoint", "save_checkpoint", "setup", "train",
+    "CHECKPOINT", "Problem", "StepInfo", "TuneResult", "check_resume", "drive", "make_evaluator",
+    "objective_of", "problem_method", "project", "read_checkpoint", "save_checkpoint", "setup", "train",
 ]

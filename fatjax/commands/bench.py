@@ -19,12 +19,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import jax
+
     from fatjax.bench import figure, report
     from fatjax.bench import run as run_bench
     from fatjax.cli import UsageError
     from fatjax.io import atomic_write_text, check_output_dir, check_output_file
     from fatjax.simulate import json_safe
 
+    # The bench times first calls including compilation: the persistent cache that the command
+    # line switches on would hand it programs compiled by earlier runs. (Its tuning-job row
+    # measures the cache on purpose, in fresh processes with their own cache folder.)
+    jax.config.update("jax_enable_compilation_cache", False)
     # Every output is checked before the run (minutes), not when writing at its end.
     out = check_output_dir(args.out, "--out", files=("bench.txt", "bench.json", "work_precision.png"))
     if args.json is not None:

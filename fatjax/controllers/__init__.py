@@ -1,43 +1,61 @@
-"""Controllers: each an (init, step) pair over its own state (see base)."""
+"""Controllers: each an (init, step) pair over its own state (see base), registered by name
+in fatjax.controllers.registry (one line per controller)."""
 
-from fatjax.controllers.base import (
-    Controller,
-    ControllerInputs,
-    ControllerParams,
-    ControlOutput,
-    Measurement,
-    ModelParams,
-    Reference,
-)
-from fatjax.controllers.proposed import ProposedGains, ProposedState, make_proposed
-from fatjax.controllers.standard import StandardGains, StandardState, make_standard
+from __future__ import annotations
 
-KINDS = ("proposed", "standard")
+import importlib
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+from fatjax.controllers import registry
+from fatjax.controllers.registry import names
+
+if TYPE_CHECKING:
+    from fatjax.controllers.base import Controller, ControllerSpec
+
+# Loaded on first use, so that fatjax.config can import the registry without JAX.
+_EXPORTS = {
+    "Controller": "fatjax.controllers.base",
+    "ControllerInputs": "fatjax.controllers.base",
+    "ControllerParams": "fatjax.controllers.base",
+    "ControllerSpec": "fatjax.controllers.base",
+    "LinearForm": "fatjax.controllers.base",
+    "ModelParams": "fatjax.controllers.base",
+    "Reference": "fatjax.controllers.base",
+    "ControlOutput": "fatjax.signals",
+    "Measurement": "fatjax.signals",
+}
 
 
-def make_controller(kind: str, n: int, basis_terms: int, reference: str = "filtered") -> Controller:
-    """The controller of static `kind` ("proposed" or "standard")."""
-    if kind == "proposed":
-        return make_proposed(n, basis_terms, reference)
-    if kind == "standard":
-        return make_standard(n, basis_terms)
-    raise ValueError(f"controller.kind: unknown controller {kind!r}; expected one of {KINDS}")
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'fatjax.controllers' has no attribute {name!r}")
+
+
+def make_controller(kind: str, n: int, options: Mapping[str, Any]) -> Controller:
+    """The registered controller `kind` for n joints; options: its static table keys
+    (ControllerSpec.options), for example {"basis_terms": 11, "reference": "filtered"}."""
+    return registry.get(kind).make(n, options)
+
+
+def spec(kind: str) -> ControllerSpec:
+    """The registered controller's ControllerSpec (ConfigError naming controller.kind if unknown)."""
+    return registry.get(kind)
 
 
 __all__ = [
-    "KINDS",
+    "registry",
     "ControlOutput",
     "Controller",
     "ControllerInputs",
     "ControllerParams",
+    "ControllerSpec",
+    "LinearForm",
     "Measurement",
     "ModelParams",
-    "ProposedGains",
-    "ProposedState",
     "Reference",
-    "StandardGains",
-    "StandardState",
     "make_controller",
-    "make_proposed",
-    "make_standard",
+    "names",
+    "spec",
 ]

@@ -11,12 +11,16 @@ plant nor the integrator changes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+import math
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 from jax import Array
 
 from fatjax.impedance import ImpedanceParams
+from fatjax.schema import Field
+from fatjax.signals import ControlOutput, Measurement
 from fatjax.trajectory import Desired
 
 
@@ -28,17 +32,6 @@ class ModelParams(NamedTuple):
 
     link_lengths: Array
     torque_constant: Array
-
-
-class Measurement(NamedTuple):
-    """Sensor readings, each (n,): q (rad), qd (rad/s), current I (A), h (m), hd = h' (m/s), force F_ext (N)."""
-
-    q: Array
-    qd: Array
-    current: Array
-    h: Array
-    hd: Array
-    force: Array
 
 
 class Reference(NamedTuple):
@@ -62,22 +55,6 @@ class ControllerParams(NamedTuple):
     model: ModelParams
 
 
-class ControlOutput(NamedTuple):
-    """Per-stage controller outputs, each (n,).
-
-    voltage u (V); current_ref I_d (A); target h_t (m); reference h_r (m; h_t for
-    controllers without a reference model); xi_hat and f_hat: the controller's
-    estimates of the lumped uncertainties (zeros where a controller has none).
-    """
-
-    voltage: Array
-    current_ref: Array
-    target: Array
-    reference: Array
-    xi_hat: Array
-    f_hat: Array
-
-
 class Controller(NamedTuple):
     """A controller: pure functions closed over static structure only."""
 
@@ -85,3 +62,86 @@ class Controller(NamedTuple):
     init: Callable[[ControllerParams, ControllerInputs], Any]
     step: Callable[[ControllerParams, Any, ControllerInputs], tuple[Any, ControlOutput]]
     num_weights: int
+
+
+class LinearForm(NamedTuple):
+    """A controller whose adaptive weights enter linearly, split for the fast rollout.
+
+    The controller state splits into `low` (a tuple of small arrays) and the weights
+    Wt, shape (R, K): R estimated scalars, each a K-term series in the regressor
+    Z = regressor(z) (K,). Every row obeys  Wt_r' = drive_r(t) Z(t) - decay_r Wt_r
+    (both FAT laws have this form) and the law reads the weights only through the
+    estimates est = Wt @ Z, shape (R,). The rollout integrates Wt in closed form per
+    RK step, from three dot products per step (fatjax.rollout).
+
+    split(state) -> (low, Wt); join(low, Wt) -> state;
+    law(params, low, est, inputs) -> (low_dot, drive (R,), ControlOutput);
+    decay(params) -> (R,) 1/s; regressor(z (..., beta)) -> (..., K).
+    """
+
+    split: Callable[[Any], tuple[Any, Array]]
+    join: Callable[[Any, Array], Any]
+    law: Callable[[ControllerParams, Any, Array, ControllerInputs], tuple[Any, Array, ControlOutput]]
+    decay: Callable[[ControllerParams], Array]
+    regressor: Callable[[Array], Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    """Everything the rest of fatjax asks about a controller: one per controller module (its
+    `SPEC`), registered by one line in fatjax.controllers.registry.
+
+    name: the registry name, also the name of its config table and of `controller.kind`.
+    summary: one line, what it is and what it knows of the plant (docs, reports).
+    table: the [name] config table's keys (fatjax.schema.Field: kind, default, check, doc).
+    gains: the NamedTuple of arrays that ControllerParams.gains holds; `build` fills each field
+        from the table entry of that name, unless `gain_values` says otherwise.
+    make(n, options) -> Controller: the (init, step) pair for n joints; options maps each key
+        of `options` to its configured value.
+    options: keys of `table` that are static structure (changing one recompiles, a batch cannot
+        vary it); "basis_terms", if present, sizes the Fourier basis z of Reference (otherwise
+        z is empty, shape (0,)).
+    tunable: the gains `fatjax-tune` may tune (positive entries, tuned in log space);
+        default_tuned: those tuned when [tune] gains is not set.
+    modes(cfg) -> [(1/s, what)]: estimates of the controller's fastest closed-loop modes; the
+        step-size check takes the largest of these and the plant's.
+    dt_max_share: the graded grid's default largest step as a share of the integrator's
+        stability limit of that fastest mode (measured per controller, see fatjax.config).
+    linear_form(n, options) -> LinearForm, or None: the structure of the fast rollout (None:
+        the straightforward formulation, equal values, slower).
+    estimates: which of ControlOutput's estimates ("xi", "f") the controller fills (plots).
+    gain_values(cfg) -> {field: value}: the gains from a validated Config, for gains that are
+        not table entries (for example the nominal model of a model-based controller).
+    """
+
+    name: str
+    summary: str
+    table: Mapping[str, Field]
+    gains: type
+    make: Callable[[int, Mapping[str, Any]], Controller]
+    options: tuple[str, ...] = ()
+    tunable: tuple[str, ...] = ()
+    default_tuned: tuple[str, ...] = ()
+    modes: Callable[[Any], list[tuple[float, str]]] | None = None
+    dt_max_share: float = 0.5
+    linear_form: Callable[[int, Mapping[str, Any]], LinearForm] | None = None
+    estimates: tuple[str, ...] = ()
+    gain_values: Callable[[Any], Mapping[str, Any]] | None = None
+
+
+def current_loop_modes(cfg: Any, kc: list[float], rate: float = 0.0, z_sq: float = 0.0) -> list[tuple[float, str]]:
+    """The fastest mode (1/s) of each joint's current loop, for the step-size check (SPEC 7).
+
+    L e' + (Kc + R) e = -f~, made second order by an f adaptation at `rate` (1/s per unit
+    regressor norm) with |Z|^2 = z_sq: s^2 + a s + b, a = (Kc + R)/L, b = rate z_sq / L
+    (rate 0: no adaptation, the mode is a). kc: (n,) V/A; cfg: a validated Config.
+    """
+    m = cfg["motor"]
+    out = []
+    for i in range(cfg.n_links):
+        a = (kc[i] + m["resistance"][i]) / m["inductance"][i]
+        b = rate * z_sq / m["inductance"][i]
+        disc = a * a - 4 * b
+        lam = (a + math.sqrt(disc)) / 2 if disc > 0 else math.sqrt(b)
+        out.append((lam, f"current loop of joint {i + 1}"))
+    return out

@@ -7,17 +7,27 @@ with the signs of the Lyapunov derivation (eqs 26-28).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from fatjax.arm import jacobian, matvec_t
 from fatjax.basis import stacked_basis
-from fatjax.controllers.base import Controller, ControllerInputs, ControllerParams, ControlOutput
+from fatjax.controllers.base import (
+    Controller,
+    ControllerInputs,
+    ControllerParams,
+    ControllerSpec,
+    ControlOutput,
+    LinearForm,
+    current_loop_modes,
+)
 from fatjax.impedance import target_acceleration
 from fatjax.lanes import concat
+from fatjax.schema import Field, number, vector
 
 READINGS = ("filtered", "exact")
 
@@ -61,28 +71,6 @@ def lyapunov_pb(kp: Array, kd: Array, q: Array) -> tuple[Array, Array]:
     p12 = q_h / (2.0 * kp)
     p22 = (q_v + q_h / kp) / (2.0 * kd)
     return p12, p22
-
-
-class LinearForm(NamedTuple):
-    """A controller whose adaptive weights enter linearly, split for the fast rollout.
-
-    The controller state splits into `low` (a tuple of small arrays) and the weights
-    Wt, shape (R, K): R estimated scalars, each a K-term series in the regressor
-    Z = regressor(z) (K,). Every row obeys  Wt_r' = drive_r(t) Z(t) - decay_r Wt_r
-    (both FAT laws have this form) and the law reads the weights only through the
-    estimates est = Wt @ Z, shape (R,). The rollout integrates Wt in closed form per
-    RK step, from three dot products per step (fatjax.rollout).
-
-    split(state) -> (low, Wt); join(low, Wt) -> state;
-    law(params, low, est, inputs) -> (low_dot, drive (R,), ControlOutput);
-    decay(params) -> (R,) 1/s; regressor(z (..., beta)) -> (..., K).
-    """
-
-    split: Callable[[Any], tuple[Any, Array]]
-    join: Callable[[Any, Array], Any]
-    law: Callable[[ControllerParams, Any, Array, ControllerInputs], tuple[Any, Array, ControlOutput]]
-    decay: Callable[[ControllerParams], Array]
-    regressor: Callable[[Array], Array]
 
 
 def _check_reading(reference: str) -> None:
@@ -165,3 +153,61 @@ def make_proposed(n: int, basis_terms: int, reference: str = "filtered") -> Cont
         return form.join(low_dot, wt_dot), out
 
     return Controller("proposed", init, step, num_weights=2 * nb * n)
+
+
+TABLE = {
+    "Kp": vector([1200.0, 1200.0], doc="1/s^2"),
+    "Kd": vector([70.0, 70.0], doc="1/s"),
+    "Kc": vector([100.0, 100.0], doc="V/A"),
+    "gamma_xi": number(1e-4, "positive", "Gamma_xi = gamma_xi I; adaptation rate 1/gamma_xi"),
+    "gamma_f": number(1e-4, "positive", "Gamma_f = gamma_f I; adaptation rate 1/gamma_f"),
+    "sigma_xi": number(0.0, "nonneg", "sigma-modification"),
+    "sigma_f": number(0.0, "nonneg", "sigma-modification"),
+    "lyapunov_q": vector([1.0, 1.0, 1.0, 1.0], length="2n", doc="diagonal of Q (eq 27), [h entries, h' entries]"),
+    "reference": Field("str", "filtered", choices=READINGS, doc="reference-model reading (SPEC 3)"),
+    "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
+    "basis_period": number(2.0, "positive", "s, T_b"),
+}
+
+
+def modes(cfg: Any) -> list[tuple[float, str]]:
+    """Fastest-mode estimates (1/s): the current loops with the W_f adaptation, and per axis the
+    position loop with the Xi adaptation, e'' + Kd e' + Kp e + xi~ = 0, xi~' = k (p12 e + p22 e'),
+    k = n |z|^2 / gamma_xi, so s^3 + Kd s^2 + (Kp + k p22) s + k p12 = 0."""
+    g, n = cfg["proposed"], cfg.n_links
+    z_sq = n * (g["basis_terms"] + 1) / 2  # |Z|^2 = n (1 + K), K harmonics of cos^2 + sin^2
+    out = current_loop_modes(cfg, g["Kc"], 1.0 / g["gamma_f"], z_sq)
+    k = z_sq / g["gamma_xi"]
+    for i in range(n):
+        kp, kd = g["Kp"][i], g["Kd"][i]
+        qh, qv = g["lyapunov_q"][i], g["lyapunov_q"][n + i]
+        p12, p22 = qh / (2 * kp), (qv + qh / kp) / (2 * kd)
+        roots = np.roots([1.0, kd, kp + k * p22, k * p12])
+        out.append((float(np.max(np.abs(roots))), f"position loop and Xi adaptation of axis {i + 1}"))
+    return out
+
+
+def _make(n: int, options: Mapping[str, Any]) -> Controller:
+    return make_proposed(n, options["basis_terms"], options["reference"])
+
+
+def _linear_form(n: int, options: Mapping[str, Any]) -> LinearForm:
+    return linear_form(n, options["basis_terms"], options["reference"])
+
+
+# The graded grid's dt_max share 0.6 leaves a margin below 0.8, where sigma-modification
+# (sigma_f = 0.05) already made the paper's circle unstable: the mode estimate is approximate.
+SPEC = ControllerSpec(
+    name="proposed",
+    summary="the paper's FAT-based robust adaptive impedance controller; knows J and H only (Section 4)",
+    table=TABLE,
+    gains=ProposedGains,
+    make=_make,
+    options=("reference", "basis_terms"),
+    tunable=("Kp", "Kd", "Kc", "gamma_xi", "gamma_f", "sigma_xi", "sigma_f", "lyapunov_q"),
+    default_tuned=("Kp", "Kd", "Kc", "gamma_xi", "gamma_f"),
+    modes=modes,
+    dt_max_share=0.6,
+    linear_form=_linear_form,
+    estimates=("xi", "f"),
+)

@@ -8,16 +8,25 @@ coefficients) and adapted by gradient laws from V = s^T M_x s / 2 + e_I^T L e_I 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
 
 from fatjax.arm import jacobian, matvec, matvec_t, small_solve
-from fatjax.controllers.base import Controller, ControllerInputs, ControllerParams, ControlOutput
-from fatjax.controllers.proposed import LinearForm
+from fatjax.controllers.base import (
+    Controller,
+    ControllerInputs,
+    ControllerParams,
+    ControllerSpec,
+    ControlOutput,
+    LinearForm,
+    current_loop_modes,
+)
 from fatjax.impedance import target_acceleration
 from fatjax.lanes import Lanes, concat, outer_flat, zeros_like
+from fatjax.schema import Field, number, vector
 
 
 class StandardGains(NamedTuple):
@@ -132,3 +141,49 @@ def make_standard(n: int, basis_terms: int) -> Controller:
         return form.join(low_dot, wt_dot), out
 
     return Controller("standard", init, step, num_weights=2 * n * n * b + 2 * n * b)
+
+
+TABLE = {
+    "Lam": vector([10.0, 10.0], doc="1/s"),
+    "Kd": vector([20.0, 20.0], doc="N s/m"),
+    "Kc": vector([100.0, 100.0], doc="V/A"),
+    "qM": number(1.0, "positive", "adaptation rate"),
+    "qC": number(1.0, "positive", "adaptation rate"),
+    "qg": number(100.0, "positive", "adaptation rate"),
+    "qf": number(1e4, "positive", "adaptation rate"),
+    "sigma": number(0.0, "nonneg", "sigma-modification"),
+    "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
+    "basis_period": number(2.0, "positive", "s, T_b"),
+}
+
+
+def modes(cfg: Any) -> list[tuple[float, str]]:
+    """Fastest-mode estimates (1/s): the current loops with the w_f adaptation at rate qf."""
+    g = cfg["standard"]
+    return current_loop_modes(cfg, g["Kc"], g["qf"], (g["basis_terms"] + 1) / 2)
+
+
+def _make(n: int, options: Mapping[str, Any]) -> Controller:
+    return make_standard(n, options["basis_terms"])
+
+
+def _linear_form(n: int, options: Mapping[str, Any]) -> LinearForm:
+    return linear_form(n, options["basis_terms"])
+
+
+# dt_max share 0.3: its mse_current is 20x smaller than the proposed one's and its current
+# loop faster, so it needs the smaller share to stay within 1e-4 of a converged run.
+SPEC = ControllerSpec(
+    name="standard",
+    summary="Huang and Chien's FAT adaptive impedance controller (a reconstruction, SPEC 4); knows J and H only",
+    table=TABLE,
+    gains=StandardGains,
+    make=_make,
+    options=("basis_terms",),
+    tunable=("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf", "sigma"),
+    default_tuned=("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf"),
+    modes=modes,
+    dt_max_share=0.3,
+    linear_form=_linear_form,
+    estimates=("f",),
+)

@@ -1,0 +1,42 @@
+"""The controller registry: one line per controller, its name and the module that defines it.
+
+Each module holds a `SPEC` (fatjax.controllers.base.ControllerSpec) that declares everything
+the rest of the code asks about a controller: its config table, gains, tunable gains, its
+(init, step) pair, the fast modes for the step-size check and, optionally, the structure the
+fast rollout uses. Config, batch, tuning, reproduce, scaling, bench and plots look a
+controller up here; none of them names one. Adding a controller is one file and one line below.
+
+Pure Python: the modules are imported on first use, so importing this (and fatjax.config)
+loads no JAX.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+from fatjax.schema import ConfigError, suggest
+
+if TYPE_CHECKING:
+    from fatjax.controllers.base import ControllerSpec
+
+REGISTRY: dict[str, str] = {
+    "proposed": "fatjax.controllers.proposed",  # the paper's FAT robust adaptive impedance controller
+    "standard": "fatjax.controllers.standard",  # Huang and Chien's FAT adaptive impedance controller
+    "nominal": "fatjax.controllers.nominal",  # non-adaptive baseline: nominal computed torque + P current loop
+}
+
+
+def names() -> tuple[str, ...]:
+    """The registered controller names, in registry order."""
+    return tuple(REGISTRY)
+
+
+def get(name: str, key: str = "controller.kind") -> ControllerSpec:
+    """The ControllerSpec of a registered controller; ConfigError naming `key` otherwise."""
+    if name not in REGISTRY:
+        raise ConfigError(f"{key}: {name!r} is not a registered controller (registered: {', '.join(REGISTRY)}){suggest(name, REGISTRY)}")
+    spec = importlib.import_module(REGISTRY[name]).SPEC
+    if spec.name != name:  # pragma: no cover - a registry typo
+        raise AssertionError(f"{REGISTRY[name]}.SPEC is named {spec.name!r}, registered as {name!r}")
+    return spec
