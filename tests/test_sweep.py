@@ -316,3 +316,16 @@ def test_two_process_distributed_sweep_equals_one_process(tmp_path):
     assert all("chunks of 16 on 2 device(s)" in o for o in outs), outs
     assert (tmp_path / "p0" / "scenarios.csv").read_bytes() == (tmp_path / "one" / "scenarios.csv").read_bytes()
     assert not (tmp_path / "p1").exists()  # one writer
+
+
+def test_shipped_mismatch_sweep_runs_every_registered_controller():
+    """configs/sweep_mismatch.toml (docs/controllers.md): all registered controllers, the plant
+    perturbed around the nominal values, every extreme inside the step-size estimate."""
+    from fatjax.controllers import registry
+
+    cfg = load_config(ROOT / "configs/sweep_mismatch.toml")
+    spec = sweep_spec(cfg)
+    assert set(spec.controllers) == set(registry.names())
+    assert set(spec.dists) == {"payload.mass", "robot.link_masses", "motor.resistance"}
+    for kind in spec.controllers:
+        cfg.with_values({"controller.kind": kind, "payload.mass": 4.0, "robot.link_masses": [0.35, 0.35], "motor.resistance": [0.7, 0.7]})
