@@ -409,11 +409,15 @@ def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> None:
             base[table] = dict(body) if isinstance(body, Mapping) else body
 
 
-def load_config(path: str | Path | None = None, overrides: Iterable[str] | Mapping[str, Any] | None = None) -> Config:
+def load_config(
+    path: str | Path | None = None, overrides: Iterable[str] | Mapping[str, Any] | None = None, running: Iterable[str] | None = None
+) -> Config:
     """Read, merge (`include = [...]` files first), override and validate a TOML config.
 
     overrides: "TABLE.KEY=VALUE" strings (VALUE a TOML literal) or a {dotted key: value}
-    mapping. path None means the built-in defaults (the paper's circle case).
+    mapping. path None means the built-in defaults (the paper's circle case). running: the
+    controllers the caller runs (default: controller.kind); an override of another
+    controller's gains is refused (check_running_gains), () checks none.
     Raises ConfigError with a one-line message naming the key.
     """
     raw: dict[str, Any] = {} if path is None else _read_toml(Path(path).resolve())
@@ -427,7 +431,24 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] | Mappi
             table, key = _split_key(dotted)
             layer.setdefault(table, {})[key] = value
         _merge(raw, layer)
-    return validate(raw, str(path) if path is not None else "<defaults>")
+    cfg = validate(raw, str(path) if path is not None else "<defaults>")
+    if overrides:
+        check_running_gains([dotted for dotted, _ in items], (cfg["controller"]["kind"],) if running is None else running)
+    return cfg
+
+
+def check_running_gains(keys: Iterable[str], running: Iterable[str]) -> None:
+    """An override of the gains of a controller that does not run would do nothing: refuse it,
+    naming the key. running: the controllers the command runs. (Config files may spell out
+    every controller's table; only explicit overrides are checked.)"""
+    running = tuple(running)
+    for dotted in keys:
+        table = dotted.split(".")[0]
+        if table in registry.REGISTRY and table not in running:
+            raise ConfigError(
+                f"{dotted}: a gain of the {table} controller, which does not run here (running: {', '.join(running)}; "
+                f"registered: {', '.join(registry.names())}); set controller.kind = \"{table}\" or drop the override"
+            )
 
 
 # ----------------------------------------------------------------------------- to arrays

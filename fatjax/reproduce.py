@@ -118,7 +118,9 @@ def load_cases(
         if not path.is_file():
             raise ConfigError(f"{path}: no such config file (reproduce needs {', '.join(n + '.toml' for n in names)} in {config_dir})")
         for kind in CONTROLLERS:
-            cases.append(Case(name, kind, load_config(path, {**over, "controller.kind": kind})))
+            # A controller's gains apply to its own cases only (they would do nothing in the others').
+            mine = {k: v for k, v in over.items() if k.split(".")[0] not in registry.REGISTRY or k.split(".")[0] == kind}
+            cases.append(Case(name, kind, load_config(path, {**mine, "controller.kind": kind})))
     return cases
 
 

@@ -89,3 +89,12 @@ def test_cli_bad_input_exits_2_with_one_line(argv, needle):
     assert len(lines) == 1, proc.stderr
     assert needle in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+def test_override_of_a_controller_that_does_not_run_is_refused():
+    """--set of another controller's gains would do nothing: a ConfigError naming the key and
+    the registered controllers; a config file may still spell out every controller's table."""
+    with pytest.raises(ConfigError, match=r"^proposed\.Kp: a gain of the proposed controller, which does not run here \(running: nominal; registered: proposed, standard, nominal\)"):
+        load_config("configs/circle.toml", {"controller.kind": "nominal", "proposed.Kp": [900.0, 900.0]})
+    assert load_config("configs/circle.toml", {"controller.kind": "nominal"})["proposed"]["Kp"] == [1200.0, 1200.0]
+    load_config("configs/circle.toml", {"standard.Kd": [20.0, 20.0]}, running=("proposed", "standard"))

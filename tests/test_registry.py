@@ -128,3 +128,11 @@ def test_nominal_runs_through_simulate_sweep_and_tune(tmp_path, capsys):
     from fatjax.reproduce import load_cases
 
     assert {c.controller for c in load_cases()} == set(registry.names())
+
+
+def test_gains_of_a_controller_that_does_not_run_exit_2(capsys):
+    for argv in (["simulate", "configs/circle.toml", "--set", "controller.kind=nominal", "--set", "proposed.Kp=[900.0, 900.0]"],
+                 ["sweep", "configs/sweep.toml", "--set", "nominal.Kc=[50.0, 50.0]"]):
+        assert fatjax_main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "does not run here" in err and "registered: proposed, standard, nominal" in err, err

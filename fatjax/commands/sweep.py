@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from fatjax.commands.simulate import add_config_args
-from fatjax.config import load_config
+from fatjax.config import check_running_gains, load_config, parse_override
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -59,8 +59,9 @@ def run(args: argparse.Namespace) -> int:
     from fatjax.sweep import format_summary, output_names, run_sweep, summary, sweep_spec, write_outputs
 
     _init_distributed(args)  # before anything touches a JAX backend (load_config does)
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides, running=())
     spec = sweep_spec(cfg, args.samples, args.seed, args.chunk)
+    check_running_gains([parse_override(o)[0] for o in args.overrides or ()], spec.controllers)  # the sweep runs these
     import jax
 
     if args.throughput:
