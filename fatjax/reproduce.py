@@ -386,7 +386,7 @@ def build_report(results: Sequence[CaseResult], costs: Mapping[str, Mapping[str,
     comparison = []
     by = {(r["scenario"], r["controller"]): r for r in rows}
     for s in SCENARIOS:
-        p, q = by.get((s.name, "proposed")), by.get((s.name, "standard"))
+        p, q = (by.get((s.name, k)) for k in PAPER_CONTROLLERS)  # the paper's comparison: proposed, standard
         if p is None or q is None:
             continue
         paper_ratio = q["paper"]["mse_task"] / p["paper"]["mse_task"]

@@ -77,7 +77,7 @@ def _quintic(tau):
 # ----------------------------------------------------------------------------
 # the model: parameters, time signals, right-hand side
 # ----------------------------------------------------------------------------
-class _Model:
+class ReferenceModel:
     """Parameters and equations of one configured scenario."""
 
     def __init__(self, cfg):
@@ -416,7 +416,7 @@ def _integral_metrics(model, y):
 
 def simulate_rk4(cfg: dict) -> dict:
     """Fixed-step classic RK4 rollout over [0, duration]; returns the SPEC 5 metrics."""
-    model = _Model(cfg)
+    model = ReferenceModel(cfg)
     dt = model.dt
     N = int(round(model.duration / dt))
     y = model.initial_state()
@@ -448,7 +448,7 @@ def simulate_rk4(cfg: dict) -> dict:
 
 def make_ode(cfg):
     """(rhs, y0): rhs(t, y) -> dy/dt as plain numpy, payload on for t_on <= t < t_off."""
-    model = _Model(cfg)
+    model = ReferenceModel(cfg)
 
     def rhs(t, y):
         return model.rhs_t(t, y, model.t_on <= t < model.t_off)
@@ -465,7 +465,7 @@ def simulate_solve_ivp(cfg: dict, rtol: float = 1e-6, atol: float = 1e-9) -> dic
     """
     from scipy.integrate import solve_ivp
 
-    model = _Model(cfg)
+    model = ReferenceModel(cfg)
     T = model.duration
     y = model.initial_state()
     cuts = [0.0, T]

@@ -1,0 +1,3 @@
+from fatjax.identify.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,276 @@
+"""`fatjax-identify CONFIG --data FILE --out DIR [--set TABLE.KEY=VALUE ...]`,
+`fatjax-identify calibrate CONFIG [--seeds 50] [--noise 0.01] [--offset 0.3] --out DIR` and
+`fatjax-identify independent CONFIG [--rate 5000] --out DIR` (also `python -m fatjax.identify`).
+
+Bad input (config, [identify] table, data file, window) exits 2 with one line naming the key or
+the file and row, before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from fatjax.cli import Parser, UsageError, run_main
+from fatjax.config import ConfigError, load_config
+from fatjax.interrupt import entry_point
+
+PROG = "fatjax-identify"
+
+
+def _say(text: str) -> None:
+    print(text, flush=True)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="TOML config with an [identify] table (configs/identify_circle.toml)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
+
+
+def _fit_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description="Fit plant constants to a recorded run by open-loop multiple-shooting replay.")
+    _common(p)
+    p.add_argument("--data", required=True, help="record: .npz (fatjax simulate's trajectory.npz) or .csv")
+    p.set_defaults(func=run_fit)
+    return p
+
+
+def _pos_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (np.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
+    return v
+
+
+def _calibrate_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=f"{PROG} calibrate", description="Synthetic validation: refit a fatjax record under many noise seeds; "
+                "print the recovery errors and the coverage of the 2-sigma intervals.")
+    _common(p)
+    p.add_argument("--seeds", type=_pos_int, default=50, help="noise seeds (default 50)")
+    p.add_argument("--noise", type=_nonneg_float, default=0.01, help="noise 1-sigma as a fraction of each channel's RMS (default 0.01)")
+    p.add_argument("--offset", type=_nonneg_float, default=0.3, help="initial guesses this fraction off the truth, alternating +/- (default 0.3)")
+    p.set_defaults(func=run_calibrate)
+    return p
+
+
+def _independent_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=f"{PROG} independent", description="Independent validation: fit a record made by the numpy reference "
+                "plant and scipy's solve_ivp back to the constants it used (the config's, after --set).")
+    _common(p)
+    p.add_argument("--rate", type=float, default=5000.0, help="sample rate of the record, Hz (default 5000)")
+    p.add_argument("--noise", type=_nonneg_float, default=0.0, help="noise 1-sigma as a fraction of each channel's RMS (default 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run_independent)
+    return p
+
+
+def _load(path: str, overrides: list[str]):
+    from fatjax.identify.spec import parse_identify
+
+    cfg = load_config(path, overrides)
+    return cfg, parse_identify(cfg)
+
+
+def run_fit(args: argparse.Namespace) -> int:
+    from fatjax.identify.data import load_record
+    from fatjax.identify.report import OUTPUT_FILES, write_outputs
+    from fatjax.identify.run import identify, make_problem, needed_channels
+    from fatjax.io import check_output_dir
+
+    start = time.perf_counter()
+    out = check_output_dir(args.out, "--out", OUTPUT_FILES)
+    cfg, spec = _load(args.config, args.overrides)
+    rec = load_record(args.data, cfg.n_links, needed_channels(spec), spec.rate)
+    problem = make_problem(cfg, spec, rec)  # the window check; still nothing compiled
+    w = problem.windows
+    _say(f"{PROG}: {len(rec.t)} samples over {rec.t[-1] - rec.t[0]:.4g} s, {w.t0.size} windows of {spec.window:g} s "
+         f"(padded to {w.h.shape[1] + 1} samples, {problem.structure.substeps} RK4 steps per interval), "
+         f"{spec.n_params} constants: {', '.join(spec.names)}")
+    ident = identify(problem, progress=_say)
+    s = write_outputs(cfg, ident, out, args.data, rec.t)
+    print((out / "report.md").read_text())
+    total = time.perf_counter() - start
+    _say(f"fit of {spec.n_params} constants to a {rec.t[-1] - rec.t[0]:.3g} s record: {ident.wall_s:.2f} s "
+         f"(compile {s['timing']['first_jacobian_incl_compile_s']:.2f} s); total wall time {total:.2f} s")
+    _say(f"wrote {', '.join(OUTPUT_FILES)} to {out}/")
+    return 0
+
+
+def _rms_noise(rec_channels: dict[str, np.ndarray], frac: float) -> dict[str, np.ndarray]:
+    """1-sigma per component: frac times the component's RMS over the record (force: x only)."""
+    out = {}
+    for c, a in rec_channels.items():
+        rms = np.sqrt(np.mean(a**2, axis=0))
+        out[c] = frac * (rms[:1] if c == "force" else rms)
+        if frac > 0 and not np.all(out[c] > 0):
+            raise ConfigError(f"identify.channels: channel {c!r} is zero throughout the record; its noise level would be 0")
+    return out
+
+
+def _noisy(rec, sig: dict[str, np.ndarray], rng: np.random.Generator):
+    from fatjax.identify.data import Record
+
+    ch = dict(rec.channels)
+    for c, s in sig.items():
+        a = ch[c].copy()
+        a[:, : s.size] += rng.standard_normal((a.shape[0], s.size)) * s
+        ch[c] = a
+    return Record(rec.t, ch, rec.source)
+
+
+def _offsets(truth: np.ndarray, offset: float) -> np.ndarray:
+    return truth * (1.0 + offset * np.where(np.arange(truth.size) % 2 == 0, 1.0, -1.0))
+
+
+def _check_bounds(spec, initial: np.ndarray) -> None:
+    for i, name in enumerate(spec.names):
+        if not spec.lower[i] < initial[i] < spec.upper[i]:
+            raise ConfigError(f"identify.bounds.{spec.entries[i][0]}: does not contain the initial value {initial[i]:g} of {name} "
+                              "(--offset too large for the bounds)")
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from fatjax.identify.data import Record
+    from fatjax.identify.fit import make_data
+    from fatjax.identify.replay import cut_windows
+    from fatjax.identify.run import identify, make_problem
+    from fatjax.identify.spec import STATE_CHANNELS
+    from fatjax.io import atomic_write_text, check_output_dir
+    from fatjax.simulate import simulate
+
+    start = time.perf_counter()
+    out = check_output_dir(args.out, "--out", ("calibrate.json", "calibrate.md"))
+    cfg, spec = _load(args.config, args.overrides)
+    truth = spec.config_values
+    initial = _offsets(truth, args.offset)
+    _check_bounds(spec, initial)
+    spec = spec.with_initial(initial)
+    _say(f"{PROG} calibrate: simulating {cfg.source} ({cfg['simulation']['duration']:g} s) for the record")
+    traj = simulate(cfg).trajectory
+    names = ("q", "qd", "current", "voltage", "force")
+    clean = Record(np.asarray(traj["t"], float), {c: np.asarray(traj[c], float) for c in names}, "fatjax simulate")
+    measured = tuple(dict.fromkeys((*STATE_CHANNELS, *spec.channels)))
+    sig = _rms_noise({c: clean.channels[c] for c in measured}, args.noise)
+    spec = spec.with_noise({c: sig[c] for c in spec.channels})
+    base = make_problem(cfg, spec, clean)
+    rows = []
+    for seed in range(args.seeds):
+        rec = _noisy(clean, sig, np.random.default_rng(seed))
+        win = cut_windows(rec, spec.channels, dict(spec.noise), spec.window, cfg.n_links)
+        problem = base._replace(windows=win, data=make_data(base.data.params, spec, win))
+        ident = identify(problem)
+        err = ident.fitted / truth - 1.0
+        ok = ident.unc.identified
+        inside = np.abs(ident.fitted - truth) <= 2.0 * ident.unc.se
+        rows.append({"seed": seed, "fitted": ident.fitted.tolist(), "rel_error": err.tolist(), "se": ident.unc.se.tolist(),
+                     "identified": ok.tolist(), "inside_2se": inside.tolist(), "s": float(np.sqrt(ident.unc.s2)),
+                     "iterations": sum(1 for h in ident.fit.history if h["iteration"] > 0), "wall_s": ident.wall_s})
+        _say(f"seed {seed:3d}: max |rel error| {np.max(np.abs(err[ok])) if ok.any() else float('nan'):.2e}  "
+             f"inside 2 s.e. {int(np.sum(inside[ok]))}/{int(ok.sum())}  s {np.sqrt(ident.unc.s2):.3f}  "
+             f"{sum(1 for h in ident.fit.history if h['iteration'] > 0)} iterations  {ident.wall_s:.2f} s")
+    ident_mask = np.array([r["identified"] for r in rows])
+    inside = np.array([r["inside_2se"] for r in rows]) & ident_mask
+    errs = np.abs(np.array([r["rel_error"] for r in rows]))
+    per = {name: {"coverage": float(inside[:, i].sum() / max(ident_mask[:, i].sum(), 1)), "identified_in": int(ident_mask[:, i].sum()),
+                  "max_abs_rel_error": float(errs[ident_mask[:, i], i].max()) if ident_mask[:, i].any() else None,
+                  "rms_rel_error": float(np.sqrt(np.mean(errs[ident_mask[:, i], i] ** 2))) if ident_mask[:, i].any() else None,
+                  "within_1pct": float(np.mean(errs[ident_mask[:, i], i] <= 0.01)) if ident_mask[:, i].any() else None}
+           for i, name in enumerate(spec.names)}
+    coverage = float(inside.sum() / max(ident_mask.sum(), 1))
+    result = {
+        "config": cfg.source, "seeds": args.seeds, "noise_fraction": args.noise, "offset": args.offset,
+        "truth": dict(zip(spec.names, truth.tolist(), strict=True)), "initial": dict(zip(spec.names, initial.tolist(), strict=True)),
+        "coverage_2se": coverage, "per_parameter": per, "max_abs_rel_error": float(errs[ident_mask].max()) if ident_mask.any() else None,
+        "median_fit_s": float(np.median([r["wall_s"] for r in rows])), "rows": rows, "wall_s": time.perf_counter() - start,
+    }
+    largest = "-" if result["max_abs_rel_error"] is None else f"{result['max_abs_rel_error']:.3g}"
+    lines = [f"# Calibration of fatjax-identify on {cfg.source}", "",
+             f"{args.seeds} noise seeds, noise {args.noise:g} x RMS per channel component, initial guesses {args.offset:g} off.", "",
+             "| parameter | truth | max abs rel error | RMS rel error | share within 1% | 2 s.e. coverage |", "|---|---|---|---|---|---|"]
+    for i, name in enumerate(spec.names):
+        q = per[name]
+        lines.append(f"| {name} | {truth[i]:.6g} | {q['max_abs_rel_error']:.3g} | {q['rms_rel_error']:.3g} | {q['within_1pct']:.2f} | "
+                     f"{q['coverage']:.3f} |" if q["max_abs_rel_error"] is not None else f"| {name} | {truth[i]:.6g} | not identified | - | - | - |")
+    lines += ["", f"Coverage of the 2-sigma intervals over all identified parameters and seeds: {coverage:.3f} "
+              f"({int(inside.sum())}/{int(ident_mask.sum())}); largest relative error {largest}.", ""]
+    text = "\n".join(lines)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "calibrate.json", json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "calibrate.md", text)
+    print(text)
+    _say(f"coverage {coverage:.3f} over {args.seeds} seeds; largest relative error {largest}; "
+         f"total wall time {result['wall_s']:.1f} s")
+    return 0
+
+
+def run_independent(args: argparse.Namespace) -> int:
+    from fatjax.identify.data import Record
+    from fatjax.identify.independent import independent_record
+    from fatjax.identify.report import OUTPUT_FILES, write_outputs
+    from fatjax.identify.run import identify, make_problem
+    from fatjax.identify.spec import STATE_CHANNELS
+    from fatjax.io import atomic_savez, check_output_dir
+
+    start = time.perf_counter()
+    if not (np.isfinite(args.rate) and args.rate > 0):
+        raise UsageError(f"--rate: must be a positive number, got {args.rate!r}")
+    out = check_output_dir(args.out, "--out", (*OUTPUT_FILES, "independent.npz"))
+    cfg, spec = _load(args.config, args.overrides)
+    truth = spec.config_values
+    _say(f"{PROG} independent: numpy reference + scipy solve_ivp (DOP853), {cfg['simulation']['duration']:g} s at {args.rate:g} Hz")
+    arrays = independent_record(cfg, rate=args.rate)
+    rec = Record(arrays["t"], {k: v for k, v in arrays.items() if k != "t"}, "independent")
+    if args.noise > 0:
+        measured = tuple(dict.fromkeys((*STATE_CHANNELS, *spec.channels)))
+        sig = _rms_noise({c: rec.channels[c] for c in measured}, args.noise)
+        rec = _noisy(rec, sig, np.random.default_rng(args.seed))
+        spec = spec.with_noise({c: sig[c] for c in spec.channels})
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_savez(out / "independent.npz", t=rec.t, **rec.channels)
+    _say(f"record: {rec.t.size} samples ({time.perf_counter() - start:.1f} s); fitting")
+    ident = identify(make_problem(cfg, spec, rec), progress=_say)
+    err = ident.fitted / truth - 1.0
+    write_outputs(cfg, ident, out, str(out / "independent.npz"), rec.t,
+                  extra={"independent": {"truth": truth.tolist(), "rel_error": err.tolist(), "rate_hz": args.rate}})
+    _say("| parameter | truth (independent simulator) | initial | fitted | rel. error | standard error |")
+    _say("|---|---|---|---|---|---|")
+    for i, name in enumerate(spec.names):
+        se = f"{ident.unc.se[i]:.3g}" if ident.unc.identified[i] else "not identified"
+        _say(f"| {name} | {truth[i]:.6g} | {spec.initial[i]:.6g} | {ident.fitted[i]:.6g} | {err[i]:+.2e} | {se} |")
+    ok = ident.unc.identified
+    _say(f"largest relative error of the identified constants {np.max(np.abs(err[ok])) if ok.any() else float('nan'):.2e}; "
+         f"fit {ident.wall_s:.2f} s; total wall time {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+@entry_point(PROG)
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    sub = {"calibrate": _calibrate_parser, "independent": _independent_parser}
+    if argv[:1] and argv[0] in sub:
+        return run_main(sub[argv[0]](), argv[1:])
+    return run_main(_fit_parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
