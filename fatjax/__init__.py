@@ -8,6 +8,8 @@ electrically driven robot arms (Izadbakhsh, Kheirkhahan, Khorashadizadeh, Roboti
     out = fatjax.rollout(params, static)       # the pure, jit/vmap/grad-able core
 
 The names below load on first use, so `import fatjax.config` (pure Python) imports no JAX.
+`fatjax.rollout` and `fatjax.simulate` are the functions, not their modules (as in earlier
+versions): reach the modules with `from fatjax.rollout import ...` or sys.modules.
 """
 
 import importlib

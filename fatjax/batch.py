@@ -3,7 +3,7 @@
     metrics = simulate_batch(cfg, {"payload.mass": [0.0, 2.0, 4.0], "wall.stiffness": [1e3, 5e3, 2e4]})
     metrics["mse_task"]            # (3,) one value per scenario
 
-A scenario is a set of dotted config keys (see BATCHABLE) with per-scenario values;
+A scenario is a set of dotted config keys (see batchable()) with per-scenario values;
 every other parameter stays shared. Keys of the plant tables ([robot], [motor],
 [wall], [payload]) change only the TRUE plant: the controller's model (J's link
 lengths and H, `ControllerParams.model`) keeps the config's nominal values, so
@@ -42,24 +42,25 @@ _PLANT_GROUPS = {"robot": "arm", "motor": "motor", "wall": "wall", "payload": "p
 _NUMERIC = ("float", "vec", "point")
 
 
-def _batchable() -> frozenset[str]:
-    keys = set()
+def _static_keys(table: str) -> tuple[str, ...]:
+    return registry.get(table).options if table in registry.REGISTRY else ()
+
+
+@functools.cache
+def batchable() -> frozenset[str]:
+    """Dotted config keys that may vary per scenario: every numeric key of [robot], [motor],
+    [wall], [payload], [impedance], the numeric gains of each registered controller's table,
+    and trajectory.start. A controller's static options (basis_terms, reference), kind and the
+    other [trajectory] keys are static or shared. Cached (rebuilt by registry.register)."""
     full = schema()
+    keys = set()
     for table in (*_PLANT_GROUPS, "impedance", *registry.names()):
         keys.update(f"{table}.{k}" for k, f in full[table].items() if f.kind in _NUMERIC and k not in _static_keys(table))
     keys.add("trajectory.start")
     return frozenset(keys)
 
 
-def _static_keys(table: str) -> tuple[str, ...]:
-    return registry.get(table).options if table in registry.REGISTRY else ()
-
-
-BATCHABLE: frozenset[str] = _batchable()
-"""Dotted config keys that may vary per scenario (every numeric key of [robot], [motor],
-[wall], [payload], [impedance], the numeric gains of each registered controller's table, and
-trajectory.start). A controller's static options (basis_terms, reference), kind and the other
-[trajectory] keys are static or shared."""
+registry.on_change(batchable.cache_clear)
 
 DEFAULT_MAX_CHUNK = 4096
 # Scenarios per device come in multiples of LANES: XLA's CPU code handles a batch in SIMD
@@ -85,9 +86,9 @@ def check_keys(keys: Iterable[str], controller_kind: str) -> None:
     for key in keys:
         if not isinstance(key, str):
             raise ConfigError(f"scenarios: keys must be dotted config keys (strings), got {key!r}")
-        if key not in BATCHABLE:
+        if key not in batchable():
             why = "is not a config key" if not _in_schema(key) else "cannot vary per scenario (static or shared)"
-            raise ConfigError(f"{key}: {why}{suggest(key, BATCHABLE)}")
+            raise ConfigError(f"{key}: {why}{suggest(key, batchable())}")
         table = key.split(".")[0]
         if table in registry.REGISTRY and table != controller_kind:
             raise ConfigError(f"{key}: not a gain of the controller being run ({controller_kind})")
@@ -112,7 +113,7 @@ def _leaf(params: Params, key: str) -> Array:
 def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
     import jax.numpy as jnp
 
-    if isinstance(value, (str, bytes)) or (isinstance(value, np.ndarray) and value.dtype.kind not in "biuf"):
+    if isinstance(value, (str, bytes, bool, np.bool_)) or (isinstance(value, np.ndarray) and value.dtype.kind not in "iuf"):
         raise ConfigError(f"{key}: expected a number or an array of numbers, got {value!r}")
     try:
         v = jnp.asarray(value, dtype=leaf.dtype)
@@ -122,7 +123,7 @@ def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
         return v
     if v.ndim == 0:
         return jnp.broadcast_to(v, leaf.shape)
-    raise ConfigError(f"{key}: a scenario value has shape {v.shape}; expected () or {leaf.shape}")
+    raise ConfigError(f"{key}: a value of shape {v.shape}; expected () or {leaf.shape}")
 
 
 def replace(params: Params, values: Mapping[str, Any]) -> Params:
@@ -368,7 +369,7 @@ def simulate_batch(
 ) -> dict[str, np.ndarray]:
     """Run B scenarios of `config`: {metric name: array (B,)} (diverged is bool).
 
-    scenarios: {dotted config key (BATCHABLE): array-like of length B}; a value per
+    scenarios: {dotted config key (batchable()): array-like of length B}; a value per
     scenario is a scalar (broadcast over a vector key's entries) or a full vector.
     Diverged scenarios have diverged True and divergence_time the time (s); their
     other metrics are those of the state frozen at divergence (finite, not meaningful).

@@ -52,10 +52,12 @@ CASE = "circle_payload.toml"
 METRICS = ("mse_task", "mse_current")
 # Every shipped 2-link scenario under every registered controller; the 3-link circle under its
 # own controller.kind (None: the config's).
-SHIPPED: list[tuple[str, str | None]] = [
-    (f"{case}.toml", kind) for case in ("circle", "circle_payload", "square", "square_payload") for kind in registry.names()
-]
-SHIPPED.append(("circle_3link.toml", None))
+def shipped() -> list[tuple[str, str | None]]:
+    """(config file, controller) pairs whose default grid the bench checks."""
+    pairs: list[tuple[str, str | None]] = [
+        (f"{case}.toml", kind) for case in ("circle", "circle_payload", "square", "square_payload") for kind in registry.names()
+    ]
+    return [*pairs, ("circle_3link.toml", None)]
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -175,7 +177,7 @@ def shipped_accuracy() -> list[dict[str, Any]]:
     from fatjax.rollout import rollout
 
     rows = []
-    for name, kind in SHIPPED:
+    for name, kind in shipped():
         over = {"controller.kind": kind} if kind is not None else {}
         params, static = build(_load(name, over), save_every=0)
         kind = static.controller

@@ -108,12 +108,14 @@ SUPPORTED_LINKS = (2, 3)
 @functools.cache
 def schema() -> Mapping[str, Mapping[str, Field]]:
     """Every table's keys: SCHEMA, controller.kind (one of the registered controllers) and one
-    table per registered controller, named after it. Cached; a test that registers a controller
-    calls schema.cache_clear()."""
+    table per registered controller, named after it. Cached (rebuilt by registry.register)."""
     kind = Field("str", "proposed", choices=registry.names(),
                  doc="a registered controller (fatjax.controllers.registry); its gains are the table of that name")
     tables = {**SCHEMA, "controller": {"kind": kind}, **{name: registry.get(name).table for name in registry.names()}}
     return MappingProxyType(tables)
+
+
+registry.on_change(schema.cache_clear)
 
 # Tables owned by the layers above config (fatjax.sweep, tuning, fatjax.identify): load_config
 # keeps them as plain mappings; each owner validates its table in its entry point, right after
@@ -262,7 +264,8 @@ def _resize(default: list[float], length: int) -> list[float]:
 def fastest_mode(cfg: Config) -> tuple[float, str]:
     """An estimate of the fastest closed-loop eigenvalue magnitude (1/s) and what it is (SPEC 7):
     the controller's modes (ControllerSpec.modes) and the wall spring against the lightest link."""
-    cand = list(registry.get(cfg["controller"]["kind"]).modes(cfg))
+    modes = registry.get(cfg["controller"]["kind"]).modes
+    cand = list(modes(cfg)) if modes is not None else []  # a controller without estimates: the plant's modes only
     m_eff = min(cfg["robot"]["link_masses"])
     cand.append((math.sqrt(cfg["wall"]["stiffness"] / m_eff), "wall stiffness"))
     return max(cand)
@@ -432,8 +435,9 @@ def load_config(
             layer.setdefault(table, {})[key] = value
         _merge(raw, layer)
     cfg = validate(raw, str(path) if path is not None else "<defaults>")
-    if overrides:
-        check_running_gains([dotted for dotted, _ in items], (cfg["controller"]["kind"],) if running is None else running)
+    running = (cfg["controller"]["kind"],) if running is None else tuple(running)
+    if overrides and running:  # () : the caller checks against the controllers it runs
+        check_running_gains([dotted for dotted, _ in items], running)
     return cfg
 
 

@@ -72,7 +72,7 @@ def time_figure(
     return save_figure(fig, path)
 
 
-def simulation_figure_names(name: str, controller: str = "proposed") -> list[str]:
+def simulation_figure_names(name: str, controller: str) -> list[str]:
     """The file names simulation_figures writes (checked before a run: fatjax.io.check_output_dir)."""
     return [f"{name}_{controller}_{p}.png" for p in _figure_parts(controller)]
 
@@ -84,7 +84,7 @@ def _figure_parts(controller: str) -> list[str]:
     return ["path", "force", "current", "voltage", *(e for e in ("xi", "f") if e in estimates)]
 
 
-def simulation_figures(traj: Traj, wall_x: float, name: str, out: Path, controller: str = "proposed") -> list[Path]:
+def simulation_figures(traj: Traj, wall_x: float, name: str, out: Path, controller: str) -> list[Path]:
     """The six figures of one run (Figs 1-6 of the paper); `name` goes into titles and file names
     (simulation_figure_names)."""
     from fatjax.io import check_output_dir

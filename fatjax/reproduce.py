@@ -49,7 +49,9 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("square", "square"),
     Scenario("square_payload", "square + payload (4 kg, 0.8-2.5 s)"),
 )
-CONTROLLERS: tuple[str, ...] = (*PAPER_CONTROLLERS, *(c for c in registry.names() if c not in PAPER_CONTROLLERS))
+def controllers() -> tuple[str, ...]:
+    """The paper's two controllers, then every other registered one (the baselines)."""
+    return (*PAPER_CONTROLLERS, *(c for c in registry.names() if c not in PAPER_CONTROLLERS))
 PAPER_COMPARED = ("mse_task", "mse_current")
 DASH = "—"
 
@@ -93,7 +95,7 @@ def load_cases(
     overrides: Iterable[str] | Mapping[str, Any] | None = None,
     scenarios: Sequence[str] | None = None,
 ) -> list[Case]:
-    """The cases in table order (scenario major, then CONTROLLERS: the paper's two, then the baselines), from config_dir/<scenario>.toml.
+    """The cases in table order (scenario major, then controllers(): the paper's two, then the baselines), from config_dir/<scenario>.toml.
 
     overrides ("TABLE.KEY=VALUE" strings or a {dotted key: value} mapping) apply to every case;
     controller.kind is set per case and may not be overridden. Raises ConfigError.
@@ -117,7 +119,7 @@ def load_cases(
         path = config_dir / f"{name}.toml"
         if not path.is_file():
             raise ConfigError(f"{path}: no such config file (reproduce needs {', '.join(n + '.toml' for n in names)} in {config_dir})")
-        for kind in CONTROLLERS:
+        for kind in controllers():
             # A controller's gains apply to its own cases only (they would do nothing in the others').
             mine = {k: v for k, v in over.items() if k.split(".")[0] not in registry.REGISTRY or k.split(".")[0] == kind}
             cases.append(Case(name, kind, load_config(path, {**mine, "controller.kind": kind})))

@@ -40,7 +40,8 @@ class Static:
 
     n_links; controller: a registered name (fatjax.controllers.registry); options: the
     controller's static table keys as sorted (key, value) pairs (ControllerSpec.options,
-    for example (("basis_terms", 11), ("reference", "filtered"))); trajectory kind;
+    for example (("basis_terms", 11), ("reference", "filtered")), the proposed controller's, which
+    are the defaults; a basis_terms option needs a basis_period gain); trajectory kind;
     integrator ("rk4" | "euler");
     grid: the static step schedule (fatjax.grid.TimeGrid; uniform or graded);
     save_every: record a trajectory sample every this many steps (0: none, the cheapest
@@ -131,7 +132,15 @@ def reference_signals(params: Params, static: Static, t: Array) -> Reference:
 
 
 def controller_of(static: Static) -> Controller:
-    """The (init, step) pair of the static's registered controller."""
+    """The (init, step) pair of the static's registered controller. Static.options must name
+    exactly the controller's static keys (ControllerSpec.options): `build` sets them; a Static
+    made by hand for another controller than the default must set them too."""
+    want = set(controller_spec(static.controller).options)
+    if set(dict(static.options)) != want:
+        raise ValueError(
+            f"Static.options: {static.controller} takes {sorted(want)}, got {sorted(dict(static.options))} "
+            "(build(config) sets them; the defaults are the proposed controller's)"
+        )
     return make_controller(static.controller, static.n_links, dict(static.options))
 
 

@@ -240,8 +240,8 @@ def format_table(rows: list[Row]) -> str:
     ratios = ""
     for n in sorted({r.n for r in rows}):
         by = {r.controller: r for r in rows if r.n == n}
-        if set(by) >= {"proposed", "standard"}:
-            s, p = by["standard"], by["proposed"]
+        if set(by) >= set(PAPER_CONTROLLERS):
+            p, s = (by[k] for k in PAPER_CONTROLLERS)  # the paper's claim: standard against proposed
             ratios += (
                 f"| {n} | {s.paper_entries / p.paper_entries:.2f} | {s.weights / p.weights:.2f} "
                 f"| {s.controller_flops / p.controller_flops:.2f} | {s.step_flops / p.step_flops:.2f} "
@@ -255,7 +255,7 @@ def plot(rows: list[Row], path: Path) -> Path:
     from fatjax.plots import plt, save_figure
 
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
-    colors = {"proposed": "tab:blue", "standard": "tab:red"}
+    colors = dict(zip(PAPER_CONTROLLERS, ("tab:blue", "tab:red"), strict=True))
     for kind in CONTROLLERS:
         rs = [r for r in rows if r.controller == kind]
         if not rs:
@@ -305,8 +305,8 @@ def formula_table(ns: tuple[int, ...] = (2, 3, 4, 6), beta: int = 11) -> str:
     """The paper's entry counts and our adaptive-scalar counts by formula only (no n > 3 plant exists)."""
     lines = ["| n | paper: proposed | paper: standard | ratio | ours: proposed | ours: standard | ratio |", "|---|---|---|---|---|---|---|"]
     for n in ns:
-        pp, ps = paper_entries("proposed", n, beta), paper_entries("standard", n, beta)
-        op, os_ = (_num_weights(kind, n, beta) for kind in ("proposed", "standard"))
+        pp, ps = (paper_entries(kind, n, beta) for kind in PAPER_CONTROLLERS)
+        op, os_ = (_num_weights(kind, n, beta) for kind in PAPER_CONTROLLERS)
         lines.append(f"| {n} | {pp} | {ps} | {ps / pp:.2f} | {op} | {os_} | {os_ / op:.2f} |")
     return "\n".join(lines) + "\n"
 

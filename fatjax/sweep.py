@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from fatjax.batch import BATCHABLE, INFEASIBLE, chunk_size, infeasible_scenarios, simulate_batch
+from fatjax.batch import INFEASIBLE, batchable, chunk_size, infeasible_scenarios, simulate_batch
 from fatjax.config import Config, ConfigError, schema, time_grid
 from fatjax.controllers.registry import REGISTRY as KINDS
 from fatjax.metrics import METRIC_NAMES
@@ -95,8 +95,8 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
     out: dict[str, Distribution] = {}
     for key, body in table.items():
         name = f"{where}.{key}"
-        if key not in BATCHABLE:
-            raise ConfigError(f"{name}: not a config key that can vary per scenario{suggest(key, BATCHABLE)}")
+        if key not in batchable():
+            raise ConfigError(f"{name}: not a config key that can vary per scenario{suggest(key, batchable())}")
         if not isinstance(body, Mapping):
             raise ConfigError(f"{name}: expected a table like {{kind = \"uniform\", low = 0.0, high = 1.0}}, got {body!r}")
         kind = body.get("kind")
@@ -228,7 +228,7 @@ def _int(name: str, value: Any, low: int) -> int:
     return value
 
 
-def parse_sweep(table: Mapping[str, Any], default_controller: str = "proposed") -> SweepSpec:
+def parse_sweep(table: Mapping[str, Any], default_controller: str) -> SweepSpec:
     """Validate a [sweep] table (see the module docstring)."""
     if not isinstance(table, Mapping):
         raise ConfigError(f"sweep: expected a table, got {table!r}")

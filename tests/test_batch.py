@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fatjax import build, load_config, rollout, simulate_batch
-from fatjax.batch import BATCHABLE, batch_function, check_keys, chunk_size, replace
+from fatjax.batch import batch_function, batchable, check_keys, chunk_size, replace
 from fatjax.config import ConfigError
 from fatjax.metrics import METRIC_NAMES
 
@@ -210,8 +210,8 @@ def test_bad_scenario_values_are_rejected_before_compiling():
 
 
 def test_batchable_keys_and_chunk_rounding():
-    assert {"payload.mass", "wall.stiffness", "robot.link_inertias", "motor.back_emf", "trajectory.start", "standard.qf", "impedance.damping"} <= BATCHABLE
-    assert not {"trajectory.center", "proposed.basis_terms", "simulation.dt", "controller.kind"} & BATCHABLE
+    assert {"payload.mass", "wall.stiffness", "robot.link_inertias", "motor.back_emf", "trajectory.start", "standard.qf", "impedance.damping"} <= batchable()
+    assert not {"trajectory.center", "proposed.basis_terms", "simulation.dt", "controller.kind"} & batchable()
     assert chunk_size(1000, 128, 3) == 144 and chunk_size(5, None, 2) == 16 and chunk_size(7, None, 1) == 8
     assert chunk_size(1, None, 1) == 1 and chunk_size(1, None, 2) == 2 and chunk_size(64, 64, 1) == 64
     with pytest.raises(ConfigError, match="chunk"):

@@ -91,7 +91,7 @@ def test_closed_loop_converges_at_fourth_order_on_graded_grids():
 
 # The shipped configs at their defaults, with the controllers `fatjax reproduce` runs on them.
 # circle.toml and square.toml are their _payload twins without the payload, on the same grids;
-# `fatjax bench` prints all nine rows, the suite keeps these five for its time.
+# `fatjax bench` prints every (config, registered controller) row, the suite keeps these six for its time.
 SHIPPED = [
     ("configs/circle_payload.toml", "proposed"), ("configs/circle_payload.toml", "standard"),
     ("configs/square_payload.toml", "proposed"), ("configs/square_payload.toml", "standard"),

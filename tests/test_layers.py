@@ -69,6 +69,15 @@ def test_every_import_points_down():
     assert not upward, "\n".join(sorted(upward))
 
 
+def test_registered_controllers_sit_in_the_controllers_layer():
+    """The registry names its modules as strings (imported on first use): the import graph does
+    not see them, so check them here."""
+    from fatjax.controllers import registry
+
+    for name, module in registry.REGISTRY.items():
+        assert _layer(module) == _layer("fatjax.controllers"), (name, module)
+
+
 def test_no_import_cycles_between_modules():
     graph = _graph()
     state: dict[str, int] = {}

@@ -8,7 +8,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from fatjax import build, config, load_config, rollout
+from fatjax import build, config, load_config, replace, rollout
+from fatjax.batch import batchable
 from fatjax.cli import main as fatjax_main
 from fatjax.controllers import registry
 from fatjax.schema import ConfigError
@@ -85,13 +86,16 @@ SPEC = ControllerSpec(
 def test_a_new_controller_is_one_file_and_one_registry_line(tmp_path, monkeypatch):
     (tmp_path / "task_pd.py").write_text(textwrap.dedent(TASK_PD))
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setitem(registry.REGISTRY, "task_pd", "task_pd")  # ... and one registry line
-    config.schema.cache_clear()
+    registry.register("task_pd", "task_pd")  # ... and one registry line (here at run time)
     try:
         cfg = load_config("configs/circle.toml", {"controller.kind": "task_pd", "task_pd.Kp": [300.0, 300.0], "simulation.duration": 0.05})
         params, static = build(cfg, save_every=0)
         m = rollout(params, static).metrics
         assert not m.diverged and 0 < float(m.mse_task) < 1.0
+        # its gains are config keys everywhere: fatjax.replace, batches, sweeps
+        stiffer = rollout(replace(params, {"task_pd.Kp": [900.0, 900.0]}), static).metrics
+        assert float(stiffer.mse_task) != float(m.mse_task)
+        assert "task_pd.Kd" in batchable()
         from fatjax.config_reference import render
         from tuning.spec import parse_tune
 
@@ -101,11 +105,11 @@ def test_a_new_controller_is_one_file_and_one_registry_line(tmp_path, monkeypatc
         with pytest.raises(ConfigError, match="tune.gains: 'Kp2' is not a tunable gain of the task_pd controller"):
             parse_tune(tune.with_values({"tune.gains": ["Kp2"]}))
     finally:
-        monkeypatch.undo()
-        config.schema.cache_clear()
+        registry.unregister("task_pd")
         sys.modules.pop("task_pd", None)
     with pytest.raises(ConfigError, match="controller.kind"):
         load_config("configs/circle.toml", {"controller.kind": "task_pd"})
+    assert "task_pd.Kd" not in batchable()
 
 
 @pytest.mark.slow
@@ -137,3 +141,16 @@ def test_gains_of_a_controller_that_does_not_run_exit_2(capsys):
         assert fatjax_main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "does not run here" in err and "registered: proposed, standard, nominal" in err, err
+    assert "(running: proposed, standard;" in err  # the sweep's controllers
+
+
+def test_tune_compare_accepts_a_gain_of_either_controller_and_refuses_others(tmp_path, capsys):
+    from tuning.cli import main as tune_main
+
+    base = ["compare", "configs/tune_proposed.toml", "configs/tune_nominal.toml", "--out", str(tmp_path / "c")]
+    assert tune_main([*base, "--set", "proposed.Kp=[900.0, 900.0]", "--set", "tune.iterations=0"]) == 2
+    assert "tune.iterations" in capsys.readouterr().err  # past the override check, stopped by the next one
+    assert tune_main([*base, "--set", "standard.Kd=[20.0, 20.0]"]) == 2
+    err = capsys.readouterr().err
+    assert "standard.Kd" in err and "does not run here (running: proposed, nominal" in err
+    assert not (tmp_path / "c").exists()

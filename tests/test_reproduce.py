@@ -10,12 +10,12 @@ from fatjax.cli import main
 from fatjax.config import desired_path
 from fatjax.paper import paper_matrices
 from fatjax.reproduce import (
-    CONTROLLERS,
     PAPER,
     PAPER_CONTROLLERS,
     SCENARIOS,
     CaseResult,
     build_report,
+    controllers,
     format_markdown,
     load_cases,
     measure_costs,
@@ -109,7 +109,7 @@ def test_both_controllers_stay_bounded_on_all_cases(results):
     reaches past the wall (the force of a robot that tracked h_d rigidly; the impedance makes the
     contact softer); the RMS distance to h_d, sqrt(2 mse_desired / T), stays below 5 cm; the
     voltages stay below 1 kV (the largest is the t = 0 current-error spike, Kc |I_d(0)|)."""
-    assert [(r.case.scenario, r.case.controller) for r in results] == [(s.name, c) for s in SCENARIOS for c in CONTROLLERS]
+    assert [(r.case.scenario, r.case.controller) for r in results] == [(s.name, c) for s in SCENARIOS for c in controllers()]
     for r in results:
         m, cfg = r.metrics, r.case.config
         assert r.trajectory is None
@@ -128,7 +128,7 @@ def test_both_controllers_stay_bounded_on_all_cases(results):
 def test_report_beside_the_paper(results):
     report = build_report(results)
     rows = report["cases"]
-    assert len(rows) == len(SCENARIOS) * len(CONTROLLERS) and set(PAPER_CONTROLLERS) < set(CONTROLLERS)
+    assert len(rows) == len(SCENARIOS) * len(controllers()) and set(PAPER_CONTROLLERS) < set(controllers())
     for row, r in zip(rows, results, strict=True):
         paper = PAPER.get((r.case.scenario, r.case.controller), {"mse_task": None, "mse_current": None})
         assert row["paper"] == {"mse_task": paper["mse_task"], "mse_current": paper["mse_current"]}
@@ -146,7 +146,7 @@ def test_report_beside_the_paper(results):
     # measured ranks: Z = 1_n (x) z lets only n beta coefficients per proposed matrix act; all standard ones act
     assert c["proposed"]["independent_weights"] == 2 * n * beta
     assert c["standard"]["independent_weights"] == c["standard"]["num_weights"]
-    for kind in CONTROLLERS:
+    for kind in controllers():
         assert c[kind]["paper_matrix_entries"] == sum(a * b for _, a, b in paper_matrices(kind, n, beta))
         assert sum(np.prod(s) for s in c[kind]["weights"].values()) == c[kind]["num_weights"]
     md = format_markdown(report)
@@ -165,7 +165,7 @@ def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
 
     circle = [CaseResult(r.case, r.metrics, _fake_trajectory(seed=i), r.seconds) for i, r in enumerate(results) if r.case.scenario == "circle"]
     monkeypatch.setattr(rep, "run_cases", lambda cases, save_every=None, stream=None: circle)
-    costs = {k: {"rollout_us_per_step": 7.0, "controller_us_per_eval": 1.0} for k in CONTROLLERS}
+    costs = {k: {"rollout_us_per_step": 7.0, "controller_us_per_eval": 1.0} for k in controllers()}
     monkeypatch.setattr(rep, "measure_costs", lambda cases, repeats=5, stream=None: costs)
     assert main(["reproduce", "--out", str(tmp_path), "--repeats", "1"]) == 0
     out = capsys.readouterr().out
@@ -187,7 +187,7 @@ def test_measure_costs(results):
     """Cost per step of both controllers (the circle's rollouts are already compiled by the fixture)."""
     cases = load_cases(scenarios=["circle"])
     costs = measure_costs(cases, repeats=2, controller_evals=200, stream=None)
-    assert set(costs) == set(CONTROLLERS)
+    assert set(costs) == set(controllers())
     steps = {c.controller: build(c.config)[1].n_steps for c in cases}
     for kind, c in costs.items():
         assert c["steps"] == steps[kind] and c["repeats"] == 2

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from fatjax.cli import Parser, UsageError, run_main
-from fatjax.config import ConfigError, load_config
+from fatjax.config import ConfigError, check_running_gains, load_config, parse_override
 from fatjax.interrupt import entry_point
 from fatjax.simulate import json_safe
 from tuning.spec import METHODS
@@ -65,14 +65,15 @@ def _compare_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(path: str, overrides: list[str], seed: int | None = None):
-    """The config and its parsed [tune] table; every check that needs no compilation."""
+def _load(path: str, overrides: list[str], seed: int | None = None, running: tuple[str, ...] | None = None):
+    """The config and its parsed [tune] table; every check that needs no compilation.
+    running: the controllers the command runs (default: the config's controller.kind)."""
     from tuning.spec import check_seed, parse_tune
 
     extra = []
     if seed is not None:
         extra = [f"tune.seed={check_seed(seed, '--seed')}"]
-    cfg = load_config(path, list(overrides) + extra)
+    cfg = load_config(path, list(overrides) + extra, running=running)
     return cfg, parse_tune(cfg)
 
 
@@ -141,10 +142,12 @@ def run_compare(args: argparse.Namespace) -> int:
     from tuning.train import train
 
     if len(args.configs) != 2:
-        raise UsageError(f"compare: expected two configs (proposed and standard), got {len(args.configs)}")
+        raise UsageError(f"compare: expected two configs (for example tune_proposed.toml and tune_standard.toml), got {len(args.configs)}")
     out = check_output_dir(args.out, "--out", ("compare.json", "compare.md"))
-    loaded = [_load(c, args.overrides) for c in args.configs]
+    loaded = [_load(c, args.overrides, running=()) for c in args.configs]
     cfgs, specs = [c for c, _ in loaded], [s for _, s in loaded]
+    # The overrides apply to both configs: a gain override must name one of the two controllers.
+    check_running_gains([parse_override(o)[0] for o in args.overrides or ()], tuple(s.controller for s in specs))
     if specs[0].controller == specs[1].controller:
         raise UsageError(f"compare: both configs tune the {specs[0].controller} controller; they would share {out / specs[0].controller}")
     if specs[0].budget() != specs[1].budget():

@@ -24,7 +24,7 @@
     mode = "reverse"               # reverse | forward (jax.jacfwd)
     divergence_loss = 1.0          # loss of a diverged scenario (constant: no gradient)
     [tune.bounds]
-    Kp = [200.0, 10000.0]          # optional per gain; default [initial / 10, initial x 10]
+    Kp = [200.0, 10000.0]          # optional per gain; default the controller's tune_bounds, else [initial / 10, initial x 10]
     [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
     memory_size = 10               # >= 1: curvature pairs kept
     max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
@@ -140,7 +140,8 @@ def _num(x: Any) -> bool:
 
 
 def validate_tune_table(table: Mapping[str, Any]) -> None:
-    """Structural checks that need no other table (run by load_config)."""
+    """Structural checks that need no other table (run by parse_tune, in fatjax-tune's entry
+    point before any compilation; load_config keeps [tune] raw)."""
     for key in table:
         if key not in _DEFAULTS:
             raise ConfigError(f"tune.{key}: unknown key{suggest(key, _DEFAULTS)}")
@@ -241,8 +242,8 @@ def parse_tune(cfg: Config) -> TuneSpec:
     for g in gains:
         init = cfg[kind][g]
         init_vals = init if isinstance(init, list) else [init]
-        if g in bounds_raw:
-            b = bounds_raw[g]
+        if g in bounds_raw or g in spec.tune_bounds:
+            b = bounds_raw[g] if g in bounds_raw else list(spec.tune_bounds[g])
             if not (isinstance(b, list) and len(b) == 2 and all(_num(x) for x in b)):
                 raise ConfigError(f"tune.bounds.{g}: expected [low, high], got {b!r}")
             lo, hi = float(b[0]), float(b[1])

@@ -10,9 +10,9 @@ from pathlib import Path
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reproduce",
-        help="run the paper's 8 cases (2 controllers x 4 scenarios) and report them beside the paper's numbers",
-        description="Run circle, circle_payload, square, square_payload under the proposed and the standard controller; "
-        "write DIR/report.md, DIR/report.json and the figures.",
+        help="run the paper's 4 scenarios under every registered controller and report them beside the paper's numbers",
+        description="Run circle, circle_payload, square, square_payload under the proposed, the standard and every other "
+        "registered controller (the baselines, an extra column); write DIR/report.md, DIR/report.json and the figures.",
     )
     p.add_argument("--out", default="out/reproduce", help="output directory (default out/reproduce)")
     p.add_argument("--configs", type=Path, default=None, help="directory holding circle.toml, circle_payload.toml, square.toml, square_payload.toml (default: ./configs, else the repository's)")

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from fatjax.io import check_output_dir
     from fatjax.sweep import format_summary, output_names, run_sweep, summary, sweep_spec, write_outputs
 
-    _init_distributed(args)  # before anything touches a JAX backend (load_config does)
+    _init_distributed(args)  # before anything touches a JAX backend
     cfg = load_config(args.config, args.overrides, running=())
     spec = sweep_spec(cfg, args.samples, args.seed, args.chunk)
     check_running_gains([parse_override(o)[0] for o in args.overrides or ()], spec.controllers)  # the sweep runs these

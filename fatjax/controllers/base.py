@@ -102,7 +102,8 @@ class ControllerSpec:
         vary it); "basis_terms", if present, sizes the Fourier basis z of Reference (otherwise
         z is empty, shape (0,)).
     tunable: the gains `fatjax-tune` may tune (positive entries, tuned in log space);
-        default_tuned: those tuned when [tune] gains is not set.
+        default_tuned: those tuned when [tune] gains is not set; tune_bounds: {gain: (low,
+        high)} defaults for [tune.bounds] (a gain without one: initial / 10 to initial x 10).
     modes(cfg) -> [(1/s, what)]: estimates of the controller's fastest closed-loop modes; the
         step-size check takes the largest of these and the plant's.
     dt_max_share: the graded grid's default largest step as a share of the integrator's
@@ -122,6 +123,7 @@ class ControllerSpec:
     options: tuple[str, ...] = ()
     tunable: tuple[str, ...] = ()
     default_tuned: tuple[str, ...] = ()
+    tune_bounds: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
     modes: Callable[[Any], list[tuple[float, str]]] | None = None
     dt_max_share: float = 0.5
     linear_form: Callable[[int, Mapping[str, Any]], LinearForm] | None = None

@@ -13,6 +13,7 @@ loads no JAX.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from fatjax.schema import ConfigError, suggest
@@ -25,6 +26,32 @@ REGISTRY: dict[str, str] = {
     "standard": "fatjax.controllers.standard",  # Huang and Chien's FAT adaptive impedance controller
     "nominal": "fatjax.controllers.nominal",  # non-adaptive baseline: nominal computed torque + P current loop
 }
+
+
+# What other layers derive from the registry and cache (config.schema, batch.batchable): they
+# subscribe here, so registering a controller at run time rebuilds them.
+_LISTENERS: list[Callable[[], None]] = []
+
+
+def on_change(listener: Callable[[], None]) -> Callable[[], None]:
+    """Call `listener` whenever a controller is registered or removed at run time."""
+    _LISTENERS.append(listener)
+    return listener
+
+
+def register(name: str, module: str) -> None:
+    """Register controller `name`, defined by the importable `module` (its SPEC), at run time
+    (the registry line above does the same for the shipped ones)."""
+    REGISTRY[name] = module
+    for listener in _LISTENERS:
+        listener()
+
+
+def unregister(name: str) -> None:
+    """Remove a controller registered at run time."""
+    REGISTRY.pop(name, None)
+    for listener in _LISTENERS:
+        listener()
 
 
 def names() -> tuple[str, ...]:
