@@ -78,13 +78,13 @@ def test_gain_gradients_match_central_differences(short_cfg):
 
 
 @pytest.mark.slow
-def test_jit_equals_eager_and_vmap_equals_loop():
+def test_vmap_equals_loop():
+    """A batch over payload masses equals the loop of single rollouts (the nominal controller
+    runs the straightforward formulation; jit against eager is tests/test_rollout.py's)."""
     params, static = _case(**{"simulation.duration": 0.02})
-    short = static.truncated(8)  # eager is slow: a few steps carry the check
-    with jax.disable_jit():
-        e = rollout(params, short).final_state
-    np.testing.assert_allclose(rollout(params, short).final_state, e, rtol=1e-12, atol=1e-15)
     masses = jnp.array([0.0, 1.0, 3.0])
-    batched = jax.vmap(lambda m: rollout(replace(params, {"payload.mass": m, "payload.t_on": 0.005}), static).metrics.mse_task)(masses)
-    loop = [rollout(replace(params, {"payload.mass": m, "payload.t_on": 0.005}), static).metrics.mse_task for m in masses]
-    np.testing.assert_allclose(batched, loop, rtol=1e-12)
+
+    def one(m):
+        return rollout(replace(params, {"payload.mass": m, "payload.t_on": 0.005}), static).metrics.mse_task
+
+    np.testing.assert_allclose(jax.vmap(one)(masses), [one(m) for m in masses], rtol=1e-12)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from fatjax import build, replace, rollout
+from fatjax.controllers import registry
 
 
 def _metrics_close(a, b, rtol):
@@ -15,7 +16,7 @@ def _metrics_close(a, b, rtol):
 def test_jit_equals_eager(short_cfg):
     # A few graded steps (eager mode runs every op of every step one at a time).
     cfg = short_cfg(**{"simulation.duration": 0.002, "simulation.dt_min": 5e-5, "simulation.growth": 1.5, "simulation.dt_max": 4e-4})
-    for kind in ("proposed", "standard"):
+    for kind in registry.names():
         params, static = build(cfg.with_values({"controller.kind": kind}), save_every=0)
         jitted = rollout(params, static)
         with jax.disable_jit():
