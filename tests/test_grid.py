@@ -99,9 +99,10 @@ SHIPPED = [
 ]
 
 
-# Converged enough for a 1e-4 bound and cheaper than FINE: graded dt_max 2.5e-4 is already
+# Converged enough for a 1e-4 bound and cheaper than FINE (dt_max 1e-4: a 2.5x finer flat part than the
+# defaults, about 40x smaller errors at fourth order): graded dt_max 2.5e-4 is already
 # within 1e-6 on the circle (`fatjax convergence configs/circle_payload.toml`).
-REFERENCE = {"simulation.grid": "graded", "simulation.dt_max": 5e-5, "simulation.growth": 1.03, "simulation.dt_min": 3e-7}
+REFERENCE = {"simulation.grid": "graded", "simulation.dt_max": 1e-4, "simulation.growth": 1.03, "simulation.dt_min": 3e-7}
 
 
 @pytest.mark.slow

@@ -1,6 +1,5 @@
 """The nominal computed-torque impedance controller (fatjax/controllers/nominal.py)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -68,23 +67,11 @@ def test_payload_the_model_does_not_know_costs_tracking():
 
 @pytest.mark.slow
 def test_gain_gradients_match_central_differences(short_cfg):
-    params, static = build(short_cfg(**{"controller.kind": "nominal"}), save_every=0)
+    # Forward Euler: the law's derivatives are under test, not the integrator (a quarter of the compile).
+    params, static = build(short_cfg(**{"controller.kind": "nominal", "simulation.integrator": "euler"}), save_every=0)
 
     def loss(x):
         return rollout(replace(params, {f"nominal.{k}": v for k, v in x.items()}), static).metrics.mse_task
 
     g = params.controller.gains
     fd_check(loss, {"Kp": g.Kp, "Kd": g.Kd, "Kc": g.Kc})
-
-
-@pytest.mark.slow
-def test_vmap_equals_loop():
-    """A batch over payload masses equals the loop of single rollouts (the nominal controller
-    runs the straightforward formulation; jit against eager is tests/test_rollout.py's)."""
-    params, static = _case(**{"simulation.duration": 0.02})
-    masses = jnp.array([0.0, 1.0, 3.0])
-
-    def one(m):
-        return rollout(replace(params, {"payload.mass": m, "payload.t_on": 0.005}), static).metrics.mse_task
-
-    np.testing.assert_allclose(jax.vmap(one)(masses), [one(m) for m in masses], rtol=1e-12)

@@ -18,6 +18,7 @@ def test_jit_equals_eager(short_cfg):
     cfg = short_cfg(**{"simulation.duration": 0.002, "simulation.dt_min": 5e-5, "simulation.growth": 1.5, "simulation.dt_max": 4e-4})
     for kind in registry.names():
         params, static = build(cfg.with_values({"controller.kind": kind}), save_every=0)
+        static = static.truncated(2)  # two steps carry the check; eager dispatches every op one by one
         jitted = rollout(params, static)
         with jax.disable_jit():
             eager = rollout(params, static)  # the jitted function, run op by op
@@ -48,7 +49,9 @@ def test_recording_does_not_change_the_result(short_cfg):
 
 @pytest.mark.slow
 def test_divergence_is_flagged_without_nan(short_cfg):
-    params, static = build(short_cfg(**{"simulation.duration": 0.05}), save_every=10)
+    # Forward Euler: the same divergence guard as RK4 (one rollout code path), a quarter of the
+    # reverse-mode compile of the gradient below.
+    params, static = build(short_cfg(**{"simulation.duration": 0.05, "simulation.integrator": "euler"}), save_every=10)
     # A negative current-loop gain makes (Kc + R)/L < 0: the currents grow at ~ 2e4 1/s.
     bad = replace(params, {"proposed.Kc": [-600.0, -600.0]})
     res = rollout(bad, static)

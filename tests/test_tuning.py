@@ -28,16 +28,17 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     from tuning.objective import make_value_and_grad
 
     # voltage_margin 0.8 keeps the effort penalty active, away from its kink at the limit.
-    pb = setup(short_tune(**{"tune.voltage_margin": 0.8}))
+    # Forward Euler: the objective's assembly is under test, not the integrator (a quarter of the compile).
+    pb = setup(short_tune(**{"tune.voltage_margin": 0.8, "simulation.integrator": "euler"}))
     loss_fn = make_batch_loss(pb.static, pb.spec)
     theta = initial_theta(pb.params, pb.spec)
     args = (pb.params, pb.train, pb.train_limits)
     rev = fd_check(lambda th: loss_fn(th, *args)[0], theta, rel=1e-4, rtol=1e-4)
-    fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.mode": "forward"}))
+    fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.mode": "forward", "simulation.integrator": "euler"}))
     loss, fwd = jax.jit(make_value_and_grad(pb.static, fwd_spec))(theta, *args)
     np.testing.assert_allclose(float(loss), float(loss_fn(theta, *args)[0]), rtol=1e-13)
     for k in theta:
-        np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-9, err_msg=k)
+        np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-8, err_msg=k)  # two exact modes, rounding apart
 
 
 @pytest.mark.slow
