@@ -130,7 +130,7 @@ def test_bad_csv_columns(tmp_path, capsys, header, message):
 
 
 IDENTIFY_CASES = {
-    "unknown key": ('fit = ["robot.link_mass"]', "identify.fit: 'robot.link_mass' is not a config key (did you mean 'robot.link_masses'?)"),
+    "unknown key": ('fit = ["robot.link_mass"]', "identify.fit: 'robot.link_mass' is not a config key; did you mean 'robot.link_masses'?"),
     "static key": ('fit = ["proposed.basis_terms"]', "'proposed.basis_terms' is static"),
     "gain": ('fit = ["proposed.Kp"]', "'proposed.Kp' is not a plant constant"),
     "switch time": ('fit = ["payload.t_on"]', "'payload.t_on' is a switching time"),
@@ -139,7 +139,7 @@ IDENTIFY_CASES = {
                "identify.bounds.motor.resistance: [1.5, 3] does not contain the initial value 1 of motor.resistance[0]"),
     "initial outside": ('fit = ["wall.stiffness"]\n[identify.initial]\n"wall.stiffness" = 1e6', "does not contain the initial value 1e+06"),
     "channel": ('fit = ["wall.stiffness"]\nchannels = ["q", "voltage"]', "voltage is the replay's input"),
-    "table key": ('fit = ["wall.stiffness"]\nwindows = 0.1', "identify.windows: unknown key (did you mean 'window'?)"),
+    "table key": ('fit = ["wall.stiffness"]\nwindows = 0.1', "identify.windows: unknown key; did you mean 'window'?"),
     "noise length": ('fit = ["wall.stiffness"]\n[identify.noise]\nq = [1e-3, 1e-3, 1e-3]', "identify.noise.q: expected 2 values"),
     "short window": ('fit = ["wall.stiffness"]\nwindow = 0.002', "identify.window: window 0"),
 }
@@ -350,7 +350,9 @@ def test_calibrate_command_reports_coverage(record, tmp_path, capsys):
     assert "coverage" in capsys.readouterr().out
     result = json.loads((out / "calibrate.json").read_text())
     truth = np.array(list(result["truth"].values()))
-    assert 0.0 <= result["coverage_2se"] <= 1.0 and len(result["rows"]) == 3
+    assert len(result["rows"]) == 3
+    inside = [abs(f - t) <= 2.0 * e for row in result["rows"] for f, t, e in zip(row["fitted"], truth, row["se"], strict=True)]
+    assert result["coverage_2se"] == pytest.approx(np.mean(inside), abs=1e-12)  # the printed coverage is the count
     for row in result["rows"]:
         assert all(row["identified"])
         assert np.all(np.abs(np.array(row["fitted"]) - truth) <= 4.0 * np.array(row["se"])), row

@@ -52,6 +52,24 @@ def _pos_int(text: str) -> int:
     return v
 
 
+def _pos_float(text: str) -> float:
+    v = _nonneg_float(text)
+    if v <= 0:  # calibration states the noise as the fit's weights: zero would weigh a channel infinitely
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def _check_windows(cfg, spec, t: np.ndarray) -> None:
+    """The windows a record at instants t (s) would be cut into, checked before any simulation
+    (cut_windows' ConfigError: too few samples, a window longer than the record)."""
+    from fatjax.identify.data import Record
+    from fatjax.identify.replay import cut_windows
+
+    zeros = np.zeros((t.size, cfg.n_links))
+    cut_windows(Record(t, {c: zeros for c in ("q", "qd", "current", "voltage", "force")}, cfg.source),
+                spec.channels, dict(spec.noise), spec.window, cfg.n_links)
+
+
 def _nonneg_float(text: str) -> float:
     try:
         v = float(text)
@@ -67,7 +85,7 @@ def _calibrate_parser() -> argparse.ArgumentParser:
                 "print the recovery errors and the coverage of the 2-sigma intervals.")
     _common(p)
     p.add_argument("--seeds", type=_pos_int, default=50, help="noise seeds (default 50)")
-    p.add_argument("--noise", type=_nonneg_float, default=0.01, help="noise 1-sigma as a fraction of each channel's RMS (default 0.01)")
+    p.add_argument("--noise", type=_pos_float, default=0.01, help="noise 1-sigma as a fraction of each channel's RMS (default 0.01; > 0)")
     p.add_argument("--offset", type=_nonneg_float, default=0.3, help="initial guesses this fraction off the truth, alternating +/- (default 0.3)")
     p.set_defaults(func=run_calibrate)
     return p
@@ -165,6 +183,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
     initial = _offsets(truth, args.offset)
     _check_bounds(spec, initial)
     spec = spec.with_initial(initial)
+    from fatjax.config import time_grid
+
+    grid, every = time_grid(cfg), cfg["simulation"]["save_every"]
+    _check_windows(cfg, spec, np.asarray(grid.times(np.arange(0, grid.n_steps - grid.n_steps % every, every)), float))
     _say(f"{PROG} calibrate: simulating {cfg.source} ({cfg['simulation']['duration']:g} s) for the record")
     traj = simulate(cfg).trajectory
     names = ("q", "qd", "current", "voltage", "force")
@@ -237,6 +259,8 @@ def run_independent(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out, "--out", (*OUTPUT_FILES, "independent.npz"))
     cfg, spec = _load(args.config, args.overrides)
     truth = spec.config_values
+    duration = cfg["simulation"]["duration"]
+    _check_windows(cfg, spec, np.arange(int(np.floor(duration * args.rate + 1e-9))) / args.rate)  # independent_record's instants
     _say(f"{PROG} independent: numpy reference + scipy solve_ivp (DOP853), {cfg['simulation']['duration']:g} s at {args.rate:g} Hz")
     arrays = independent_record(cfg, rate=args.rate)
     rec = Record(arrays["t"], {k: v for k, v in arrays.items() if k != "t"}, "independent")

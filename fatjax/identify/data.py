@@ -101,6 +101,8 @@ def _read_npz(p: Path, source: str, n: int):
         raise ConfigError(f"--data: {source!r}: not a readable .npz file ({err})") from None
     t = arrays.get("t")
     if t is not None:
+        if t.dtype.kind not in "biuf":
+            raise ConfigError(f"{source}: t holds {t.dtype} values; expected numbers (s)")
         t = np.asarray(t, float)
         if t.ndim != 1:
             raise ConfigError(f"{source}: t has shape {t.shape}; expected (N,)")

@@ -152,6 +152,18 @@ def _schur(nb: Normal, free: bool, lam: float) -> tuple[np.ndarray, np.ndarray |
     return a - np.einsum("wpm,wmk,wqk->pq", nb.c, binv, nb.c), binv
 
 
+def _gradient_small(nb: Normal, free: bool, cost: float, tol: float = 1e-4) -> bool:
+    """Whether the cost's gradient J^T r vanishes at this point, scale-free: every column's
+    cosine with the residual, |J_i . r| / (|J_i| |r|), is below tol (a numerical minimum)."""
+    r_norm = np.sqrt(max(2.0 * cost, 1e-300))
+    cos_z = np.abs(nb.gz) / (np.sqrt(np.maximum(np.diag(nb.a), 1e-300)) * r_norm)
+    worst = float(np.max(cos_z, initial=0.0))
+    if free:
+        diag_b = np.maximum(np.einsum("wmm->wm", nb.b), 1e-300)
+        worst = max(worst, float(np.max(np.abs(nb.gx) / (np.sqrt(diag_b) * r_norm), initial=0.0)))
+    return worst < tol
+
+
 def lm_step(nb: Normal, free: bool, lam: float, states_only: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """The damped Gauss-Newton step (dz (P,), dX (W, m)) and its predicted cost decrease.
     states_only: move the window states alone (dz = 0)."""
@@ -240,7 +252,9 @@ def levenberg_marquardt(
                 break
             lam, nu = lam * nu, nu * 2.0
         if not accepted:
-            converged = True  # no direction lowers the cost: a (numerical) minimum
+            # No damped step lowers the cost: a minimum if the gradient vanishes there,
+            # otherwise the fit is stuck (reported as not converged).
+            converged = bool(_gradient_small(nb, free, cost))
             break
         step = float(np.max(np.abs(dx if states_only else dz), initial=0.0))
         rel = (cost - cost_new) / max(cost, 1e-300)
@@ -278,8 +292,8 @@ class Uncertainty(NamedTuple):
 
 
 COMBINATION_WEIGHT = 0.1
-"""A parameter belongs to an unidentified combination if its entry in the singular vector is
-at least this large (entries are of unit vectors)."""
+"""A parameter belongs to the unidentified combinations if its share of their subspace (the
+norm of its row over the subspace's orthonormal basis) is at least this large."""
 
 
 def uncertainty(res: FitResult, spec: IdentifySpec, free: bool, n_windows: int, n_state: int) -> Uncertainty:
@@ -294,9 +308,10 @@ def uncertainty(res: FitResult, spec: IdentifySpec, free: bool, n_windows: int, 
     evals, vecs = np.clip(evals[order], 0.0, None), vecs[:, order]
     sv = np.sqrt(evals)
     unident = [i for i in range(len(sv)) if sv[i] <= spec.sv_threshold * sv[0]]
-    identified = np.ones(len(sv), bool)
-    for i in unident:
-        identified &= np.abs(vecs[:, i]) < COMBINATION_WEIGHT
+    # A parameter's share of the unidentified subspace: the norm of its row over that subspace's
+    # basis, which does not depend on the basis eigh happens to return when singular values repeat.
+    share = np.linalg.norm(vecs[:, unident], axis=1) if unident else np.zeros(len(sv))
+    identified = share < COMBINATION_WEIGHT
     dof = res.n_residuals - len(sv) - (n_windows * n_state if free else 0)
     s2 = 2.0 * res.cost / max(dof, 1)
     keep = [i for i in range(len(sv)) if i not in unident]

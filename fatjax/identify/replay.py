@@ -60,6 +60,8 @@ def cut_windows(rec: Record, channels: tuple[str, ...], noise: dict[str, np.ndar
     """Cut a validated record into padded windows; ConfigError if a window holds too few samples."""
     t = rec.t
     span = t[-1] - t[0]
+    if window > span * (1.0 + 1e-9):
+        raise ConfigError(f"identify.window: {window:g} s is longer than the record {rec.source} ({span:.6g} s)")
     n_win = max(1, int(math.floor(span / window + 0.5)))  # a tail under half a window is dropped
     if span / window < 0.5:
         n_win = 1

@@ -130,11 +130,19 @@ def write_outputs(cfg: Config, ident: Identification, out: Path, data_source: st
     s["config"], s["data"] = cfg.source, data_source
     if extra:
         s.update(extra)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "fitted.toml", fitted_toml(cfg, ident, data_source))
-    atomic_write_text(out / "report.json", json.dumps(json_safe(s), indent=2) + "\n")
-    atomic_write_text(out / "report.md", report_markdown(s, data_source, cfg.source))
+    # Everything is rendered before the first file is written, so a failure leaves no mix of new
+    # and old outputs; each file is then written atomically.
+    texts = {
+        "fitted.toml": fitted_toml(cfg, ident, data_source),
+        "report.json": json.dumps(json_safe(s), indent=2) + "\n",
+        "report.md": report_markdown(s, data_source, cfg.source),
+    }
     fig = residual_figure(ident, t)
-    atomic_savefig(fig, out / "residuals.png", dpi=110)
-    plt.close(fig)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        for name, text in texts.items():
+            atomic_write_text(out / name, text)
+        atomic_savefig(fig, out / "residuals.png", dpi=110)
+    finally:
+        plt.close(fig)
     return s

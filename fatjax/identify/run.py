@@ -61,6 +61,13 @@ def make_problem(cfg: Config, spec: IdentifySpec, rec: Record) -> Problem:
     """Windows and arrays of a fit (ConfigError for a window too short for the record)."""
     n = cfg.n_links
     win = cut_windows(rec, spec.channels, dict(spec.noise), spec.window, n)
+    if not spec.free_initial:
+        # Each window starts from the measured state, so the state channels' first residual is
+        # exactly zero: weight 0 there, so it is not counted as data in the degrees of freedom.
+        first = np.array([c in STATE_CHANNELS for c, _ in channel_columns(spec.channels, n)])
+        weight = win.weight.copy()
+        weight[:, 0, first] = 0.0
+        win = win._replace(weight=weight)
     params, _ = build(cfg)
     st = Structure(spec.entries, spec.channels, substeps_for(win, spec.max_step), spec.free_initial, spec.voltage)
     return Problem(spec, win, st, make_data(params, spec, win), n)

@@ -19,7 +19,6 @@ whose message is one line naming the key (`identify.bounds.motor.resistance: ...
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from fatjax.config import SCHEMA, Config, ConfigError
+from fatjax.schema import suggest
 
 PLANT_TABLES = ("robot", "motor", "wall", "payload")
 OWNED = ("identify", "tune", "sweep")  # tables of the layers above config, not config keys
@@ -89,11 +89,6 @@ class IdentifySpec:
         return dataclasses.replace(self, noise={k: np.asarray(v, float) for k, v in noise.items()})
 
 
-def _suggest(name: str, options: Any) -> str:
-    close = difflib.get_close_matches(str(name), list(options), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def _plant_keys() -> list[str]:
     return [f"{t}.{k}" for t in PLANT_TABLES for k, f in SCHEMA[t].items() if f.kind in ("float", "vec")]
 
@@ -111,7 +106,7 @@ def check_fit_key(cfg: Config, key: Any) -> str:
     table, _, field = key.partition(".")
     known = {f"{t}.{k}" for t, body in cfg.tables.items() if t not in OWNED for k in body}
     if key not in known:
-        raise ConfigError(f"{where}: {key!r} is not a config key{_suggest(key, sorted(known))}")
+        raise ConfigError(f"{where}: {key!r} is not a config key{suggest(key, sorted(known))}")
     if table not in PLANT_TABLES:
         value = cfg.get(key)
         numeric = isinstance(value, float) or (
@@ -157,13 +152,14 @@ def parse_identify(cfg: Config) -> IdentifySpec:
         raise ConfigError(f"[identify]: {cfg.source} has no [identify] table (see docs/identification.md)")
     for k in raw:
         if k not in KEYS:
-            raise ConfigError(f"identify.{k}: unknown key{_suggest(k, KEYS)}")
+            raise ConfigError(f"identify.{k}: unknown key{suggest(k, KEYS)}")
     fit = raw.get("fit")
     if not isinstance(fit, list) or not fit:
         raise ConfigError(f"identify.fit: expected a non-empty list of plant keys, got {fit!r}")
     keys = tuple(check_fit_key(cfg, k) for k in fit)
     if len(set(keys)) != len(keys):
-        raise ConfigError("identify.fit: names a key twice")
+        twice = next(k for k in keys if keys.count(k) > 1)
+        raise ConfigError(f"identify.fit: names {twice!r} twice")
     n = cfg.n_links
 
     entries: list[tuple[str, int | None]] = []
@@ -187,7 +183,7 @@ def parse_identify(cfg: Config) -> IdentifySpec:
         for k in t:
             if k not in keys:
                 why = "is not in identify.fit" if k in _plant_keys() else "is not a fitted key"
-                raise ConfigError(f"identify.{table}.{k}: {why}{_suggest(k, keys)}")
+                raise ConfigError(f"identify.{table}.{k}: {why}{suggest(k, keys)}")
         parts = []
         for key in keys:
             if key in t:
@@ -214,7 +210,7 @@ def parse_identify(cfg: Config) -> IdentifySpec:
     bounds_t = _table(raw, "bounds")
     for k in bounds_t:
         if k not in keys:
-            raise ConfigError(f"identify.bounds.{k}: is not in identify.fit{_suggest(k, keys)}")
+            raise ConfigError(f"identify.bounds.{k}: is not in identify.fit{suggest(k, keys)}")
     lower, upper = [], []
     for key in keys:
         if key in bounds_t:
@@ -242,14 +238,15 @@ def parse_identify(cfg: Config) -> IdentifySpec:
         raise ConfigError(f"identify.channels: expected a non-empty list of {', '.join(CHANNELS)}, got {channels!r}")
     for c in channels:
         if c not in CHANNELS:
-            hint = " (voltage is the replay's input, not a matched channel)" if c == "voltage" else _suggest(c, CHANNELS)
+            hint = " (voltage is the replay's input, not a matched channel)" if c == "voltage" else suggest(c, CHANNELS)
             raise ConfigError(f"identify.channels: unknown channel {c!r}{hint}")
     if len(set(channels)) != len(channels):
-        raise ConfigError("identify.channels: names a channel twice")
+        twice = next(c for c in channels if channels.count(c) > 1)
+        raise ConfigError(f"identify.channels: names {twice!r} twice")
     noise_t = _table(raw, "noise")
     for k in noise_t:
         if k not in channels:
-            raise ConfigError(f"identify.noise.{k}: not a matched channel (identify.channels = {channels}){_suggest(k, channels)}")
+            raise ConfigError(f"identify.noise.{k}: not a matched channel (identify.channels = {channels}){suggest(k, channels)}")
     noise = {}
     for c in channels:
         width = 1 if c == "force" else n
