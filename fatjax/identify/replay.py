@@ -29,6 +29,7 @@ from fatjax import plant as plant_mod
 from fatjax.config import ConfigError
 from fatjax.identify.data import Record
 from fatjax.identify.spec import MIN_WINDOW_SAMPLES
+from fatjax.integrator import rk4
 from fatjax.plant import PlantParams, PlantState
 
 
@@ -149,15 +150,12 @@ def replay_window(
                 a = (s + frac) / substeps
                 return ua + (ub - ua) * a
 
-            ts = t + s * hs
-            on = plant_mod.payload_on(p.payload, ts, hs)
-            x = split(y)
-            k1 = _field(p, x, volt(0.0), on)
-            k2 = _field(p, jax.tree_util.tree_map(lambda a, b: a + 0.5 * hs * b, x, k1), volt(0.5), on)
-            k3 = _field(p, jax.tree_util.tree_map(lambda a, b: a + 0.5 * hs * b, x, k2), volt(0.5), on)
-            k4 = _field(p, jax.tree_util.tree_map(lambda a, b: a + hs * b, x, k3), volt(1.0), on)
-            incr = jax.tree_util.tree_map(lambda a, b, c, d: (a + 2.0 * b + 2.0 * c + d) * (hs / 6.0), k1, k2, k3, k4)
-            y = y + jnp.concatenate(incr)
+            on = plant_mod.payload_on(p.payload, t + s * hs, hs)
+
+            def field(v: Array, volts: Array, on: Array = on) -> tuple[Array, None]:
+                return jnp.concatenate(_field(p, split(v), volts, on)), None
+
+            y = rk4(field, y, (volt(0.0), volt(0.5), volt(1.0)), hs)[0]  # the rollout's RK4 step
         return (y, t + hk), outputs(p, split(y), channels)
 
     _, rest = jax.lax.scan(interval, (x0, t0), (h, u[:-1], u[1:]))
