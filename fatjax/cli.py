@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 from fatjax.config import ConfigError
 from fatjax.interrupt import entry_point, interrupted
@@ -45,6 +45,19 @@ def run_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int
         return 2
     except KeyboardInterrupt:  # from a real command line: one line, then os._exit(130) (fatjax.interrupt)
         return interrupted(parser.prog)
+
+
+def run_with_subcommands(
+    argv: Sequence[str] | None,
+    default: Callable[[], argparse.ArgumentParser],
+    subcommands: Mapping[str, Callable[[], argparse.ArgumentParser]],
+) -> int:
+    """run_main for a command whose first word may name a subcommand with a parser of its own
+    (`fatjax-tune race ...`, `fatjax-identify calibrate ...`); otherwise `default`'s parser."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] and argv[0] in subcommands:
+        return run_main(subcommands[argv[0]](), argv[1:])
+    return run_main(default(), argv)
 
 
 @entry_point("fatjax")

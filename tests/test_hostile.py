@@ -307,6 +307,6 @@ def test_tune_interrupt_uses_the_same_exit(monkeypatch, capsys):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(tuning.cli, "run_main", interrupted)  # outside run_main's own handler
+    monkeypatch.setattr(tuning.cli, "run_with_subcommands", interrupted)  # outside run_main's own handler
     assert tuning.cli.main(["configs/tune_proposed.toml"]) == 130
     assert capsys.readouterr().err == "fatjax-tune: interrupted\n"

@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from fatjax.cli import Parser, UsageError, run_main
+from fatjax.cli import Parser, UsageError, run_with_subcommands
 from fatjax.config import ConfigError, check_running_gains, load_config, parse_override
 from fatjax.interrupt import entry_point
 from fatjax.simulate import json_safe
@@ -199,11 +199,7 @@ def compare_markdown(reports: list[dict]) -> str:
 
 @entry_point("fatjax-tune")
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    sub = {"compare": _compare_parser, "race": _race_parser}
-    if argv[:1] and argv[0] in sub:
-        return run_main(sub[argv[0]](), argv[1:])
-    return run_main(_tune_parser(), argv)
+    return run_with_subcommands(argv, _tune_parser, {"compare": _compare_parser, "race": _race_parser})
 
 
 if __name__ == "__main__":

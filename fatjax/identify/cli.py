@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from fatjax.cli import Parser, UsageError, run_main
+from fatjax.cli import Parser, UsageError, run_with_subcommands
 from fatjax.config import ConfigError, load_config
 from fatjax.interrupt import entry_point
 
@@ -289,11 +288,7 @@ def run_independent(args: argparse.Namespace) -> int:
 
 @entry_point(PROG)
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    sub = {"calibrate": _calibrate_parser, "independent": _independent_parser}
-    if argv[:1] and argv[0] in sub:
-        return run_main(sub[argv[0]](), argv[1:])
-    return run_main(_fit_parser(), argv)
+    return run_with_subcommands(argv, _fit_parser, {"calibrate": _calibrate_parser, "independent": _independent_parser})
 
 
 if __name__ == "__main__":
