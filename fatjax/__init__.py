@@ -7,31 +7,51 @@ electrically driven robot arms (Izadbakhsh, Kheirkhahan, Khorashadizadeh, Roboti
     params = fatjax.replace(params, {"proposed.Kp": [900.0, 900.0]})   # by config key names
     out = fatjax.rollout(params, static)       # the pure, jit/vmap/grad-able core
 
-The names below load on first use, so `import fatjax.config` (pure Python) imports no JAX.
-`fatjax.rollout` and `fatjax.simulate` are the functions, not their modules (as in earlier
-versions): reach the modules with `from fatjax.rollout import ...` or sys.modules.
+The package is laid out in layers, each a folder that imports only the ones before it:
+util, physics, controllers, sim, config, runs, studies, then the command lines (cli, identify,
+and the top-level `tuning` package); docs/model.md states the equations.
+
+The public names are listed below, each with the module that defines it. They are imported on
+first use (PEP 562), so `import fatjax.config` validates configs without importing JAX; type
+checkers and IDEs read the same names from the TYPE_CHECKING block.
 """
 
+from __future__ import annotations
+
 import importlib
-import sys
-import types
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fatjax.config.load import Config as Config
+    from fatjax.config.load import build as build
+    from fatjax.config.load import load_config as load_config
+    from fatjax.runs.batch import replace as replace
+    from fatjax.runs.batch import simulate_batch as simulate_batch
+    from fatjax.runs.simulate import SimResult as SimResult
+    from fatjax.runs.simulate import simulate as simulate
+    from fatjax.sim.metrics import Metrics as Metrics
+    from fatjax.sim.rollout import Params as Params
+    from fatjax.sim.rollout import RolloutResult as RolloutResult
+    from fatjax.sim.rollout import Sample as Sample
+    from fatjax.sim.rollout import Static as Static
+    from fatjax.sim.rollout import rollout as rollout
+    from fatjax.util.schema import ConfigError as ConfigError
 
 _EXPORTS = {
-    "Config": "fatjax.config",
-    "ConfigError": "fatjax.schema",
-    "Metrics": "fatjax.metrics",
-    "Params": "fatjax.rollout",
-    "RolloutResult": "fatjax.rollout",
-    "Sample": "fatjax.rollout",
-    "SimResult": "fatjax.simulate",
-    "Static": "fatjax.rollout",
-    "build": "fatjax.config",
-    "load_config": "fatjax.config",
-    "replace": "fatjax.batch",
-    "rollout": "fatjax.rollout",
-    "simulate": "fatjax.simulate",
-    "simulate_batch": "fatjax.batch",
+    "Config": "fatjax.config.load",
+    "ConfigError": "fatjax.util.schema",
+    "Metrics": "fatjax.sim.metrics",
+    "Params": "fatjax.sim.rollout",
+    "RolloutResult": "fatjax.sim.rollout",
+    "Sample": "fatjax.sim.rollout",
+    "SimResult": "fatjax.runs.simulate",
+    "Static": "fatjax.sim.rollout",
+    "build": "fatjax.config.load",
+    "load_config": "fatjax.config.load",
+    "replace": "fatjax.runs.batch",
+    "rollout": "fatjax.sim.rollout",
+    "simulate": "fatjax.runs.simulate",
+    "simulate_batch": "fatjax.runs.batch",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -40,23 +60,11 @@ __version__ = "0.1.0"
 
 def __getattr__(name: str) -> Any:
     if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value  # later look-ups skip this function
+        return value
     raise AttributeError(f"module 'fatjax' has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_EXPORTS))
-
-
-class _Package(types.ModuleType):
-    """`rollout` and `simulate` name both a submodule and its main function. Importing the
-    submodule would bind the package attribute to the module; keep the function instead (as
-    the eager `from fatjax.rollout import rollout` of earlier versions did)."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in ("rollout", "simulate") and isinstance(value, types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

@@ -1,5 +1,5 @@
 """`python -m fatjax ...`: the same as the `fatjax` command."""
 
-from fatjax.cli import main
+from fatjax.cli.main import main
 
 raise SystemExit(main())

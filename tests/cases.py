@@ -2,9 +2,9 @@
 
 import jax.numpy as jnp
 
-from fatjax import arm
-from fatjax.arm import ArmParams
-from fatjax.config import load_config
+from fatjax.config.load import load_config
+from fatjax.physics import arm
+from fatjax.physics.arm import ArmParams
 
 # A short tuning job: 0.05 s horizon, 4 iterations on 2 + 2 scenarios.
 TUNE_SHORT = {

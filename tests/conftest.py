@@ -6,7 +6,7 @@ jax.config.update("jax_enable_x64", True)
 
 import pytest  # noqa: E402
 
-from fatjax.config import load_config  # noqa: E402
+from fatjax.config.load import load_config  # noqa: E402
 
 
 @pytest.fixture

@@ -3,9 +3,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fatjax import arm
-from fatjax.arm import ArmParams
-from fatjax.integrator import rk4
+from fatjax.physics import arm
+from fatjax.physics.arm import ArmParams
+from fatjax.sim.integrator import rk4
 
 
 def params(masses=(0.5, 0.7), gravity=9.81):

@@ -1,4 +1,4 @@
-"""Batched scenarios (fatjax.batch): vmap vs a loop, chunking, devices, divergence, model mismatch."""
+"""Batched scenarios (fatjax.runs.batch): vmap vs a loop, chunking, devices, divergence, model mismatch."""
 
 import json
 import os
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from fatjax import build, load_config, rollout, simulate_batch
-from fatjax.batch import batch_function, batchable, check_keys, chunk_size, replace
-from fatjax.config import ConfigError
-from fatjax.metrics import METRIC_NAMES
+from fatjax.config.load import ConfigError
+from fatjax.runs.batch import batch_function, batchable, check_keys, chunk_size, replace
+from fatjax.sim.metrics import METRIC_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 # 0.03 s; the payload is on from t = 0 and the walls at x <= 0.795 m touch from the start
@@ -128,7 +128,7 @@ def test_two_forced_host_devices_equal_one(tmp_path):
         import jax
         jax.config.update("jax_enable_x64", True)
         import numpy as np
-        import fatjax.batch as fb
+        import fatjax.runs.batch as fb
         from fatjax import load_config, simulate_batch
         assert len(jax.devices()) == 2, jax.devices()
         spans = []
@@ -223,7 +223,7 @@ def test_infeasible_scenarios_are_flagged_not_clipped():
     """An unreachable trajectory.start (which the inverse kinematics would clip), a start at a
     singular pose, link lengths whose arm cannot follow h_d, and payload.t_off before payload.t_on
     are flagged per scenario as infeasible, with NaN metrics, and the others are unchanged; nothing is silently clipped."""
-    from fatjax.batch import infeasible_scenarios
+    from fatjax.runs.batch import infeasible_scenarios
 
     scen = {
         "trajectory.start": [[0.8, 0.75], [3.0, 0.0], [0.8, 0.75], [0.8, 0.75], [1.5, 0.0]],
@@ -249,8 +249,8 @@ def test_chunk_is_capped_at_the_number_of_scenarios():
 
 
 def test_batch_memory_estimate_refuses_what_cannot_fit():
-    """fatjax.memory: a chunk or a batch beyond the machine's memory is a ConfigError naming the key to change."""
-    from fatjax.memory import check_batch, check_trajectory
+    """fatjax.runs.memory: a chunk or a batch beyond the machine's memory is a ConfigError naming the key to change."""
+    from fatjax.runs.memory import check_batch, check_trajectory
 
     cfg = _cfg()
     check_batch(cfg, 10**4, 4096, 3, available=10**9)  # fits

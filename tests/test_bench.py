@@ -1,4 +1,4 @@
-"""fatjax.bench: its ratio arithmetic and targets, its report and figure on a made-up result,
+"""fatjax.studies.bench: its ratio arithmetic and targets, its report and figure on a made-up result,
 and the command's bad input. The measurements themselves are timings and are not tested
 (the targets are reported by `fatjax bench`, not asserted)."""
 
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from fatjax.bench import TARGETS, figure, ratios, rel_errors, report, steal_fraction
+from fatjax.studies.bench import TARGETS, figure, ratios, rel_errors, report, steal_fraction
 
 
 def _point(method, family, wall, task, current, steps=1000):
@@ -75,7 +75,7 @@ def test_rel_errors():
 
 
 def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path, capsys):
-    from fatjax.cli import main
+    from fatjax.cli.main import main
 
     (tmp_path / "a_file").write_text("x")
     for target, words in ((tmp_path / "no" / "such" / "b.json", "does not exist"), (tmp_path, "is a directory"),
@@ -87,8 +87,8 @@ def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path, cap
 
 @pytest.mark.slow
 def test_python_dash_m_gives_the_one_line_error_too(tmp_path):
-    # `python -m fatjax.cli` runs cli.py as __main__; its errors must still be the one-line kind.
-    proc = subprocess.run([sys.executable, "-m", "fatjax.cli", "bench", "--json", str(tmp_path / "no" / "b.json")],
+    # `python -m fatjax.cli.main` runs cli.py as __main__; its errors must still be the one-line kind.
+    proc = subprocess.run([sys.executable, "-m", "fatjax.cli.main", "bench", "--json", str(tmp_path / "no" / "b.json")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
 

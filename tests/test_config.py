@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from fatjax.config import ConfigError, build, load_config, parse_override
+from fatjax.config.load import ConfigError, build, load_config, parse_override
 
 BAD = [
     ({"robot.link_lenghts": [0.75, 0.75]}, "robot.link_lenghts: unknown key; did you mean 'link_lengths'"),
@@ -83,7 +83,7 @@ def test_missing_file_and_bad_toml(tmp_path):
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(argv, needle):
-    proc = subprocess.run([sys.executable, "-m", "fatjax.cli", *argv], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-m", "fatjax.cli.main", *argv], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

@@ -1,8 +1,9 @@
-"""fatjax.config_reference: docs/config.md is generated from the schema and kept up to date."""
+"""fatjax.config.reference: docs/config.md is generated from the schema and kept up to date."""
 
 from pathlib import Path
 
-from fatjax import config, config_reference
+from fatjax.config import load as config
+from fatjax.config import reference as config_reference
 
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "config.md"
 
@@ -11,7 +12,7 @@ def test_docs_config_md_is_up_to_date():
     expected = config_reference.render()
     actual = PAGE.read_text(encoding="utf-8") if PAGE.exists() else ""
     assert actual == expected, (
-        f"docs/config.md is out of date with fatjax.config.schema(); regenerate it with `{config_reference.REGENERATE}`"
+        f"docs/config.md is out of date with fatjax.config.load.schema(); regenerate it with `{config_reference.REGENERATE}`"
     )
 
 

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from fatjax import load_config, simulate
-from fatjax.contact import WallParams, wall_force
-from fatjax.impedance import ImpedanceParams, steady_state
+from fatjax.physics.contact import WallParams, wall_force
+from fatjax.physics.impedance import ImpedanceParams, steady_state
 
 
 def test_wall_force_is_one_sided_spring():

@@ -2,7 +2,7 @@
 
 import pytest
 
-from fatjax.cli import main
+from fatjax.cli.main import main
 
 
 @pytest.mark.parametrize(

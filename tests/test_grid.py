@@ -1,4 +1,4 @@
-"""fatjax.grid: the static time grid, its closed forms, RK4's order on it, and the accuracy of
+"""fatjax.sim.grid: the static time grid, its closed forms, RK4's order on it, and the accuracy of
 the shipped configs' default grids against a converged run."""
 
 import jax
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from cases import passive_arm
 
-from fatjax.config import CONVERGED_GRID, ConfigError, build, load_config
-from fatjax.grid import TimeGrid
-from fatjax.integrator import rk4
-from fatjax.rollout import rollout
+from fatjax.config.load import CONVERGED_GRID, ConfigError, build, load_config
+from fatjax.sim.grid import TimeGrid
+from fatjax.sim.integrator import rk4
+from fatjax.sim.rollout import rollout
 
 GRADED = TimeGrid(duration=2.0, dt_max=1e-3, dt_min=1e-6, growth=1.05, anchors=(0.0, 0.8, 1.5))
 # A converged run: 40x finer in the flat parts, 10x finer at the anchors, half the growth rate.

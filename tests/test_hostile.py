@@ -3,7 +3,7 @@
 Each case asserts: exit status 2 (or a ConfigError for the Python API), exactly one line on
 stderr, no traceback, the offending key or option named, and nothing left behind in the
 case's scratch directory (no output file, no half-written temporary). Command-line cases run
-in-process (fatjax.cli.main(argv)); the `no_work` fixture makes every entry into a rollout,
+in-process (fatjax.cli.main.main(argv)); the `no_work` fixture makes every entry into a rollout,
 a batch, the reproduce cases, the scaling timings or the benchmark fail loudly, so a check
 that only fires after the run (work lost to a late check) fails its case.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fatjax.config import ConfigError, load_config
+from fatjax.config.load import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 CIRCLE = str(REPO / "configs" / "circle.toml")
@@ -39,9 +39,8 @@ def no_work(monkeypatch):
     def boom(*a, **k):
         raise WorkStarted("work started before the input was refused")
 
-    # importlib: the package re-exports functions named like these modules (fatjax.simulate, ...)
-    for module, name in (("simulate", "rollout"), ("batch", "batched_metrics"), ("sweep", "sample"), ("reproduce", "rollout"),
-                         ("scaling", "run_scaling"), ("bench", "run")):
+    for module, name in (("runs.simulate", "rollout"), ("runs.batch", "batched_metrics"), ("studies.sweep", "sample"),
+                         ("studies.reproduce", "rollout"), ("studies.scaling", "run_scaling"), ("studies.bench", "run")):
         monkeypatch.setattr(importlib.import_module(f"fatjax.{module}"), name, boom)
 
 
@@ -150,7 +149,7 @@ CLI_CASES = [
 
 @pytest.mark.parametrize("argv_of,key", [c[1:] for c in CLI_CASES], ids=[c[0] for c in CLI_CASES])
 def test_cli_refuses_hostile_input(argv_of, key, tmp_path, capsys, no_work):
-    from fatjax.cli import main
+    from fatjax.cli.main import main
 
     argv = argv_of(tmp_path)
     before = _tree(tmp_path)
@@ -186,14 +185,14 @@ def _cfg(**over):
 
 
 def _api_simulate_long(d):
-    from fatjax.simulate import simulate
+    from fatjax.runs.simulate import simulate
 
     simulate(load_config(CIRCLE, {"simulation.duration": 1e6}))
 
 
 def _api_batch(scen, chunk=None):
     def run(d):
-        from fatjax.batch import simulate_batch
+        from fatjax.runs.batch import simulate_batch
 
         simulate_batch(_cfg(), scen, chunk=chunk)
 
@@ -201,25 +200,25 @@ def _api_batch(scen, chunk=None):
 
 
 def _api_save_to_file(d):
-    from fatjax.simulate import SimResult
+    from fatjax.runs.simulate import SimResult
 
     SimResult({"mse_task": 1.0}, {"t": np.zeros(2)}, _cfg()).save(_file(d))
 
 
 def _api_reproduce_out_file(d):
-    from fatjax.reproduce import reproduce
+    from fatjax.studies.reproduce import reproduce
 
     reproduce(_file(d), stream=None)
 
 
 def _api_sweep_spec_three_entries(d):
-    from fatjax.sweep import sweep_spec
+    from fatjax.studies.sweep import sweep_spec
 
     sweep_spec(load_config(THREE_ENTRY(d)))
 
 
 def _api_write_outputs_to_file(d):
-    from fatjax.sweep import SweepResult, sweep_spec, write_outputs
+    from fatjax.studies.sweep import SweepResult, sweep_spec, write_outputs
 
     cfg = load_config(SWEEP, {"sweep.samples": 2})
     spec = sweep_spec(cfg)
@@ -300,7 +299,7 @@ def test_interrupt_during_compilation_exits_130_with_one_line(tmp_path):
 
 
 def test_tune_interrupt_uses_the_same_exit(monkeypatch, capsys):
-    """fatjax-tune's main goes through fatjax.interrupt too: Ctrl-C anywhere is one line and status 130
+    """fatjax-tune's main goes through fatjax.util.interrupt too: Ctrl-C anywhere is one line and status 130
     (in-process here; from a real command line it leaves through os._exit)."""
     import tuning.cli
 

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 import pytest
 
-from fatjax.config import ConfigError, load_config
+from fatjax.config.load import ConfigError, load_config
 from fatjax.identify.cli import main
 from fatjax.identify.data import Record, load_record, write_csv
 from fatjax.identify.spec import parse_identify
@@ -188,7 +188,7 @@ def test_graded_times_accepted_and_rate_checked(tmp_path):
 @pytest.fixture(scope="module")
 def record(tmp_path_factory):
     """The paper's circle for 0.5 s (contact from 0.33 s), recorded on the graded grid."""
-    from fatjax.simulate import simulate
+    from fatjax.runs.simulate import simulate
 
     tmp = tmp_path_factory.mktemp("identify")
     cfg_path = _config(tmp)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from cases import passive_arm
 
-from fatjax.integrator import euler, rk4
+from fatjax.sim.integrator import euler, rk4
 
 
 def _integrate(method, dt, t_end=1.0):

@@ -1,4 +1,4 @@
-"""fatjax.io: output paths checked before any work (no run lost to a late check); every output written atomically."""
+"""fatjax.util.io: output paths checked before any work (no run lost to a late check); every output written atomically."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import os
 import numpy as np
 import pytest
 
-from fatjax.config import ConfigError
-from fatjax.io import (
+from fatjax.config.load import ConfigError
+from fatjax.util.io import (
     _ACTIVE_TEMPS,
     atomic_savefig,
     atomic_savez,

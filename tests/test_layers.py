@@ -8,20 +8,18 @@ import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-# Lowest first. A module may import its own layer and the layers below; the longest matching
-# prefix places a module (fatjax.identify.* with fatjax.identify).
+# Lowest first: each layer is a folder (a package) of fatjax, or the top-level tuning package. A
+# module may import its own layer and the layers below it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("types and utilities", ("fatjax.schema", "fatjax.signals", "fatjax.trig", "fatjax.lanes", "fatjax.grid", "fatjax.integrator",
-                             "fatjax.paper", "fatjax.progress", "fatjax.cache", "fatjax.io", "fatjax.interrupt")),
-    ("physics", ("fatjax.arm", "fatjax.motor", "fatjax.contact", "fatjax.impedance", "fatjax.basis", "fatjax.trajectory")),
-    ("plant, metrics, controllers", ("fatjax.plant", "fatjax.metrics", "fatjax.controllers")),
-    ("rollout", ("fatjax.rollout",)),
-    ("config", ("fatjax.config",)),
-    ("batch and simulate", ("fatjax.batch", "fatjax.simulate", "fatjax.memory")),
-    ("studies", ("fatjax.sweep", "fatjax.reproduce", "fatjax.scaling", "fatjax.bench", "fatjax.peers", "fatjax.plots",
-                 "fatjax.plots_compare", "fatjax.baselines")),
-    ("command line, tuning, identification", ("fatjax.cli", "fatjax.commands", "fatjax.config_reference", "fatjax.__main__",
-                                              "fatjax.identify", "tuning")),
+    ("utilities", ("fatjax.util",)),
+    ("physics", ("fatjax.physics",)),
+    ("controllers", ("fatjax.controllers",)),
+    ("simulation", ("fatjax.sim",)),
+    ("configuration", ("fatjax.config",)),
+    ("runs", ("fatjax.runs",)),
+    ("studies", ("fatjax.studies",)),
+    ("command line", ("fatjax.cli", "fatjax.__main__")),
+    ("applications: identification and tuning", ("fatjax.identify", "tuning")),
 ]
 PACKAGE_INIT = ("fatjax",)  # lazy re-exports (fatjax/__init__.py): imports nothing at load
 
@@ -32,13 +30,10 @@ def _module_name(path: pathlib.Path) -> str:
 
 
 def _layer(name: str) -> int:
-    best, layer = -1, None
-    for i, (_, prefixes) in enumerate(LAYERS):
-        for p in prefixes:
-            if (name == p or name.startswith(p + ".")) and len(p) > best:
-                best, layer = len(p), i
-    assert layer is not None, f"{name}: not placed in a layer of tests/test_layers.py"
-    return layer
+    for i, (_, folders) in enumerate(LAYERS):
+        if any(name == f or name.startswith(f + ".") for f in folders):
+            return i
+    raise AssertionError(f"{name}: not inside a layer folder (tests/test_layers.py LAYERS)")
 
 
 def _imports(path: pathlib.Path) -> set[str]:
@@ -56,6 +51,19 @@ def _graph() -> dict[str, set[str]]:
     files = [*ROOT.joinpath("fatjax").rglob("*.py"), *ROOT.joinpath("tuning").rglob("*.py")]
     names = {_module_name(f): f for f in files}
     return {n: {m for m in _imports(f) if m in names and m != n} - set(PACKAGE_INIT) for n, f in names.items()}
+
+
+def test_every_module_sits_in_a_layer_folder():
+    """Only the package's __init__ and __main__ sit directly in fatjax/; every other module is in
+    one of the layer folders (a new folder must be placed in LAYERS)."""
+    loose = sorted(p.name for p in ROOT.joinpath("fatjax").glob("*.py") if p.name not in ("__init__.py", "__main__.py"))
+    assert not loose, f"modules outside a layer folder: {loose}"
+    for folder in ROOT.joinpath("fatjax").iterdir():
+        if folder.is_dir() and folder.joinpath("__init__.py").exists():
+            _layer(f"fatjax.{folder.name}")  # raises if the folder is in no layer
+    for name in _graph():
+        if name not in PACKAGE_INIT:
+            _layer(name)
 
 
 def test_every_import_points_down():

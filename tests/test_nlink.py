@@ -7,13 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fatjax import arm, plant, scaling
-from fatjax.arm import ArmParams
-from fatjax.config import ConfigError, build, desired_path, load_config
+from fatjax.config.load import ConfigError, build, desired_path, load_config
 from fatjax.controllers import ControllerInputs
-from fatjax.integrator import rk4
-from fatjax.rollout import controller_of, rollout
-from fatjax.trajectory import TrajectoryParams, desired, task_start
+from fatjax.physics import arm, plant
+from fatjax.physics.arm import ArmParams
+from fatjax.physics.trajectory import TrajectoryParams, desired, task_start
+from fatjax.sim.integrator import rk4
+from fatjax.sim.rollout import controller_of, rollout
+from fatjax.studies import scaling
 
 
 def arm_params(n, gravity=9.81):

@@ -6,10 +6,10 @@ import pytest
 from fdcheck import fd_check
 
 from fatjax import build, load_config, replace, rollout
-from fatjax import plant as plant_mod
 from fatjax.controllers import ControllerInputs
-from fatjax.plant import PlantState
-from fatjax.rollout import controller_of, reference_at
+from fatjax.physics import plant as plant_mod
+from fatjax.physics.plant import PlantState
+from fatjax.sim.rollout import controller_of, reference_at
 
 
 def _case(**over):

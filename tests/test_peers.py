@@ -1,4 +1,4 @@
-"""fatjax.peers: diffrax and scipy integrate fatjax's own closed-loop vector field, so on a
+"""fatjax.studies.peers: diffrax and scipy integrate fatjax's own closed-loop vector field, so on a
 converged setting they agree with the rollout (the premise of the bench's comparisons)."""
 
 import jax
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fatjax import build, load_config, rollout
-from fatjax.config import CONVERGED_GRID
-from fatjax.peers import diffrax_solve, ode, scipy_solve
+from fatjax.config.load import CONVERGED_GRID
+from fatjax.studies.peers import diffrax_solve, ode, scipy_solve
 
 # 0.35 s of the paper's circle with a payload window and the first wall contact.
 OVER = {"simulation.duration": 0.35, "payload.mass": 4.0, "payload.t_on": 0.1, "payload.t_off": 0.2}

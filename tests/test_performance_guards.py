@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from fatjax import build, load_config, replace
-from fatjax.rollout import rollout, rollout_reference
+from fatjax.sim.rollout import rollout, rollout_reference
 
-R = sys.modules["fatjax.rollout"]  # the module (fatjax.rollout is also the function's name)
+R = sys.modules["fatjax.sim.rollout"]  # the module (fatjax.sim.rollout is also the function's name)
 
 CASES = {
     # reading B, payload window, sigma-modification, another wall: the wall is reached

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from cases import short_tune
 
-from fatjax.cli import UsageError
-from fatjax.config import ConfigError, load_config
+from fatjax.cli.main import UsageError
+from fatjax.config.load import ConfigError, load_config
 from tuning.methods import Box, Cmaes, Lbfgs, Objective, RandomSearch, make_method
 from tuning.spec import METHODS, parse_tune
 

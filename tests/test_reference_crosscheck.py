@@ -1,11 +1,11 @@
-"""The JAX rollout against the independent numpy reading of SPEC (fatjax.baselines.numpy_reference),
+"""The JAX rollout against the independent numpy reading of SPEC (fatjax.studies.baselines.numpy_reference),
 on cases that are not the paper's: other gains, payload windows, walls, sigma-modification."""
 
 import numpy as np
 import pytest
 
 from fatjax import build, load_config, rollout
-from fatjax.baselines.numpy_reference import simulate_rk4
+from fatjax.studies.baselines.numpy_reference import simulate_rk4
 
 CASES = {
     "proposed-filtered": {

@@ -8,11 +8,12 @@ import textwrap
 import numpy as np
 import pytest
 
-from fatjax import build, config, load_config, replace, rollout
-from fatjax.batch import batchable
-from fatjax.cli import main as fatjax_main
+from fatjax import build, load_config, replace, rollout
+from fatjax.cli.main import main as fatjax_main
+from fatjax.config import load as config
 from fatjax.controllers import registry
-from fatjax.schema import ConfigError
+from fatjax.runs.batch import batchable
+from fatjax.util.schema import ConfigError
 
 
 @pytest.mark.parametrize("name", registry.names())
@@ -49,9 +50,9 @@ from typing import NamedTuple
 
 from jax import Array
 
-from fatjax import arm
+from fatjax.physics import arm
 from fatjax.controllers.base import Controller, ControllerSpec, ControlOutput, current_loop_modes
-from fatjax.schema import vector
+from fatjax.util.schema import vector
 
 
 class Gains(NamedTuple):
@@ -96,7 +97,7 @@ def test_a_new_controller_is_one_file_and_one_registry_line(tmp_path, monkeypatc
         stiffer = rollout(replace(params, {"task_pd.Kp": [900.0, 900.0]}), static).metrics
         assert float(stiffer.mse_task) != float(m.mse_task)
         assert "task_pd.Kd" in batchable()
-        from fatjax.config_reference import render
+        from fatjax.config.reference import render
         from tuning.spec import parse_tune
 
         assert "## [task_pd]" in render() and "`task_pd.Kp`" in render()
@@ -130,7 +131,7 @@ def test_nominal_runs_through_simulate_sweep_and_tune(tmp_path, capsys):
                     "--set", "tune.train_samples=2", "--set", "tune.validation_samples=2", "--set", "tune.validate_every=1",
                     "--set", "tune.checkpoint_every=1", "--set", "tune.random={population=2}"])
     assert rc == 0 and (tmp_path / "tune" / "report.json").is_file()
-    from fatjax.reproduce import load_cases
+    from fatjax.studies.reproduce import load_cases
 
     assert {c.controller for c in load_cases()} == set(registry.names())
 

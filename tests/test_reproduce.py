@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from fatjax import Sample, build, load_config, replace, rollout
-from fatjax.cli import main
-from fatjax.config import desired_path
-from fatjax.paper import paper_matrices
-from fatjax.reproduce import (
+from fatjax.cli.main import main
+from fatjax.config.load import desired_path
+from fatjax.studies.paper import paper_matrices
+from fatjax.studies.reproduce import (
     PAPER,
     PAPER_CONTROLLERS,
     SCENARIOS,
@@ -161,7 +161,7 @@ def test_report_beside_the_paper(results):
 def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
     """The command end to end on the fixture's circle results, given synthetic trajectories (runner
     and timing stubbed): report files, one PNG per figure, the table on stdout."""
-    import fatjax.reproduce as rep
+    import fatjax.studies.reproduce as rep
 
     circle = [CaseResult(r.case, r.metrics, _fake_trajectory(seed=i), r.seconds) for i, r in enumerate(results) if r.case.scenario == "circle"]
     monkeypatch.setattr(rep, "run_cases", lambda cases, save_every=None, stream=None: circle)
@@ -215,10 +215,10 @@ def test_cli_rejects_bad_input(argv, message, tmp_path, capsys):
 def test_output_names_are_the_files_reproduce_writes(tmp_path):
     """The names reproduce checks before running (output_names) are exactly the figures make_figures
     writes plus the two reports, so a directory in the way is found before any case runs."""
-    from fatjax.reproduce import REPORT_FILES, load_cases, make_figures, output_names
+    from fatjax.studies.reproduce import REPORT_FILES, load_cases, make_figures, output_names
 
     cases = load_cases(scenarios=["circle"])
-    from fatjax.metrics import METRIC_NAMES
+    from fatjax.sim.metrics import METRIC_NAMES
 
     m = {k: (False if k == "diverged" else 1e-3) for k in METRIC_NAMES}
     fake = [CaseResult(c, dict(m), _fake_trajectory(seed=i), 0.0) for i, c in enumerate(cases)]

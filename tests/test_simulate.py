@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fatjax import load_config, simulate
-from fatjax.config import build
+from fatjax.config.load import build
 
 PAPER_MSE_TASK = 0.001534  # Section 5, Fig 1
 
@@ -30,7 +30,7 @@ def test_circle_reproduces_the_paper():
 @pytest.mark.slow
 def test_simulate_cli_writes_outputs(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "fatjax.cli", "simulate", "configs/circle.toml", "--set", "simulation.duration=0.4", "--out", str(tmp_path)],
+        [sys.executable, "-m", "fatjax.cli.main", "simulate", "configs/circle.toml", "--set", "simulation.duration=0.4", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
@@ -53,7 +53,7 @@ def test_precision_float32_after_float64_in_one_process():
     to come out float64 then), and build honours it too; float64 comes back after it."""
     import jax
 
-    from fatjax.config import build
+    from fatjax.config.load import build
 
     short = {"simulation.duration": 0.05}
     try:
@@ -72,8 +72,8 @@ def test_precision_float32_after_float64_in_one_process():
 
 def test_save_is_atomic_and_checks_its_directory(tmp_path):
     """SimResult.save writes through fatjax.io (no temporary left) and refuses a file as its directory."""
-    from fatjax.config import ConfigError
-    from fatjax.simulate import SimResult
+    from fatjax.config.load import ConfigError
+    from fatjax.runs.simulate import SimResult
 
     res = SimResult({"mse_task": 1.5, "diverged": False}, {"t": np.arange(3.0)}, load_config("configs/circle.toml"))
     files = res.save(tmp_path / "o")

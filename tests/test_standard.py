@@ -7,13 +7,14 @@ import numpy as np
 import pytest
 from fdcheck import fd_check
 
-from fatjax import arm, build, load_config, replace, rollout
+from fatjax import build, load_config, replace, rollout
 from fatjax.controllers import ControllerInputs
 from fatjax.controllers.standard import make_standard
-from fatjax.impedance import target_acceleration
-from fatjax.plant import initial_state, measure
-from fatjax.rollout import reference_signals
-from fatjax.trajectory import desired
+from fatjax.physics import arm
+from fatjax.physics.impedance import target_acceleration
+from fatjax.physics.plant import initial_state, measure
+from fatjax.physics.trajectory import desired
+from fatjax.sim.rollout import reference_signals
 
 STANDARD = ("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf")
 

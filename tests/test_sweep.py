@@ -1,4 +1,4 @@
-"""Monte Carlo sweeps (fatjax.sweep, `fatjax sweep`): distributions, sampling, summaries, the CLI."""
+"""Monte Carlo sweeps (fatjax.studies.sweep, `fatjax sweep`): distributions, sampling, summaries, the CLI."""
 
 import csv
 import json
@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fatjax.cli import main
-from fatjax.config import ConfigError, load_config
-from fatjax.sweep import parse_distributions, sample, summarize, sweep_spec
+from fatjax.cli.main import main
+from fatjax.config.load import ConfigError, load_config
+from fatjax.studies.sweep import parse_distributions, sample, summarize, sweep_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -228,7 +228,7 @@ def test_cli_sweep_is_reproducible_and_consistent(tmp_path, capsys):
 
 
 def test_summary_excludes_and_counts_infeasible_scenarios():
-    """Infeasible scenarios (fatjax.batch.infeasible_scenarios) are counted and left out of the statistics
+    """Infeasible scenarios (fatjax.runs.batch.infeasible_scenarios) are counted and left out of the statistics
     like diverged ones, never silently clipped."""
     metrics = {name: np.array([1.0, 3.0, np.nan, 5.0]) for name in ("mse_task", "mse_desired", "mse_reference", "mse_current", "peak_voltage", "rms_voltage", "peak_force", "energy", "first_contact_time")}
     metrics["diverged"] = np.array([False, False, False, False])
@@ -240,8 +240,8 @@ def test_summary_excludes_and_counts_infeasible_scenarios():
 
 
 def _synthetic_result(n=6):
-    from fatjax.metrics import METRIC_NAMES
-    from fatjax.sweep import SweepResult
+    from fatjax.sim.metrics import METRIC_NAMES
+    from fatjax.studies.sweep import SweepResult
 
     cfg = load_config(ROOT / "configs/sweep.toml", {"sweep.samples": n, "sweep.controllers": ["proposed"]})
     cfg = cfg.with_values({"sweep.dist": {**cfg["sweep"]["dist"], "robot.link_masses": {"kind": "uniform", "low": [0.4, 0.4], "high": [0.6, 0.6]}}})
@@ -257,7 +257,7 @@ def _synthetic_result(n=6):
 def test_output_names_are_what_write_outputs_writes(tmp_path):
     """The names checked before a sweep runs (output_names) are exactly the files it writes, each
     written atomically (no temporary left); the CSV carries the infeasible flag."""
-    from fatjax.sweep import output_names, write_outputs
+    from fatjax.studies.sweep import output_names, write_outputs
 
     res = _synthetic_result()
     files = write_outputs(res, tmp_path / "o")
@@ -272,7 +272,7 @@ def test_chunk_size_changes_results_only_in_the_last_bits():
     """Different chunk widths compile different vectorised code, so a scenario's metrics agree to about
     1e-14 relative across chunk sizes, not bit for bit (docs/sweeps.md says so);
     the sampled values are the same to the bit."""
-    from fatjax.sweep import run_sweep
+    from fatjax.studies.sweep import run_sweep
 
     cfg = load_config(ROOT / "configs/sweep.toml", {"simulation.duration": 0.05, "sweep.controllers": ["standard"]})
     a = run_sweep(cfg, sweep_spec(cfg, samples=16, chunk=8), show_progress=False)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fatjax import build, load_config
-from fatjax.trajectory import desired as desired_eager
+from fatjax.physics.trajectory import desired as desired_eager
 
 desired = jax.jit(desired_eager, static_argnums=1)
 

@@ -1,11 +1,11 @@
-"""fatjax.trig: the arithmetic sin / cos against libm, and their derivatives."""
+"""fatjax.physics.trig: the arithmetic sin / cos against libm, and their derivatives."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fatjax import trig
+from fatjax.physics import trig
 
 
 @pytest.mark.parametrize("half_width", [1.0, 40.0, 8e5])

@@ -10,7 +10,7 @@ import pytest
 from cases import short_tune
 from fdcheck import fd_check
 
-from fatjax.config import ConfigError, load_config
+from fatjax.config.load import ConfigError, load_config
 from tuning.methods import apply_update, make_optimizer, skipped_steps
 from tuning.objective import initial_theta, make_batch_loss
 from tuning.spec import parse_tune

@@ -12,10 +12,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from fatjax.cli import Parser, UsageError, run_with_subcommands
-from fatjax.config import ConfigError, check_running_gains, load_config, parse_override
-from fatjax.interrupt import entry_point
-from fatjax.simulate import json_safe
+from fatjax.cli.main import Parser, UsageError, run_with_subcommands
+from fatjax.config.load import ConfigError, check_running_gains, load_config, parse_override
+from fatjax.runs.simulate import json_safe
+from fatjax.util.interrupt import entry_point
 from tuning.spec import METHODS
 
 
@@ -85,7 +85,7 @@ def _need_cma(methods: Sequence[str]) -> None:
 
 
 def run_tune(args: argparse.Namespace) -> int:
-    from fatjax.io import check_output_dir
+    from fatjax.util.io import check_output_dir
     from tuning.report import write_outputs
     from tuning.train import check_resume, train
 
@@ -102,7 +102,7 @@ def run_tune(args: argparse.Namespace) -> int:
 
 
 def parse_methods(text: str) -> list[str]:
-    from fatjax.schema import suggest
+    from fatjax.util.schema import suggest
 
     names = [m.strip() for m in text.split(",")]
     if not text.strip() or any(not m for m in names):
@@ -118,7 +118,7 @@ def parse_methods(text: str) -> list[str]:
 def run_race_cmd(args: argparse.Namespace) -> int:
     import math
 
-    from fatjax.io import check_output_dir
+    from fatjax.util.io import check_output_dir
     from tuning.race import RACE_FILES, run_race, write_race
 
     for key, v in (("--budget-s", args.budget_s), ("--budget-rollouts", args.budget_rollouts)):
@@ -137,7 +137,7 @@ def run_race_cmd(args: argparse.Namespace) -> int:
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from fatjax.io import atomic_write_text, check_output_dir
+    from fatjax.util.io import atomic_write_text, check_output_dir
     from tuning.report import write_outputs
     from tuning.train import train
 

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.batch import replace
-from fatjax.rollout import Params, Static, rollout
+from fatjax.runs.batch import replace
+from fatjax.sim.rollout import Params, Static, rollout
 from tuning.spec import TuneSpec
 
 Theta = dict[str, Array]

@@ -28,8 +28,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from fatjax.config import Config
-from fatjax.simulate import json_safe
+from fatjax.config.load import Config
+from fatjax.runs.simulate import json_safe
 from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
 from tuning.report import fmt, mse_task_ratio, summarize
@@ -236,7 +236,7 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
 
 
 def race_figure(race: dict[str, Any], path: Path) -> None:
-    from fatjax.plots import plt, save_figure
+    from fatjax.studies.plots import plt, save_figure
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for name, r in race["results"].items():
@@ -255,7 +255,7 @@ def race_figure(race: dict[str, Any], path: Path) -> None:
 
 
 def write_race(race: dict[str, Any], out: Path, command: str = "") -> None:
-    from fatjax.io import atomic_write_text
+    from fatjax.util.io import atomic_write_text
 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "race.csv", race_csv(race))

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from fatjax.simulate import json_safe
+from fatjax.runs.simulate import json_safe
 from tuning.objective import Theta, gains_of
 from tuning.train import TuneResult, make_evaluator
 
@@ -53,8 +53,8 @@ def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
 
 def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     """Write every output of a run into `out`; returns the report dict."""
-    from fatjax.io import atomic_write_text
-    from fatjax.plots import plt, save_figure
+    from fatjax.studies.plots import plt, save_figure
+    from fatjax.util.io import atomic_write_text
 
     out = Path(out)
     pb, spec = result.problem, result.problem.spec

@@ -47,9 +47,9 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from fatjax.config import Config
+from fatjax.config.load import Config
 from fatjax.controllers import registry
-from fatjax.schema import ConfigError, suggest
+from fatjax.util.schema import ConfigError, suggest
 
 METHODS = ("adam", "lbfgs", "cmaes", "random")
 
@@ -267,8 +267,8 @@ def parse_tune(cfg: Config) -> TuneSpec:
         raise ConfigError(f"tune.batch: {t['batch']} exceeds tune.train_samples {t['train_samples']}")
     if t["seed"] == t["validation_seed"]:
         raise ConfigError("tune.validation_seed: must differ from tune.seed, so validation scenarios are held out")
-    from fatjax.batch import check_keys
-    from fatjax.sweep import parse_distributions
+    from fatjax.runs.batch import check_keys
+    from fatjax.studies.sweep import parse_distributions
 
     dists = parse_distributions(t["dist"], where="tune.dist")
     check_keys(list(dists), kind)

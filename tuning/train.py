@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fatjax.config import Config, build, use_precision
-from fatjax.rollout import Params, Static
-from fatjax.sweep import sample
+from fatjax.config.load import Config, build, use_precision
+from fatjax.sim.rollout import Params, Static
+from fatjax.studies.sweep import sample
 from tuning.methods import Method, Objective, StepInfo, make_method
 from tuning.objective import Theta, effort_of, gains_of, initial_theta, make_batch_loss, project
 from tuning.spec import TuneSpec, parse_tune
@@ -114,7 +114,7 @@ _FIELDS = frozenset({"fingerprint", "method", "step", "best_val", "best_theta", 
 
 def save_checkpoint(out: Path, payload: dict[str, Any]) -> Path:
     """One file, DIR/checkpoint.ckpt: a header, the SHA-256 of the body, the pickled body; written atomically."""
-    from fatjax.io import atomic_write_bytes
+    from fatjax.util.io import atomic_write_bytes
 
     body = pickle.dumps(payload, protocol=4)
     digest = hashlib.sha256(body).hexdigest().encode()
@@ -123,7 +123,7 @@ def save_checkpoint(out: Path, payload: dict[str, Any]) -> Path:
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The checkpoint's payload, its hash checked; a one-line UsageError naming the file otherwise."""
-    from fatjax.cli import UsageError
+    from fatjax.cli.main import UsageError
 
     path = Path(path)
 
@@ -154,7 +154,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def check_resume(config: Config, out: str | Path) -> dict[str, Any]:
     """Read and check `out`'s checkpoint against `config` (cheap: before any compilation)."""
-    from fatjax.cli import UsageError
+    from fatjax.cli.main import UsageError
 
     payload = read_checkpoint(Path(out) / CHECKPOINT)
     if payload["fingerprint"] != config_fingerprint(config):
@@ -201,7 +201,7 @@ def drive(
     Validation (the point the method returns, on the held-out set) is timed and counted apart:
     it is measurement, not search. Returns (final point, best validated point, history, skipped).
     """
-    from fatjax.progress import Progress
+    from fatjax.util.progress import Progress
 
     evaluate = make_evaluator(pb.static, pb.spec)
     theta0 = initial_theta(pb.params, pb.spec)
@@ -292,7 +292,7 @@ def train(
     spec = pb.spec
     m = problem_method(pb, method)
     if payload is not None and payload["method"] != m.name:
-        from fatjax.cli import UsageError
+        from fatjax.cli.main import UsageError
 
         raise UsageError(f"--resume: the checkpoint in {out} is of method {payload['method']!r}, not {m.name!r}")
     theta, best_theta, history, skipped = drive(

@@ -13,7 +13,7 @@ from fatjax.controllers.registry import names
 if TYPE_CHECKING:
     from fatjax.controllers.base import Controller, ControllerSpec
 
-# Loaded on first use, so that fatjax.config can import the registry without JAX.
+# Loaded on first use, so that fatjax.config.load can import the registry without JAX.
 _EXPORTS = {
     "Controller": "fatjax.controllers.base",
     "ControllerInputs": "fatjax.controllers.base",
@@ -22,8 +22,8 @@ _EXPORTS = {
     "LinearForm": "fatjax.controllers.base",
     "ModelParams": "fatjax.controllers.base",
     "Reference": "fatjax.controllers.base",
-    "ControlOutput": "fatjax.signals",
-    "Measurement": "fatjax.signals",
+    "ControlOutput": "fatjax.physics.signals",
+    "Measurement": "fatjax.physics.signals",
 }
 
 

@@ -18,10 +18,10 @@ from typing import Any, NamedTuple
 
 from jax import Array
 
-from fatjax.impedance import ImpedanceParams
-from fatjax.schema import Field
-from fatjax.signals import ControlOutput, Measurement
-from fatjax.trajectory import Desired
+from fatjax.physics.impedance import ImpedanceParams
+from fatjax.physics.signals import ControlOutput, Measurement
+from fatjax.physics.trajectory import Desired
+from fatjax.util.schema import Field
 
 
 class ModelParams(NamedTuple):
@@ -72,7 +72,7 @@ class LinearForm(NamedTuple):
     Z = regressor(z) (K,). Every row obeys  Wt_r' = drive_r(t) Z(t) - decay_r Wt_r
     (both FAT laws have this form) and the law reads the weights only through the
     estimates est = Wt @ Z, shape (R,). The rollout integrates Wt in closed form per
-    RK step, from three dot products per step (fatjax.rollout).
+    RK step, from three dot products per step (fatjax.sim.rollout).
 
     split(state) -> (low, Wt); join(low, Wt) -> state;
     law(params, low, est, inputs) -> (low_dot, drive (R,), ControlOutput);
@@ -93,7 +93,7 @@ class ControllerSpec:
 
     name: the registry name, also the name of its config table and of `controller.kind`.
     summary: one line, what it is and what it knows of the plant (docs, reports).
-    table: the [name] config table's keys (fatjax.schema.Field: kind, default, check, doc).
+    table: the [name] config table's keys (fatjax.util.schema.Field: kind, default, check, doc).
     gains: the NamedTuple of arrays that ControllerParams.gains holds; `build` fills each field
         from the table entry of that name, unless `gain_values` says otherwise.
     make(n, options) -> Controller: the (init, step) pair for n joints; options maps each key
@@ -107,7 +107,7 @@ class ControllerSpec:
     modes(cfg) -> [(1/s, what)]: estimates of the controller's fastest closed-loop modes; the
         step-size check takes the largest of these and the plant's.
     dt_max_share: the graded grid's default largest step as a share of the integrator's
-        stability limit of that fastest mode (measured per controller, see fatjax.config).
+        stability limit of that fastest mode (measured per controller, see fatjax.config.load).
     linear_form(n, options) -> LinearForm, or None: the structure of the fast rollout (None:
         the straightforward formulation, equal values, slower).
     estimates: which of ControlOutput's estimates ("xi", "f") the controller fills (plots).

@@ -24,8 +24,6 @@ from typing import Any, NamedTuple
 import numpy as np
 from jax import Array
 
-from fatjax import arm
-from fatjax.arm import ArmParams
 from fatjax.controllers.base import (
     Controller,
     ControllerInputs,
@@ -34,9 +32,11 @@ from fatjax.controllers.base import (
     ControlOutput,
     current_loop_modes,
 )
-from fatjax.impedance import target_acceleration
-from fatjax.motor import MotorParams
-from fatjax.schema import vector
+from fatjax.physics import arm
+from fatjax.physics.arm import ArmParams
+from fatjax.physics.impedance import target_acceleration
+from fatjax.physics.motor import MotorParams
+from fatjax.util.schema import vector
 
 
 class NominalGains(NamedTuple):

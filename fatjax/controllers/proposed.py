@@ -14,8 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from fatjax.arm import jacobian, matvec_t
-from fatjax.basis import stacked_basis
 from fatjax.controllers.base import (
     Controller,
     ControllerInputs,
@@ -25,9 +23,11 @@ from fatjax.controllers.base import (
     LinearForm,
     current_loop_modes,
 )
-from fatjax.impedance import target_acceleration
-from fatjax.lanes import concat
-from fatjax.schema import Field, number, vector
+from fatjax.physics.arm import jacobian, matvec_t
+from fatjax.physics.basis import stacked_basis
+from fatjax.physics.impedance import target_acceleration
+from fatjax.util.lanes import concat
+from fatjax.util.schema import Field, number, vector
 
 READINGS = ("filtered", "exact")
 

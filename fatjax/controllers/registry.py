@@ -6,7 +6,7 @@ the rest of the code asks about a controller: its config table, gains, tunable g
 fast rollout uses. Config, batch, tuning, reproduce, scaling, bench and plots look a
 controller up here; none of them names one. Adding a controller is one file and one line below.
 
-Pure Python: the modules are imported on first use, so importing this (and fatjax.config)
+Pure Python: the modules are imported on first use, so importing this (and fatjax.config.load)
 loads no JAX.
 """
 
@@ -16,7 +16,7 @@ import importlib
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from fatjax.schema import ConfigError, suggest
+from fatjax.util.schema import ConfigError, suggest
 
 if TYPE_CHECKING:
     from fatjax.controllers.base import ControllerSpec

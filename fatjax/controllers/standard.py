@@ -14,7 +14,6 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.arm import jacobian, matvec, matvec_t, small_solve
 from fatjax.controllers.base import (
     Controller,
     ControllerInputs,
@@ -24,9 +23,10 @@ from fatjax.controllers.base import (
     LinearForm,
     current_loop_modes,
 )
-from fatjax.impedance import target_acceleration
-from fatjax.lanes import Lanes, concat, outer_flat, zeros_like
-from fatjax.schema import Field, number, vector
+from fatjax.physics.arm import jacobian, matvec, matvec_t, small_solve
+from fatjax.physics.impedance import target_acceleration
+from fatjax.util.lanes import Lanes, concat, outer_flat, zeros_like
+from fatjax.util.schema import Field, number, vector
 
 
 class StandardGains(NamedTuple):

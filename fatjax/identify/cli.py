@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fatjax.cli import Parser, UsageError, run_with_subcommands
-from fatjax.config import ConfigError, load_config
-from fatjax.interrupt import entry_point
+from fatjax.cli.main import Parser, UsageError, run_with_subcommands
+from fatjax.config.load import ConfigError, load_config
+from fatjax.util.interrupt import entry_point
 
 PROG = "fatjax-identify"
 
@@ -112,7 +112,7 @@ def run_fit(args: argparse.Namespace) -> int:
     from fatjax.identify.data import load_record
     from fatjax.identify.report import OUTPUT_FILES, write_outputs
     from fatjax.identify.run import identify, make_problem, needed_channels
-    from fatjax.io import check_output_dir
+    from fatjax.util.io import check_output_dir
 
     start = time.perf_counter()
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
@@ -172,8 +172,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from fatjax.identify.replay import cut_windows
     from fatjax.identify.run import identify, make_problem
     from fatjax.identify.spec import STATE_CHANNELS
-    from fatjax.io import atomic_write_text, check_output_dir
-    from fatjax.simulate import simulate
+    from fatjax.runs.simulate import simulate
+    from fatjax.util.io import atomic_write_text, check_output_dir
 
     start = time.perf_counter()
     out = check_output_dir(args.out, "--out", ("calibrate.json", "calibrate.md"))
@@ -182,7 +182,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     initial = _offsets(truth, args.offset)
     _check_bounds(spec, initial)
     spec = spec.with_initial(initial)
-    from fatjax.config import time_grid
+    from fatjax.config.load import time_grid
 
     grid, every = time_grid(cfg), cfg["simulation"]["save_every"]
     _check_windows(cfg, spec, np.asarray(grid.times(np.arange(0, grid.n_steps - grid.n_steps % every, every)), float))
@@ -250,7 +250,7 @@ def run_independent(args: argparse.Namespace) -> int:
     from fatjax.identify.report import OUTPUT_FILES, write_outputs
     from fatjax.identify.run import identify, make_problem
     from fatjax.identify.spec import STATE_CHANNELS
-    from fatjax.io import atomic_savez, check_output_dir
+    from fatjax.util.io import atomic_savez, check_output_dir
 
     start = time.perf_counter()
     if not (np.isfinite(args.rate) and args.rate > 0):

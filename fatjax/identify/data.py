@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fatjax.config import ConfigError
+from fatjax.config.load import ConfigError
 
 NPZ_NAMES = {"q": "q", "qd": "qd", "current": "current", "voltage": "voltage", "force": "force"}
 CSV_PREFIX = {"q": "q", "qd": "qd", "current": "I", "voltage": "u", "force": "F"}

@@ -27,9 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from fatjax.batch import replace
 from fatjax.identify.replay import Windows, replay_window
 from fatjax.identify.spec import IdentifySpec
+from fatjax.runs.batch import replace
 
 
 class Structure(NamedTuple):

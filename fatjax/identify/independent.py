@@ -1,5 +1,5 @@
 """A record made by another simulator of the same arm and motors: the independent numpy
-reference (fatjax.baselines.numpy_reference, a separate reading of the model written without the
+reference (fatjax.studies.baselines.numpy_reference, a separate reading of the model written without the
 JAX package) in closed loop with its own controller, integrated by scipy's solve_ivp (DOP853,
 adaptive, tight tolerances) and sampled at a uniform rate. Pinocchio is not installed here; the
 reference's closed-form 2-link dynamics (eq 43) play its part.
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fatjax.config import Config, ConfigError
+from fatjax.config.load import Config, ConfigError
 
 
 def independent_record(
@@ -24,7 +24,7 @@ def independent_record(
     q, qd, current, voltage, force (N, 2)."""
     from scipy.integrate import solve_ivp
 
-    from fatjax.baselines.numpy_reference import ReferenceModel
+    from fatjax.studies.baselines.numpy_reference import ReferenceModel
 
     if cfg.n_links != 2:
         raise ConfigError("robot.link_lengths: the independent reference simulates 2-link arms only")

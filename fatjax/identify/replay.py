@@ -24,13 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from fatjax import arm, contact
-from fatjax import plant as plant_mod
-from fatjax.config import ConfigError
+from fatjax.config.load import ConfigError
 from fatjax.identify.data import Record
 from fatjax.identify.spec import MIN_WINDOW_SAMPLES
-from fatjax.integrator import rk4
-from fatjax.plant import PlantParams, PlantState
+from fatjax.physics import arm, contact
+from fatjax.physics import plant as plant_mod
+from fatjax.physics.plant import PlantParams, PlantState
+from fatjax.sim.integrator import rk4
 
 
 class Windows(NamedTuple):

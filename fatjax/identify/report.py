@@ -8,10 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from fatjax.config import Config
+from fatjax.config.load import Config
 from fatjax.identify.run import Identification, column_labels, summary
-from fatjax.io import atomic_savefig, atomic_write_text
-from fatjax.simulate import json_safe
+from fatjax.runs.simulate import json_safe
+from fatjax.util.io import atomic_savefig, atomic_write_text
 
 OUTPUT_FILES = ("fitted.toml", "report.md", "report.json", "residuals.png")
 

@@ -9,7 +9,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from fatjax.config import Config, build
+from fatjax.config.load import Config, build
 from fatjax.identify.data import Record
 from fatjax.identify.fit import (
     Data,

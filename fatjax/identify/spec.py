@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from fatjax.config import SCHEMA, Config, ConfigError
-from fatjax.schema import suggest
+from fatjax.config.load import SCHEMA, Config, ConfigError
+from fatjax.util.schema import suggest
 
 PLANT_TABLES = ("robot", "motor", "wall", "payload")
 OWNED = ("identify", "tune", "sweep")  # tables of the layers above config, not config keys

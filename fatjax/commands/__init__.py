@@ -1,1 +1,0 @@
-"""Subcommands of the `fatjax` command line (one module each)."""

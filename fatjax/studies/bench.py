@@ -1,0 +1,573 @@
+"""`fatjax bench`: speed at equal accuracy, against the solvers a user would pick instead.
+
+Every solver integrates the same closed-loop vector field (fatjax.sim.rollout.closed_loop,
+through fatjax.studies.peers) on one case: the paper's circle with the 4 kg payload on
+[0.8, 1.5) s, proposed controller, paper gains, 2 s, float64, one process.
+
+1. A converged reference: diffrax Dopri8 at rtol 1e-11 (the payload switch times as
+   jump times) and fatjax's own scheme on a very fine graded grid; their agreement is
+   printed, and errors are relative to the Dopri8 values.
+2. Accuracy of fatjax at the defaults (and of every shipped config at its defaults, against
+   its own fine-grid reference), relative error of mse_task and mse_current.
+3. A work-precision table and figure: fatjax on graded and uniform grids, diffrax Tsit5 with
+   a PID controller at rtol 1e-4, 1e-6, 1e-8, scipy solve_ivp RK45, DOP853 and LSODA.
+4. Batches (vmap over payload masses 0-4 kg): fatjax at B = 1024 against diffrax's vmap at
+   its best batch size; the gradient of the mean mse_task over 8 payload masses w.r.t. Kp
+   (fatjax and diffrax's default adjoint) and fatjax's forward pass of the same batch.
+5. The shipped tuning job (`fatjax-tune configs/tune_proposed.toml`) end to end in a fresh
+   process, twice: the second run finds its compiled programs in JAX's persistent cache.
+
+Times are medians over repeats of wall-clock time, with the process CPU time beside them
+(on a shared machine the wall clock also counts waiting for a core: the load average and
+the steal time of the run are printed). Ratios are taken within this one run.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fatjax.config.load import CONVERGED_GRID
+from fatjax.controllers import registry
+
+TARGETS = {
+    "single_vs_diffrax": 10.0,  # one rollout, vs diffrax Tsit5 rtol 1e-4, at equal or better accuracy
+    "single_vs_scipy": 500.0,  # vs scipy RK45 rtol 1e-6
+    "batch_vs_diffrax": 10.0,  # per rollout in a B = 1024 batch, vs diffrax's vmap at its best B
+    "grad_vs_diffrax": 10.0,  # gradient per scenario, vs diffrax's default adjoint
+    "grad_over_forward": 3.0,  # gradient at most 3x fatjax's own forward pass of the same batch
+    "tune_job_s": 20.0,  # the shipped tuning job, wall incl. compilation
+    "tune_grad_compile_s": 10.0,  # its gradient's compilation
+    "accuracy": 1e-4,  # relative error of mse_task and mse_current at the defaults
+}
+CASE = "circle_payload.toml"
+METRICS = ("mse_task", "mse_current")
+# Every shipped 2-link scenario under every registered controller; the 3-link circle under its
+# own controller.kind (None: the config's).
+def shipped() -> list[tuple[str, str | None]]:
+    """(config file, controller) pairs whose default grid the bench checks."""
+    pairs: list[tuple[str, str | None]] = [
+        (f"{case}.toml", kind) for case in ("circle", "circle_payload", "square", "square_payload") for kind in registry.names()
+    ]
+    return [*pairs, ("circle_3link.toml", None)]
+
+
+# ----------------------------------------------------------------------------- helpers
+def machine() -> dict[str, Any]:
+    """CPU model, cores usable, load average, versions, devices."""
+    import jax
+
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, val = line.partition(":")
+                if key.strip() == "model name":
+                    model = val.strip()
+                    break
+    except OSError:
+        pass
+    devices = jax.devices()
+    return {"cpu": model, "cores": usable_cores(), "load_average": _loadavg(), "python": platform.python_version(),
+            "jax": jax.__version__, "devices": [str(d) for d in devices], "platform": devices[0].platform}
+
+
+def _loadavg() -> list[float] | None:
+    return list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+
+
+def cpu_ticks() -> list[int] | None:
+    """The machine-wide `cpu` line of /proc/stat (user nice system idle iowait irq softirq steal ...), or None."""
+    try:
+        with open("/proc/stat") as f:
+            first = f.readline().split()
+        return [int(v) for v in first[1:]] if first and first[0] == "cpu" else None
+    except (OSError, ValueError):
+        return None
+
+
+def steal_fraction(start: list[int] | None, end: list[int] | None) -> float | None:
+    """Share of all CPU time between two cpu_ticks() that the hypervisor gave to other guests
+    (a virtual machine's steal time: it stretches wall-clock times but not process CPU time)."""
+    if start is None or end is None or len(start) < 8 or len(end) < 8:
+        return None
+    delta = [b - a for a, b in zip(start[:8], end[:8], strict=True)]
+    total = sum(delta)
+    return delta[7] / total if total > 0 else None
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any]:
+    """Median wall and process-CPU seconds of fn() over `repeats` runs after `warmup` runs;
+    'value' holds the last result."""
+    import jax
+
+    out = None
+    for _ in range(warmup):
+        out = jax.block_until_ready(fn())
+    walls, cpus = [], []
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = jax.block_until_ready(fn())
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "repeats": repeats, "value": out}
+
+
+def _configs_dir() -> Path:
+    return Path(__file__).resolve().parent.parent / "configs"
+
+
+def _load(name: str, over: dict[str, Any] | None = None):
+    from fatjax.config.load import load_config
+
+    return load_config(_configs_dir() / name, over or {})
+
+
+def _problem(over: dict[str, Any] | None = None, name: str = CASE):
+    from fatjax.config.load import build
+
+    return build(_load(name, over), save_every=0)
+
+
+def rel_errors(values: dict[str, float], ref: dict[str, float]) -> dict[str, float]:
+    """|value / ref - 1| per metric."""
+    return {k: abs(float(values[k]) / float(ref[k]) - 1.0) for k in METRICS}
+
+
+def _metrics_of(m: Any) -> dict[str, float]:
+    return {k: float(getattr(m, k)) for k in METRICS}
+
+
+# ----------------------------------------------------------------------------- measurements
+def reference(quick: bool) -> dict[str, Any]:
+    """The converged values: diffrax Dopri8 rtol 1e-11 and the own fine grid."""
+    import jax
+
+    from fatjax.sim.rollout import rollout
+    from fatjax.studies.peers import diffrax_solve
+
+    params, static = _problem(CONVERGED_GRID)
+    own = _metrics_of(rollout(params, static).metrics)
+    out: dict[str, Any] = {"own_fine": own, "own_fine_steps": static.n_steps}
+    params, static = _problem()
+    rtol, atol = (1e-9, 1e-11) if quick else (1e-11, 1e-13)
+    m, steps = jax.jit(lambda p: diffrax_solve(p, static, rtol, atol, "dopri8"))(params)
+    out["dopri8"] = {k: float(v) for k, v in m.items()}
+    out["dopri8_rtol"], out["dopri8_steps"] = rtol, int(steps)
+    out["agreement"] = rel_errors(own, out["dopri8"])
+    return out
+
+
+def shipped_accuracy() -> list[dict[str, Any]]:
+    """Each shipped config at its defaults against its own fine-grid run."""
+    from fatjax.config.load import build
+    from fatjax.sim.rollout import rollout
+
+    rows = []
+    for name, kind in shipped():
+        over = {"controller.kind": kind} if kind is not None else {}
+        params, static = build(_load(name, over), save_every=0)
+        kind = static.controller
+        default = _metrics_of(rollout(params, static).metrics)
+        fine = _metrics_of(rollout(*build(_load(name, {**over, **CONVERGED_GRID}), save_every=0)).metrics)
+        rows.append({"config": name, "controller": kind, "steps": static.n_steps, "grid": static.grid.describe(),
+                     "errors": rel_errors(default, fine)})
+    return rows
+
+
+def fatjax_points(ref: dict[str, float], repeats: int) -> list[dict[str, Any]]:
+    """One rollout (save_every 0) of fatjax on its default grid and on other grids."""
+    from fatjax.sim.rollout import rollout, rollout_reference
+
+    settings = [
+        ("fatjax graded (default)", {}),
+        ("fatjax graded dt_max 2.5e-4", {"simulation.dt_max": 2.5e-4}),
+        ("fatjax graded dt_max 5e-4", {"simulation.dt_max": 5e-4}),
+        ("fatjax graded growth 1.1", {"simulation.growth": 1.1}),
+        ("fatjax uniform dt 1e-4", {"simulation.dt": 1e-4}),
+        ("fatjax uniform dt 2e-4", {"simulation.dt": 2e-4}),
+        ("fatjax uniform dt 5e-4", {"simulation.dt": 5e-4}),
+    ]
+    rows = []
+    for label, over in settings:
+        params, static = _problem(over)
+        t = timed(lambda p=params, s=static: rollout(p, s).metrics, repeats)
+        rows.append({"method": label, "family": "fatjax graded" if "graded" in label else "fatjax uniform", "steps": static.n_steps,
+                     "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(_metrics_of(t["value"]), ref)})
+    # The second formulation must pay for itself: the straightforward one on the default grid.
+    params, static = _problem()
+    t = timed(lambda: rollout_reference(params, static).metrics, max(1, repeats // 2))
+    rows.append({"method": "fatjax graded, straightforward", "family": "fatjax straightforward formulation", "steps": static.n_steps,
+                 "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(_metrics_of(t["value"]), ref)})
+    return rows
+
+
+def diffrax_points(ref: dict[str, float], repeats: int, rtols: tuple[float, ...]) -> list[dict[str, Any]]:
+    """diffrax Tsit5 + PIDController (atol = 1e-3 rtol), jit-compiled, one rollout."""
+    import jax
+
+    from fatjax.studies.peers import diffrax_solve
+
+    params, static = _problem()
+    rows = []
+    for rtol in rtols:
+        fn = jax.jit(lambda p, r=rtol: diffrax_solve(p, static, r, 1e-3 * r, "tsit5"))
+        t = timed(lambda f=fn: f(params), repeats)
+        m, steps = t["value"]
+        rows.append({"method": f"diffrax Tsit5 rtol {rtol:g}", "family": "diffrax Tsit5", "rtol": rtol, "steps": int(steps),
+                     "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors({k: float(v) for k, v in m.items()}, ref)})
+    return rows
+
+
+def scipy_points(ref: dict[str, float], repeats: int, methods: tuple[tuple[str, float], ...]) -> list[dict[str, Any]]:
+    """scipy solve_ivp on the same (jit-compiled) field, split at the payload switches."""
+    from fatjax.studies.peers import scipy_solve
+
+    params, static = _problem()
+    rows = []
+    for method, rtol in methods:
+        t = timed(lambda m=method, r=rtol: scipy_solve(params, static, m, r, 1e-3 * r), repeats, warmup=0)  # seconds a call: no warm-up run
+        m, nfev = t["value"]
+        rows.append({"method": f"scipy {method} rtol {rtol:g}", "family": f"scipy {method}", "rtol": rtol, "nfev": nfev,
+                     "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(m, ref)})
+    return rows
+
+
+def _payload_batch(params, batch: int):
+    """`params` repeated `batch` times along a leading axis, with payload masses 0..4 kg."""
+    import jax
+    import jax.numpy as jnp
+
+    from fatjax.runs.batch import replace
+
+    masses = jnp.linspace(0.0, 4.0, batch)
+    return jax.vmap(lambda m: replace(params, {"payload.mass": m}))(masses)
+
+
+def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...]) -> dict[str, Any]:
+    """Per-rollout time in vmapped batches over payload masses 0..4 kg."""
+    import jax
+
+    from fatjax.sim.rollout import rollout
+    from fatjax.studies.peers import diffrax_solve
+
+    params, static = _problem()
+    pb = _payload_batch(params, fatjax_batch)
+    fj = jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fj(pb))
+    compile_s = time.perf_counter() - t0
+    t = timed(lambda: fj(pb), repeats, warmup=0)
+    out: dict[str, Any] = {"fatjax": {"batch": fatjax_batch, "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": compile_s,
+                                      "per_rollout_s": t["wall_s"] / fatjax_batch, "per_rollout_cpu_s": t["cpu_s"] / fatjax_batch}}
+    rows = []
+    for b in diffrax_batches:
+        db = _payload_batch(params, b)
+        fd = jax.jit(jax.vmap(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5")[0]["mse_task"]))
+        td = timed(lambda f=fd, x=db: f(x), max(1, repeats - 1))
+        rows.append({"batch": b, "wall_s": td["wall_s"], "cpu_s": td["cpu_s"], "per_rollout_s": td["wall_s"] / b,
+                     "per_rollout_cpu_s": td["cpu_s"] / b})
+    out["diffrax"] = rows
+    out["diffrax_best"] = min(rows, key=lambda r: r["per_rollout_s"])
+    return out
+
+
+def gradients(repeats: int, batch: int) -> dict[str, Any]:
+    """d(mean mse_task over `batch` payload masses)/d(Kp): fatjax reverse mode, fatjax's forward
+    pass of the same batch, diffrax's default adjoint (Tsit5 rtol 1e-4)."""
+    import jax
+    import jax.numpy as jnp
+
+    from fatjax.runs.batch import replace
+    from fatjax.sim.rollout import rollout
+    from fatjax.studies.peers import diffrax_solve
+
+    params, static = _problem()
+    pb = _payload_batch(params, batch)
+
+    def with_kp(p, kp):
+        return replace(p, {"proposed.Kp": kp})
+
+    def obj_fatjax(kp):
+        return jnp.mean(jax.vmap(lambda p: rollout(with_kp(p, kp), static).metrics.mse_task)(pb))
+
+    def obj_diffrax(kp):
+        return jnp.mean(jax.vmap(lambda p: diffrax_solve(with_kp(p, kp), static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])(pb))
+
+    kp0 = params.controller.gains.Kp[0]
+    out: dict[str, Any] = {"batch": batch}
+    for name, fn in (("fatjax_forward", jax.jit(obj_fatjax)), ("fatjax_grad", jax.jit(jax.grad(obj_fatjax))),
+                     ("diffrax_grad", jax.jit(jax.grad(obj_diffrax)))):
+        t0 = time.perf_counter()
+        first = float(jax.block_until_ready(fn(kp0)))
+        comp = time.perf_counter() - t0
+        t = timed(lambda f=fn: f(kp0), repeats, warmup=0)
+        out[name] = {"wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": comp, "value": first,
+                     "per_scenario_s": t["wall_s"] / batch, "per_scenario_cpu_s": t["cpu_s"] / batch}
+    return out
+
+
+def tuning_job(config: str = "tune_proposed.toml") -> dict[str, Any]:
+    """`fatjax-tune CONFIG --out TMP` in fresh processes, twice, sharing a persistent
+    compilation cache in a fresh folder (the first run fills it, the second reads it)."""
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "FATJAX_CACHE_DIR": os.path.join(tmp, "cache")}
+        for i in range(2):
+            cmd = [sys.executable, "-m", "tuning.cli", str(_configs_dir() / config), "--out", os.path.join(tmp, f"run{i}")]
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800, cwd=str(_configs_dir().parent))
+            wall = time.perf_counter() - t0
+            row: dict[str, Any] = {"wall_s": wall, "returncode": proc.returncode}
+            if proc.returncode != 0:
+                row["error"] = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+            runs.append(row)
+    # What the persistent cache saves is the compilation (the runs are otherwise identical).
+    return {"config": config, "cold": runs[0], "warm": runs[1], "compile_s": runs[0]["wall_s"] - runs[1]["wall_s"]}
+
+
+def bench_gpu(repeats: int) -> dict[str, Any] | None:
+    """On a GPU: scenario-steps/s for B up to 65,536 (as far as memory goes); None without one."""
+    import jax
+
+    from fatjax.sim.rollout import rollout
+
+    if not any(d.platform == "gpu" for d in jax.devices()):
+        return None
+    params, static = _problem()
+    rows = []
+    for b in (1024, 4096, 16384, 65536):
+        try:
+            fn = jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task))
+            pb = _payload_batch(params, b)
+            t = timed(lambda f=fn, x=pb: f(x), repeats)
+            rows.append({"batch": b, "wall_s": t["wall_s"], "scenario_steps_per_s": b * static.n_steps / t["wall_s"]})
+        except Exception as err:  # noqa: BLE001 - out of memory ends the sweep
+            rows.append({"batch": b, "error": str(err).splitlines()[0][:200]})
+            break
+    return {"rows": rows}
+
+
+# ----------------------------------------------------------------------------- the run
+def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """All measurements; `quick`: fewer repeats, fewer peers, smaller batches (said in the output)."""
+    import jax
+
+    if not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    say = log or (lambda s: None)
+    r = 2 if quick else 5
+    res: dict[str, Any] = {"quick": quick, "machine": machine()}
+    ticks0 = cpu_ticks()
+    say("converged reference (diffrax Dopri8, own fine grid) ...")
+    res["reference"] = reference(quick)
+    ref = res["reference"]["dopri8"]
+    if not quick:
+        say("accuracy of every shipped config at its defaults ...")
+        res["shipped"] = shipped_accuracy()
+    say("fatjax on several grids ...")
+    points = fatjax_points(ref, r)
+    say("diffrax Tsit5 ...")
+    points += diffrax_points(ref, r, (1e-4, 1e-6) if quick else (1e-4, 1e-6, 1e-8))
+    say("scipy solve_ivp (seconds each) ...")
+    points += scipy_points(ref, 1, (("RK45", 1e-6),) if quick else (("RK45", 1e-6), ("DOP853", 1e-8), ("LSODA", 1e-6)))
+    res["points"] = points
+    say("batches ...")
+    res["batch"] = batches(max(1, r - 2), 256 if quick else 1024, (16,) if quick else (16, 64))
+    say("gradients ...")
+    res["gradient"] = gradients(max(1, r - 2), 8)
+    res["gpu"] = bench_gpu(2)
+    if tune and not quick:
+        say("the shipped tuning job, twice in fresh processes ...")
+        res["tuning"] = tuning_job()
+    res["machine"]["load_average_end"] = _loadavg()
+    res["machine"]["steal_fraction"] = steal_fraction(ticks0, cpu_ticks())
+    try:
+        import resource
+
+        res["machine"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    except (ImportError, OSError):
+        res["machine"]["peak_rss_mb"] = None
+    res["ratios"] = ratios(res)
+    return res
+
+
+def _point(res: dict[str, Any], method: str) -> dict[str, Any]:
+    return next(p for p in res["points"] if p["method"] == method)
+
+
+def ratios(res: dict[str, Any]) -> dict[str, Any]:
+    """The target ratios of this run, each with whether it is met."""
+    ours = _point(res, "fatjax graded (default)")
+    dfx = _point(res, "diffrax Tsit5 rtol 0.0001")
+    sp = _point(res, "scipy RK45 rtol 1e-06")
+    worst_ours = max(ours["errors"].values())
+    out: dict[str, Any] = {
+        "accuracy_default": worst_ours,
+        # Accuracy = the worse of the two metrics' relative errors.
+        "as_accurate_as_diffrax": worst_ours <= max(dfx["errors"].values()),
+        "single_vs_diffrax": dfx["wall_s"] / ours["wall_s"],
+        "single_vs_diffrax_cpu": dfx["cpu_s"] / ours["cpu_s"],
+        "single_vs_scipy": sp["wall_s"] / ours["wall_s"],
+        "single_vs_scipy_cpu": sp["cpu_s"] / ours["cpu_s"],
+    }
+    straight = next((p for p in res["points"] if p["method"] == "fatjax graded, straightforward"), None)
+    out["fast_over_straightforward"] = None if straight is None else straight["wall_s"] / ours["wall_s"]
+    out["fast_over_straightforward_cpu"] = None if straight is None else straight["cpu_s"] / ours["cpu_s"]
+    b = res["batch"]
+    out["batch_vs_diffrax"] = b["diffrax_best"]["per_rollout_s"] / b["fatjax"]["per_rollout_s"]
+    out["batch_vs_diffrax_cpu"] = b["diffrax_best"]["per_rollout_cpu_s"] / b["fatjax"]["per_rollout_cpu_s"]
+    g = res["gradient"]
+    out["grad_vs_diffrax"] = g["diffrax_grad"]["wall_s"] / g["fatjax_grad"]["wall_s"]
+    out["grad_vs_diffrax_cpu"] = g["diffrax_grad"]["cpu_s"] / g["fatjax_grad"]["cpu_s"]
+    out["grad_over_forward"] = g["fatjax_grad"]["wall_s"] / g["fatjax_forward"]["wall_s"]
+    out["grad_over_forward_cpu"] = g["fatjax_grad"]["cpu_s"] / g["fatjax_forward"]["cpu_s"]
+    tune = res.get("tuning")
+    out["tune_job_s"] = None if not tune or tune["cold"].get("error") else tune["cold"]["wall_s"]
+    out["tune_job_warm_s"] = None if not tune or tune["warm"].get("error") else tune["warm"]["wall_s"]
+    out["tune_grad_compile_s"] = None if not tune or tune["cold"].get("error") or tune["warm"].get("error") else tune["compile_s"]
+    equal = out["as_accurate_as_diffrax"]
+    out["met"] = {
+        "accuracy": worst_ours <= TARGETS["accuracy"],
+        "single_vs_diffrax": equal and out["single_vs_diffrax"] >= TARGETS["single_vs_diffrax"],
+        "single_vs_scipy": equal and out["single_vs_scipy"] >= TARGETS["single_vs_scipy"],
+        "batch_vs_diffrax": equal and out["batch_vs_diffrax"] >= TARGETS["batch_vs_diffrax"],
+        "grad_vs_diffrax": out["grad_vs_diffrax"] >= TARGETS["grad_vs_diffrax"],
+        "grad_over_forward": out["grad_over_forward"] <= TARGETS["grad_over_forward"],
+        "tune_job_s": None if out["tune_job_s"] is None else out["tune_job_s"] <= TARGETS["tune_job_s"],
+        "tune_grad_compile_s": None if out["tune_grad_compile_s"] is None else out["tune_grad_compile_s"] <= TARGETS["tune_grad_compile_s"],
+    }
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+def _t(wall: float, cpu: float) -> str:
+    return f"{_ms(wall)} (cpu {_ms(cpu)})"
+
+
+def _ms(s: float) -> str:
+    return f"{s * 1e3:8.1f} ms" if s < 10 else f"{s:8.2f} s "
+
+
+def _mark(ok: bool | None) -> str:
+    return "not run" if ok is None else "met" if ok else "NOT met"
+
+
+def report(res: dict[str, Any]) -> str:
+    m = res["machine"]
+    lines = ["fatjax bench: one rollout of the paper's circle with the 4 kg payload (proposed controller, 2 s, float64),",
+             "every solver on the same closed-loop vector field; medians of wall-clock time, process CPU time beside it",
+             f"machine: {m['cpu']}, {m['cores']} cores usable, jax {m['jax']} on {m['platform']}"]
+    if m.get("load_average"):
+        la0, la1 = m["load_average"], m.get("load_average_end") or m["load_average"]
+        lines.append(f"load average (1/5/15 min) at start {' '.join(f'{x:.1f}' for x in la0)}, at end {' '.join(f'{x:.1f}' for x in la1)}")
+    if m.get("steal_fraction") is not None:
+        lines.append(f"steal time during the run: {100 * m['steal_fraction']:.1f}% (it stretches wall times, not CPU times)")
+    if res.get("quick"):
+        lines.append("QUICK MODE: fewer repeats, peers and batch sizes; Dopri8 at rtol 1e-9; no tuning job; the targets need a full run")
+    rf = res["reference"]
+    d8 = rf["dopri8"]
+    lines += ["", "converged reference",
+              f"  diffrax Dopri8 rtol {rf['dopri8_rtol']:g} ({rf['dopri8_steps']} steps): mse_task {d8['mse_task']:.12g}, mse_current {d8['mse_current']:.12g}",
+              f"  fatjax fine graded grid ({rf['own_fine_steps']} steps):   mse_task {rf['own_fine']['mse_task']:.12g}, mse_current {rf['own_fine']['mse_current']:.12g}",
+              f"  agreement: mse_task {rf['agreement']['mse_task']:.1e}, mse_current {rf['agreement']['mse_current']:.1e} (relative); errors below are against Dopri8"]
+    if res.get("shipped"):
+        lines += ["", "accuracy of each shipped config at its defaults (relative error against its own fine-grid run; target 1e-4)"]
+        for row in res["shipped"]:
+            e = row["errors"]
+            ok = max(e.values()) <= TARGETS["accuracy"]
+            lines.append(f"  {row['config']:<20} {row['controller']:<9} {row['steps']:>6} steps  mse_task {e['mse_task']:.1e}  "
+                         f"mse_current {e['mse_current']:.1e}  {_mark(ok)}")
+    lines += ["", "work-precision: one rollout (relative errors of mse_task and mse_current)"]
+    for p in res["points"]:
+        n = f"{p['steps']:>6} steps" if "steps" in p else f"{p['nfev']:>6} f-evals"
+        lines.append(f"  {p['method']:<30} {n}  {_t(p['wall_s'], p['cpu_s'])}   task {p['errors']['mse_task']:.1e}  current {p['errors']['mse_current']:.1e}")
+    b = res["batch"]
+    lines += ["", "batches (vmap over payload masses 0-4 kg), per rollout",
+              f"  fatjax  B={b['fatjax']['batch']:<5} {_t(b['fatjax']['per_rollout_s'], b['fatjax']['per_rollout_cpu_s'])}"
+              f"   (whole batch {b['fatjax']['wall_s']:.2f} s, first call incl. compile {b['fatjax']['first_call_s']:.1f} s)"]
+    for row in b["diffrax"]:
+        lines.append(f"  diffrax B={row['batch']:<4} {_t(row['per_rollout_s'], row['per_rollout_cpu_s'])}   (Tsit5 rtol 1e-4)")
+    g = res["gradient"]
+    lines += ["", f"gradient of the mean mse_task over {g['batch']} payload masses w.r.t. Kp, per scenario"]
+    for key, label in (("fatjax_forward", "fatjax forward (value only)"), ("fatjax_grad", "fatjax reverse mode"),
+                       ("diffrax_grad", "diffrax default adjoint")):
+        x = g[key]
+        lines.append(f"  {label:<28} {_t(x['per_scenario_s'], x['per_scenario_cpu_s'])}   first call incl. compile {x['first_call_s']:.1f} s")
+    if res.get("gpu"):
+        lines += ["", "GPU batch sweep"] + [f"  B={row['batch']:<6} " + (f"{row['scenario_steps_per_s']:.3g} scenario-steps/s" if "error" not in row else row["error"])
+                                            for row in res["gpu"]["rows"]]
+    tune = res.get("tuning")
+    if tune:
+        lines += ["", f"the shipped tuning job (fatjax-tune configs/{tune['config']}), fresh processes sharing a new compilation cache"]
+        for key in ("cold", "warm"):
+            x = tune[key]
+            lines.append(f"  {key:<5} {x['wall_s']:7.1f} s wall" + (f"  FAILED: {x['error']}" if x.get("error") else ""))
+        lines.append(f"  compilation (cold - warm)  {tune['compile_s']:.1f} s")
+    rt = res["ratios"]
+    met = rt["met"]
+    lines += ["", "targets (at equal or better accuracy than diffrax Tsit5 rtol 1e-4, the worse metric's error against the worse: "
+              + ("yes" if rt["as_accurate_as_diffrax"] else "NO, so the speed targets count as not met") + ")",
+              f"  accuracy at the defaults       {rt['accuracy_default']:9.1e}    target <= 1e-4: {_mark(met['accuracy'])}",
+              f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  (cpu {rt['single_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['single_vs_diffrax'])}",
+              f"  one rollout vs scipy RK45      {rt['single_vs_scipy']:9.1f}x  (cpu {rt['single_vs_scipy_cpu']:.1f}x)  target >= 500x: {_mark(met['single_vs_scipy'])}",
+              f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
+              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}",
+              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"]
+    if rt.get("fast_over_straightforward") is not None:
+        lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  (cpu {rt['fast_over_straightforward_cpu']:.2f}x)  "
+                     "kept while >= 2x (it must pay for itself)")
+    if rt["tune_job_s"] is not None:
+        lines.append(f"  tuning job, cold              {rt['tune_job_s']:9.1f} s   (warm {rt['tune_job_warm_s']:.1f} s)  target <= 20 s: {_mark(met['tune_job_s'])}")
+    if rt["tune_grad_compile_s"] is not None:
+        lines.append(f"  tuning compilation (cold-warm) {rt['tune_grad_compile_s']:8.1f} s   target <= 10 s: {_mark(met['tune_grad_compile_s'])}")
+    return "\n".join(lines)
+
+
+def figure(res: dict[str, Any], path: str | Path) -> Path:
+    """The work-precision diagram: relative error of mse_current and of mse_task against wall time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fatjax.util.io import atomic_savefig
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    families: dict[str, list[dict[str, Any]]] = {}
+    for p in res["points"]:
+        families.setdefault(p["family"], []).append(p)
+    for ax, key in zip(axes, ("mse_current", "mse_task"), strict=True):
+        for fam, pts in families.items():
+            pts = sorted(pts, key=lambda p: p["wall_s"])
+            xs, ys = [p["wall_s"] for p in pts], [max(p["errors"][key], 1e-16) for p in pts]
+            style = "o-" if fam.startswith("fatjax") else "s--"
+            ax.plot(xs, ys, style, label=fam)
+        d = _point(res, "fatjax graded (default)")
+        ax.plot([d["wall_s"]], [max(d["errors"][key], 1e-16)], "k*", markersize=14, label="fatjax default")
+        ax.axhline(TARGETS["accuracy"], color="grey", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("wall time of one rollout (s)")
+        ax.set_ylabel(f"relative error of {key}")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("work-precision, paper's circle with 4 kg payload, 2 s (fatjax bench)", fontsize=10)
+    fig.tight_layout()
+    out = atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+    return Path(out)
+
