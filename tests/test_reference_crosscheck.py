@@ -1,4 +1,4 @@
-"""The JAX rollout against the independent numpy reading of SPEC (fatjax.studies.baselines.numpy_reference),
+"""The JAX rollout against the independent numpy reading of the model (docs/model.md; fatjax.studies.baselines.numpy_reference),
 on cases that are not the paper's: other gains, payload windows, walls, sigma-modification."""
 
 import numpy as np

@@ -44,7 +44,7 @@ def _fake_trajectory(n_samples=200, duration=2.0, seed=0):
 
 
 def test_configs_are_the_papers_cases():
-    """SPEC 1, 2, 6: payload 4 kg on the paper's windows, wall and duration of each scenario."""
+    """docs/model.md §5, §7, §16: payload 4 kg on the paper's windows, wall and duration of each scenario."""
     expect = {
         "circle": (0.0, 0.95, 2.0, "circle"),
         "circle_payload": (4.0, 0.95, 2.0, "circle"),

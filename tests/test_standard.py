@@ -1,4 +1,4 @@
-"""The standard FAT controller (SPEC 4, a reconstruction of Huang & Chien): Lyapunov-based
+"""The standard FAT controller (docs/model.md §11, a reconstruction of Huang & Chien): Lyapunov-based
 stability on the contact-free circle, gradients against finite differences, weight structure."""
 
 import jax
@@ -41,7 +41,7 @@ def _nonadaptive_v(params, traj):
 
 @pytest.mark.slow
 def test_lyapunov_nonadaptive_part_decays_and_stays_bounded():
-    """SPEC 4: V = s^T M_x s / 2 + e_I^T L e_I / 2 + sum_k |w~_k|^2 / (2 q_k). With
+    """docs/model.md §11.3: V = s^T M_x s / 2 + e_I^T L e_I / 2 + sum_k |w~_k|^2 / (2 q_k). With
     F_d = M^ a + C^ v + g^ + F_ext - Kd s, the skew symmetry of M_x' - 2 C_x, and
     L e_I' = f^ - f - Kc e_I - H J^-1 s (the last term cancels s^T J^-T H e_I), the
     adaptation laws cancel the weight-error terms and leave

@@ -1,4 +1,4 @@
-"""Desired trajectories (SPEC 2): the square's h_d is continuous with continuous h_d' and h_d'';
+"""Desired trajectories (docs/model.md §7): the square's h_d is continuous with continuous h_d' and h_d'';
 every returned derivative is the time derivative of the one before (autodiff and differences)."""
 
 import jax
@@ -81,7 +81,7 @@ def test_circle_matches_spec_geometry():
     p = _params("configs/circle.toml")
     d = desired(p, "circle", jnp.asarray(0.0))
     np.testing.assert_allclose(d.pos, [0.8, 0.8], atol=1e-15)  # starts at the bottom
-    # first crosses the wall x = 0.95 at t = asin(0.75)/pi = 0.26995 s (SPEC 2; paper: contact at 0.271 s)
+    # first crosses the wall x = 0.95 at t = asin(0.75)/pi = 0.26995 s (docs/model.md §7.1; paper: contact at 0.271 s)
     t = jnp.linspace(0.0, 0.5, 50001)
     x = np.asarray(desired(p, "circle", t).pos[:, 0])
     t_cross = float(t[np.argmax(x >= 0.95)])

@@ -262,7 +262,7 @@ def _resize(default: list[float], length: int) -> list[float]:
 
 
 def fastest_mode(cfg: Config) -> tuple[float, str]:
-    """An estimate of the fastest closed-loop eigenvalue magnitude (1/s) and what it is (SPEC 7):
+    """An estimate of the fastest closed-loop eigenvalue magnitude (1/s) and what it is (docs/model.md §14.6):
     the controller's modes (ControllerSpec.modes) and the wall spring against the lightest link."""
     modes = registry.get(cfg["controller"]["kind"]).modes
     cand = list(modes(cfg)) if modes is not None else []  # a controller without estimates: the plant's modes only

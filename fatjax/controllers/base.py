@@ -132,7 +132,7 @@ class ControllerSpec:
 
 
 def current_loop_modes(cfg: Any, kc: list[float], rate: float = 0.0, z_sq: float = 0.0) -> list[tuple[float, str]]:
-    """The fastest mode (1/s) of each joint's current loop, for the step-size check (SPEC 7).
+    """The fastest mode (1/s) of each joint's current loop, for the step-size check (docs/model.md §14.6).
 
     L e' + (Kc + R) e = -f~, made second order by an f adaptation at `rate` (1/s per unit
     regressor norm) with |Z|^2 = z_sq: s^2 + a s + b, a = (Kc + R)/L, b = rate z_sq / L

@@ -1,4 +1,4 @@
-"""The paper's FAT-based robust adaptive impedance controller (Section 4; SPEC 3).
+"""The paper's FAT-based robust adaptive impedance controller (Section 4; docs/model.md §10).
 
 Two Fourier-series estimates, W_xi of the lumped task-space uncertainty Xi (eq 10)
 and W_f of the current-loop term f (eq 22), each (n beta) x n, adapted by eq 29
@@ -130,7 +130,7 @@ def linear_form(n: int, basis_terms: int, reference: str = "filtered") -> Linear
 def make_proposed(n: int, basis_terms: int, reference: str = "filtered") -> Controller:
     """Build the proposed controller for n joints, beta = basis_terms, and a reference-model reading.
 
-    reference = "filtered" (SPEC reading A): v_d = h_t.
+    reference = "filtered" (reading A, docs/model.md §10.2): v_d = h_t.
     reference = "exact" (reading B): v_d = h_t + Kp^-1 (Kd h_t' + h_t''), so x_r = [h_t; h_t'].
     """
     _check_reading(reference)
@@ -164,7 +164,7 @@ TABLE = {
     "sigma_xi": number(0.0, "nonneg", "sigma-modification"),
     "sigma_f": number(0.0, "nonneg", "sigma-modification"),
     "lyapunov_q": vector([1.0, 1.0, 1.0, 1.0], length="2n", doc="diagonal of Q (eq 27), [h entries, h' entries]"),
-    "reference": Field("str", "filtered", choices=READINGS, doc="reference-model reading (SPEC 3)"),
+    "reference": Field("str", "filtered", choices=READINGS, doc="reference-model reading (docs/model.md §10.2)"),
     "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
     "basis_period": number(2.0, "positive", "s, T_b"),
 }

@@ -1,6 +1,6 @@
 """The standard FAT adaptive impedance controller of Huang and Chien (the paper's ref 28).
 
-A RECONSTRUCTION (SPEC 4): the paper only names it and its source was not available.
+A RECONSTRUCTION (docs/model.md §11): the paper only names it and its source was not available.
 Task-space M(h), C(h, h'), g(h) and the current-loop term f are each represented
 entry by entry by Fourier series (each entry m_ij, c_ij, g_i, f_i has its own beta
 coefficients) and adapted by gradient laws from V = s^T M_x s / 2 + e_I^T L e_I / 2 + ...
@@ -175,7 +175,7 @@ def _linear_form(n: int, options: Mapping[str, Any]) -> LinearForm:
 # loop faster, so it needs the smaller share to stay within 1e-4 of a converged run.
 SPEC = ControllerSpec(
     name="standard",
-    summary="Huang and Chien's FAT adaptive impedance controller (a reconstruction, SPEC 4); knows J and H only",
+    summary="Huang and Chien's FAT adaptive impedance controller (a reconstruction, docs/model.md §11); knows J and H only",
     table=TABLE,
     gains=StandardGains,
     make=_make,

@@ -42,7 +42,7 @@ def absolute_angles(q: Array) -> Array:
 
 def _running_sum(xs: list[Array]) -> list[Array]:
     # Unrolled over the (static, small) number of links: scalar ops fuse into few
-    # XLA kernels, where cumsum would lower to reduce-window calls (SPEC 7).
+    # XLA kernels, where cumsum would lower to reduce-window calls (docs/model.md §14.5).
     out, acc = [], None
     for x in xs:
         acc = x if acc is None else acc + x
@@ -202,7 +202,7 @@ def bias_forces(p: ArmParams, q: Array, qd: Array, masses: Array | None = None) 
         cq1, cq2 = -2.0 * hcor * (qd[0] * qd[1] + 0.5 * qd[1] ** 2), hcor * qd[0] ** 2
         c1, c12 = trig.cos(q[0]), trig.cos(q[0] + q[1])
         g = p.gravity
-        # eq 43 prints an extra g inside g1 (misprint, SPEC 1).
+        # eq 43 prints an extra g inside g1 (misprint, docs/model.md §2.2).
         g1 = m1 * lc1 * g * c1 + m2 * g * (lc2 * c12 + l1 * c1)
         g2 = m2 * lc2 * g * c12
         return _vec([cq1 + g1, cq2 + g2], q)
@@ -216,7 +216,7 @@ def kinetic_energy(p: ArmParams, q: Array, qd: Array, masses: Array | None = Non
 
 def matvec(a: Array, x: Array) -> Array:
     """a @ x for a small matrix a (m, k) and x (k,), unrolled over k (static) into elementwise
-    ops: XLA:CPU fuses these into their neighbours, where a dot is a kernel of its own (SPEC 7).
+    ops: XLA:CPU fuses these into their neighbours, where a dot is a kernel of its own (docs/model.md §14.5).
     A Lanes x (fatjax.util.lanes) gives a Lanes, computed entry by entry."""
     if isinstance(x, Lanes) or isinstance(a, Lanes):
         return Lanes(_row_dot([a[i, j] for j in range(a.shape[1])], x) for i in range(a.shape[0]))
@@ -241,7 +241,7 @@ def _row_dot(row: list[Array], x: Array) -> Array:
 
 
 def small_solve(a: Array, b: Array) -> Array:
-    """Solve a x = b, b of shape (n,), closed form (Cramer) for n = 2, 3 (SPEC 7); for n = 2 a
+    """Solve a x = b, b of shape (n,), closed form (Cramer) for n = 2, 3 (docs/model.md §6); for n = 2 a
     Lanes b gives a Lanes x."""
     n = a.shape[0]
     if n == 2:

@@ -1,4 +1,4 @@
-"""Truncated Fourier basis of the FAT controllers (Section 4, SPEC 3).
+"""Truncated Fourier basis of the FAT controllers (Section 4, docs/model.md §9).
 
 z(t) = [1, cos(w t), sin(w t), ..., cos(K w t), sin(K w t)], beta = 2 K + 1 terms,
 w = 2 pi / T_b. The paper uses beta = 11 and our default T_b = 2 s.

@@ -2,7 +2,7 @@
 
 State x = (q, q', I), each (n,). The payload adds `mass` kg to the last link during
 the steps whose midpoint lies in [t_on, t_off), so the mass is constant within a step
-and no RK4 step straddles a jump (SPEC 1); on a uniform grid these are the steps
+and no RK4 step straddles a jump (docs/model.md §5); on a uniform grid these are the steps
 [round(t_on/dt), round(t_off/dt)), and a graded grid has nodes at t_on and t_off.
 """
 
@@ -82,7 +82,7 @@ def lumped_uncertainty(p: PlantParams, x: PlantState, hdd: Array) -> Array:
 
 
 def initial_state(p: PlantParams, start: Array) -> PlantState:
-    """At rest at the task point `start` (elbow up, q2 > 0), currents zero (SPEC 1).
+    """At rest at the task point `start` (elbow up, q2 > 0), currents zero (docs/model.md §2.5).
 
     start: the initial h, (n,): (x, y) m for n = 2; (x, y, phi) (m, m, rad) for n = 3,
     solved in closed form through the wrist point (arm.inverse_kinematics_3link).

@@ -1,4 +1,4 @@
-"""Desired task-space trajectories h_d(t) with their first three time derivatives (SPEC 2).
+"""Desired task-space trajectories h_d(t) with their first three time derivatives (docs/model.md §7).
 
 Kinds (static): "circle" (the paper's), "square" (ours: quintic time scaling per side),
 "hold" (a constant set point at `center`, used to check steady contact forces).

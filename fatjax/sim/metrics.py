@@ -1,4 +1,4 @@
-"""Metrics of SPEC 5. Integrals are extra integrator states so they do not depend on sampling.
+"""Metrics (docs/model.md §13). Integrals are extra integrator states so they do not depend on sampling.
 
 Integrals (over [0, T]):
   mse_task = 1/2 int |h - h_t|^2 dt      (the paper's task-space "MSE", m^2 s)

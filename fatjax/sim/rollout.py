@@ -261,7 +261,7 @@ def _rollout_reference(params: Params, static: Static) -> RolloutResult:
     h_k = grid.steps(steps).astype(dtype)
     t_stage = jnp.stack([t_k, t_k + 0.5 * h_k, t_k + h_k], axis=1)  # (n_steps, 3)
     ref_all = reference_signals(params, static, t_stage.reshape(-1))
-    # One (n_steps, 3, F) array: few scan-input leaves keep XLA's CPU loop cheap (SPEC 7).
+    # One (n_steps, 3, F) array: few scan-input leaves keep XLA's CPU loop cheap (docs/model.md §14.5).
     packed, unpack = _pack(ref_all)
     stages = packed.reshape(n_steps, 3, -1)
 

@@ -1,4 +1,4 @@
-"""What the paper reports (SPEC 6): its two controllers, its table of errors and the weight
+"""What the paper reports (docs/model.md §16.1): its two controllers, its table of errors and the weight
 matrices it claims. Data only; fatjax.studies.reproduce and fatjax.studies.scaling compare against it.
 """
 

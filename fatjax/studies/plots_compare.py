@@ -87,7 +87,7 @@ def summary_figure(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
     ax.set_yscale("log")
     ax.set_xticks(x, labels, fontsize=7)
     ax.set_ylabel(r"mse_task = $\frac{1}{2}\int |h - h_t|^2 dt$ [m$^2$ s]")
-    ax.set_title("mse_task per case, paper vs ours\n(the standard controller is a reconstruction, SPEC 4)")
+    ax.set_title("mse_task per case, paper vs ours\n(the standard controller is a reconstruction, docs/model.md §11)")
     ax.grid(alpha=0.3, axis="y", which="both")
     ax.legend(fontsize=8)
     return save_figure(fig, path)

@@ -1,4 +1,4 @@
-"""The paper's whole comparison (Section 5; SPEC 6): 2 controllers x 4 scenarios, side by side with ours.
+"""The paper's whole comparison (Section 5; docs/model.md §16): 2 controllers x 4 scenarios, side by side with ours.
 
     cases = load_cases()                          # the 8 (scenario, controller) configs
     results = run_cases(cases, save_every=10)     # metrics (+ trajectories) per case
@@ -8,8 +8,8 @@
 
 `reproduce(out)` does all of it and the figures; `fatjax reproduce` is its command line.
 
-The standard controller is a RECONSTRUCTION (SPEC 4): the paper only names it, and its
-gains ("same as ref 28") are not given, so ours are SPEC 4's defaults.
+The standard controller is a RECONSTRUCTION (docs/model.md §11): the paper only names it, and its
+gains ("same as ref 28") are not given, so ours are the defaults of docs/model.md §11.4.
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ class Case:
 
 @dataclasses.dataclass(frozen=True)
 class CaseResult:
-    """metrics: {name: float | bool} (SPEC 5); trajectory: {name: array with leading time axis},
+    """metrics: {name: float | bool} (docs/model.md §13); trajectory: {name: array with leading time axis},
     None when run with save_every = 0; seconds: wall time of the call (the first call of each
     Static includes its compilation)."""
 
@@ -396,7 +396,7 @@ def build_report(results: Sequence[CaseResult], costs: Mapping[str, Mapping[str,
         comparison.append({"scenario": s.name, "paper_standard_over_proposed": paper_ratio, "ours_standard_over_proposed": ours_ratio})
     return {
         "paper": "Izadbakhsh, Kheirkhahan, Khorashadizadeh, Robotica 2019, Section 5",
-        "note": "The standard controller is a reconstruction (SPEC 4): the paper gives neither its equations nor its gains.",
+        "note": "The standard controller is a reconstruction (docs/model.md §11): the paper gives neither its equations nor its gains.",
         "device": f"{jax.default_backend()} ({jax.devices()[0].device_kind})",
         "cases": rows,
         "comparison": comparison,

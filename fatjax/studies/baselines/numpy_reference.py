@@ -1,14 +1,14 @@
-"""Independent numpy reference of the fatjax simulation (SPEC.md sections 1-5, 7).
+"""Independent numpy reference of the fatjax simulation (docs/model.md §2-§14).
 
-This module is a second, separate reading of SPEC.md, written without looking
-at the JAX package, so that the two can be cross-checked. It is also the
-"numpy RK4" and "scipy solve_ivp" baseline of the benchmark.
+This module is a second, separate reading of the model's equations (docs/model.md),
+written without looking at the JAX package, so that the two can be cross-checked. It is
+also the "numpy RK4" and "scipy solve_ivp" baseline of the benchmark.
 
 Simulated: a two-link planar arm driven by DC motors (paper eq 1, 2, 43) pressing
 on a wall (eq 44), with an optional payload on link 2, under either
 
-* the proposed FAT impedance controller (SPEC 3; reference "filtered" or "exact"), or
-* the reconstructed standard FAT controller of Huang & Chien (SPEC 4).
+* the proposed FAT impedance controller (docs/model.md §10; reference "filtered" or "exact"), or
+* the reconstructed standard FAT controller of Huang & Chien (docs/model.md §11).
 
 Everything that evolves in time -- plant (q, q', I), target impedance h_t,
 reference model h_r, adaptive weights and the metric integrals -- is one flat
@@ -415,7 +415,7 @@ def _integral_metrics(model, y):
 
 
 def simulate_rk4(cfg: dict) -> dict:
-    """Fixed-step classic RK4 rollout over [0, duration]; returns the SPEC 5 metrics."""
+    """Fixed-step classic RK4 rollout over [0, duration]; returns the metrics of docs/model.md §13."""
     model = ReferenceModel(cfg)
     dt = model.dt
     N = int(round(model.duration / dt))
