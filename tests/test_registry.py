@@ -51,7 +51,7 @@ from typing import NamedTuple
 from jax import Array
 
 from fatjax.physics import arm
-from fatjax.controllers.base import Controller, ControllerSpec, ControlOutput, current_loop_modes
+from fatjax.controllers.base import Controller, ControllerDef, ControlOutput, current_loop_modes
 from fatjax.util.schema import vector
 
 
@@ -75,7 +75,7 @@ def make(n, options):
     return Controller("task_pd", init, step, num_weights=0)
 
 
-SPEC = ControllerSpec(
+CONTROLLER = ControllerDef(
     name="task_pd", summary="task-space PD (test)", gains=Gains, make=make,
     table={"Kp": vector([400.0, 400.0]), "Kd": vector([40.0, 40.0]), "Kc": vector([50.0, 50.0])},
     tunable=("Kp", "Kd", "Kc"), default_tuned=("Kp", "Kd"), dt_max_share=0.5,

@@ -23,7 +23,7 @@ from fatjax.util.schema import ConfigError, Field, check_value, number, suggest,
 
 # Graded grid defaults (fatjax.sim.grid): the largest step is a share of the integrator's stability
 # limit of the fastest closed-loop mode, never above the cap. Each controller declares its share
-# (ControllerSpec.dt_max_share), measured as the largest that keeps mse_task and mse_current of
+# (ControllerDef.dt_max_share), measured as the largest that keeps mse_task and mse_current of
 # the paper's circle with the payload within 1e-4 (relative) of a converged run
 # (tests/test_grid.py checks the shipped configs; `fatjax bench` prints the errors).
 DT_MAX_CAP = 1e-3
@@ -263,7 +263,7 @@ def _resize(default: list[float], length: int) -> list[float]:
 
 def fastest_mode(cfg: Config) -> tuple[float, str]:
     """An estimate of the fastest closed-loop eigenvalue magnitude (1/s) and what it is (docs/model.md §14.6):
-    the controller's modes (ControllerSpec.modes) and the wall spring against the lightest link."""
+    the controller's modes (ControllerDef.modes) and the wall spring against the lightest link."""
     modes = registry.get(cfg["controller"]["kind"]).modes
     cand = list(modes(cfg)) if modes is not None else []  # a controller without estimates: the plant's modes only
     m_eff = min(cfg["robot"]["link_masses"])

@@ -11,14 +11,14 @@ from fatjax.controllers import registry
 from fatjax.controllers.registry import names
 
 if TYPE_CHECKING:
-    from fatjax.controllers.base import Controller, ControllerSpec
+    from fatjax.controllers.base import Controller, ControllerDef
 
 # Loaded on first use, so that fatjax.config.load can import the registry without JAX.
 _EXPORTS = {
     "Controller": "fatjax.controllers.base",
     "ControllerInputs": "fatjax.controllers.base",
     "ControllerParams": "fatjax.controllers.base",
-    "ControllerSpec": "fatjax.controllers.base",
+    "ControllerDef": "fatjax.controllers.base",
     "LinearForm": "fatjax.controllers.base",
     "ModelParams": "fatjax.controllers.base",
     "Reference": "fatjax.controllers.base",
@@ -35,12 +35,12 @@ def __getattr__(name: str) -> Any:
 
 def make_controller(kind: str, n: int, options: Mapping[str, Any]) -> Controller:
     """The registered controller `kind` for n joints; options: its static table keys
-    (ControllerSpec.options), for example {"basis_terms": 11, "reference": "filtered"}."""
+    (ControllerDef.options), for example {"basis_terms": 11, "reference": "filtered"}."""
     return registry.get(kind).make(n, options)
 
 
-def spec(kind: str) -> ControllerSpec:
-    """The registered controller's ControllerSpec (ConfigError naming controller.kind if unknown)."""
+def spec(kind: str) -> ControllerDef:
+    """The registered controller's ControllerDef (ConfigError naming controller.kind if unknown)."""
     return registry.get(kind)
 
 
@@ -50,7 +50,7 @@ __all__ = [
     "Controller",
     "ControllerInputs",
     "ControllerParams",
-    "ControllerSpec",
+    "ControllerDef",
     "LinearForm",
     "Measurement",
     "ModelParams",

@@ -87,9 +87,9 @@ class LinearForm(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class ControllerSpec:
+class ControllerDef:
     """Everything the rest of fatjax asks about a controller: one per controller module (its
-    `SPEC`), registered by one line in fatjax.controllers.registry.
+    `CONTROLLER`), registered by one line in fatjax.controllers.registry.
 
     name: the registry name, also the name of its config table and of `controller.kind`.
     summary: one line, what it is and what it knows of the plant (docs, reports).

@@ -26,9 +26,9 @@ from jax import Array
 
 from fatjax.controllers.base import (
     Controller,
+    ControllerDef,
     ControllerInputs,
     ControllerParams,
-    ControllerSpec,
     ControlOutput,
     current_loop_modes,
 )
@@ -115,7 +115,7 @@ def gain_values(cfg: Any) -> Mapping[str, Any]:
     }
 
 
-SPEC = ControllerSpec(
+CONTROLLER = ControllerDef(
     name="nominal",
     summary="non-adaptive baseline: nominal-model computed-torque impedance control with a P current loop; "
     "knows the configured (nominal) arm and motors, not the payload",

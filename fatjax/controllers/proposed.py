@@ -16,9 +16,9 @@ from jax import Array
 
 from fatjax.controllers.base import (
     Controller,
+    ControllerDef,
     ControllerInputs,
     ControllerParams,
-    ControllerSpec,
     ControlOutput,
     LinearForm,
     current_loop_modes,
@@ -197,7 +197,7 @@ def _linear_form(n: int, options: Mapping[str, Any]) -> LinearForm:
 
 # The graded grid's dt_max share 0.6 leaves a margin below 0.8, where sigma-modification
 # (sigma_f = 0.05) already made the paper's circle unstable: the mode estimate is approximate.
-SPEC = ControllerSpec(
+CONTROLLER = ControllerDef(
     name="proposed",
     summary="the paper's FAT-based robust adaptive impedance controller; knows J and H only (Section 4)",
     table=TABLE,

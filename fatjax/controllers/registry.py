@@ -1,6 +1,6 @@
 """The controller registry: one line per controller, its name and the module that defines it.
 
-Each module holds a `SPEC` (fatjax.controllers.base.ControllerSpec) that declares everything
+Each module holds a `CONTROLLER` (fatjax.controllers.base.ControllerDef) that declares everything
 the rest of the code asks about a controller: its config table, gains, tunable gains, its
 (init, step) pair, the fast modes for the step-size check and, optionally, the structure the
 fast rollout uses. Config, batch, tuning, reproduce, scaling, bench and plots look a
@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 from fatjax.util.schema import ConfigError, suggest
 
 if TYPE_CHECKING:
-    from fatjax.controllers.base import ControllerSpec
+    from fatjax.controllers.base import ControllerDef
 
 REGISTRY: dict[str, str] = {
     "proposed": "fatjax.controllers.proposed",  # the paper's FAT robust adaptive impedance controller
@@ -40,7 +40,7 @@ def on_change(listener: Callable[[], None]) -> Callable[[], None]:
 
 
 def register(name: str, module: str) -> None:
-    """Register controller `name`, defined by the importable `module` (its SPEC), at run time
+    """Register controller `name`, defined by the importable `module` (its CONTROLLER), at run time
     (the registry line above does the same for the shipped ones)."""
     REGISTRY[name] = module
     for listener in _LISTENERS:
@@ -59,11 +59,11 @@ def names() -> tuple[str, ...]:
     return tuple(REGISTRY)
 
 
-def get(name: str, key: str = "controller.kind") -> ControllerSpec:
-    """The ControllerSpec of a registered controller; ConfigError naming `key` otherwise."""
+def get(name: str, key: str = "controller.kind") -> ControllerDef:
+    """The ControllerDef of a registered controller; ConfigError naming `key` otherwise."""
     if name not in REGISTRY:
         raise ConfigError(f"{key}: {name!r} is not a registered controller (registered: {', '.join(REGISTRY)}){suggest(name, REGISTRY)}")
-    spec = importlib.import_module(REGISTRY[name]).SPEC
+    spec = importlib.import_module(REGISTRY[name]).CONTROLLER
     if spec.name != name:  # pragma: no cover - a registry typo
-        raise AssertionError(f"{REGISTRY[name]}.SPEC is named {spec.name!r}, registered as {name!r}")
+        raise AssertionError(f"{REGISTRY[name]}.CONTROLLER is named {spec.name!r}, registered as {name!r}")
     return spec

@@ -16,9 +16,9 @@ from jax import Array
 
 from fatjax.controllers.base import (
     Controller,
+    ControllerDef,
     ControllerInputs,
     ControllerParams,
-    ControllerSpec,
     ControlOutput,
     LinearForm,
     current_loop_modes,
@@ -173,7 +173,7 @@ def _linear_form(n: int, options: Mapping[str, Any]) -> LinearForm:
 
 # dt_max share 0.3: its mse_current is 20x smaller than the proposed one's and its current
 # loop faster, so it needs the smaller share to stay within 1e-4 of a converged run.
-SPEC = ControllerSpec(
+CONTROLLER = ControllerDef(
     name="standard",
     summary="Huang and Chien's FAT adaptive impedance controller (a reconstruction, docs/model.md §11); knows J and H only",
     table=TABLE,

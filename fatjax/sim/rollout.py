@@ -48,7 +48,7 @@ class Static:
     """Static structure: changing any field recompiles.
 
     n_links; controller: a registered name (fatjax.controllers.registry); options: the
-    controller's static table keys as sorted (key, value) pairs (ControllerSpec.options,
+    controller's static table keys as sorted (key, value) pairs (ControllerDef.options,
     for example (("basis_terms", 11), ("reference", "filtered")), the proposed controller's, which
     are the defaults; a basis_terms option needs a basis_period gain); trajectory kind;
     integrator ("rk4" | "euler");
@@ -142,7 +142,7 @@ def reference_signals(params: Params, static: Static, t: Array) -> Reference:
 
 def controller_of(static: Static) -> Controller:
     """The (init, step) pair of the static's registered controller. Static.options must name
-    exactly the controller's static keys (ControllerSpec.options): `build` sets them; a Static
+    exactly the controller's static keys (ControllerDef.options): `build` sets them; a Static
     made by hand for another controller than the default must set them too."""
     want = set(controller_spec(static.controller).options)
     if set(dict(static.options)) != want:
