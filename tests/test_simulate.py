@@ -71,7 +71,7 @@ def test_precision_float32_after_float64_in_one_process():
 
 
 def test_save_is_atomic_and_checks_its_directory(tmp_path):
-    """SimResult.save writes through fatjax.io (no temporary left) and refuses a file as its directory."""
+    """SimResult.save writes through fatjax.util.io (no temporary left) and refuses a file as its directory."""
     from fatjax.config.load import ConfigError
     from fatjax.runs.simulate import SimResult
 

@@ -34,20 +34,14 @@ from typing import Any
 import numpy as np
 
 from fatjax.config.load import Config, ConfigError, schema, time_grid
+from fatjax.config.owned import DISTRIBUTIONS, SWEEP
 from fatjax.controllers.registry import REGISTRY as KINDS
 from fatjax.runs.batch import INFEASIBLE, batchable, chunk_size, infeasible_scenarios, simulate_batch
 from fatjax.sim.metrics import METRIC_NAMES
-from fatjax.util.schema import suggest
+from fatjax.util.schema import check_table, check_value, suggest
 
-DISTRIBUTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "uniform": (("low", "high"), ()),
-    "normal": (("mean", "std"), ()),
-    "lognormal": (("mean", "std"), ()),
-    "choice": (("values",), ("weights",)),
-}
-"""kind -> (required parameters, optional parameters)."""
-
-SWEEP_KEYS = ("samples", "seed", "chunk", "controllers", "dist")
+# The fields of [sweep] and of a distribution's table (kinds, defaults, checks, docs) are declared in
+# fatjax.config.owned (SWEEP, DISTRIBUTIONS) and checked by fatjax.util.schema.check_table.
 SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m not in ("diverged", "divergence_time"))
 
 
@@ -62,24 +56,6 @@ class Distribution:
 
     def describe(self) -> dict[str, Any]:
         return {"kind": self.kind, **{k: v.tolist() for k, v in self.params.items()}}
-
-
-def _numbers(name: str, value: Any, allow_nested: bool = False) -> np.ndarray:
-    """A number or a list of numbers (or, for choice values, a list of equal-length lists)."""
-
-    def is_num(x: Any) -> bool:
-        return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-    ok = is_num(value) or (isinstance(value, list) and len(value) > 0 and all(is_num(x) for x in value))
-    if not ok and allow_nested and isinstance(value, list) and value:
-        rows = [r for r in value if isinstance(r, list) and r and all(is_num(x) for x in r)]
-        ok = len(rows) == len(value) and len({len(r) for r in rows}) == 1
-    if not ok:
-        raise ConfigError(f"{name}: expected a number or a non-empty list of numbers, got {value!r}")
-    a = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{name}: must be finite, got {value!r}")
-    return a
 
 
 def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> dict[str, Distribution]:
@@ -104,14 +80,10 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
             raise ConfigError(f"{name}.kind: missing; expected one of {', '.join(DISTRIBUTIONS)}")
         if kind not in DISTRIBUTIONS:
             raise ConfigError(f"{name}.kind: unknown distribution {kind!r}; expected one of {', '.join(DISTRIBUTIONS)}{suggest(str(kind), DISTRIBUTIONS)}")
-        required, optional = DISTRIBUTIONS[kind]
-        for p in body:
-            if p != "kind" and p not in required + optional:
-                raise ConfigError(f"{name}.{p}: not a parameter of {kind} (takes {', '.join(required + optional)}){suggest(p, required + optional)}")
-        for p in required:
-            if p not in body:
-                raise ConfigError(f"{name}.{p}: missing parameter of {kind}")
-        params = {p: _numbers(f"{name}.{p}", body[p], allow_nested=(p == "values")) for p in required + optional if p in body}
+        fields = DISTRIBUTIONS[kind]
+        checked = check_table(name, fields, {p: v for p, v in body.items() if p != "kind"},
+                              unknown=f"not a parameter of {kind} (takes {', '.join(fields)})", missing=f"missing parameter of {kind}")
+        params = {p: np.asarray(v, dtype=float) for p, v in checked.items() if v is not None}
         if kind == "choice":
             vals = params["values"]
             shape = tuple(vals.shape[1:])
@@ -119,16 +91,14 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
                 w = params["weights"]
                 if w.shape != (vals.shape[0],):
                     raise ConfigError(f"{name}.weights: expected {vals.shape[0]} weights (one per value), got {body['weights']!r}")
-                if np.any(w < 0) or not w.sum() > 0:
+                if not w.sum() > 0:  # (each weight is >= 0: DISTRIBUTIONS)
                     raise ConfigError(f"{name}.weights: must be non-negative with a positive sum, got {body['weights']!r}")
         else:
             shapes = {a.shape for a in params.values() if a.ndim}
             if len(shapes) > 1:
                 raise ConfigError(f"{name}: parameter lists differ in length ({', '.join(f'{p} has {a.size}' for p, a in params.items())})")
             shape = shapes.pop() if shapes else ()
-            a, b = (params[p] for p in required)
-            if kind in ("normal", "lognormal") and np.any(b < 0):
-                raise ConfigError(f"{name}.std: must be non-negative, got {body['std']!r}")
+            a, b = (params[p] for p in fields)  # (std >= 0: DISTRIBUTIONS)
             if kind == "uniform" and np.any(a > b):
                 raise ConfigError(f"{name}: low {body['low']!r} exceeds high {body['high']!r}")
         table_name, field = key.split(".")
@@ -183,10 +153,8 @@ def sample(dists: Mapping[str, Distribution], n: int, seed: int) -> dict[str, np
     import jax
     import jax.numpy as jnp
 
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise ConfigError(f"samples: must be a positive integer, got {n!r}")
-    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
-        raise ConfigError(f"seed: must be an integer in [0, 2^32), got {seed!r}")
+    check_value("samples", SWEEP["samples"], n)
+    check_value("seed", SWEEP["seed"], seed)
     dtype = jnp.result_type(float)
     draw = _draw_fn()
     out: dict[str, np.ndarray] = {}
@@ -222,42 +190,18 @@ class SweepSpec:
     dists: Mapping[str, Distribution]
 
 
-def _int(name: str, value: Any, low: int) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ConfigError(f"{name}: expected an integer >= {low}, got {value!r}")
-    return value
-
-
 def parse_sweep(table: Mapping[str, Any], default_controller: str) -> SweepSpec:
     """Validate a [sweep] table (see the module docstring)."""
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"sweep: expected a table, got {table!r}")
-    for k in table:
-        if k not in SWEEP_KEYS:
-            raise ConfigError(f"sweep.{k}: unknown key{suggest(k, SWEEP_KEYS)}")
-    samples = _int("sweep.samples", table.get("samples", 256), 1)
-    seed = _int("sweep.seed", table.get("seed", 0), 0)
-    if seed >= 2**32:
-        raise ConfigError(f"sweep.seed: must be below 2^32, got {seed}")
-    chunk = table.get("chunk")
-    if chunk is not None:
-        chunk = _int("sweep.chunk", chunk, 1)
-    ctrls = table.get("controllers", [default_controller])
-    if not isinstance(ctrls, list) or not ctrls or not all(isinstance(c, str) for c in ctrls):
-        raise ConfigError(f"sweep.controllers: expected a non-empty list of controller names, got {ctrls!r}")
-    for c in ctrls:
-        if c not in KINDS:
-            raise ConfigError(f"sweep.controllers: unknown controller {c!r}; expected one of the registered {', '.join(KINDS)}{suggest(c, KINDS)}")
-    if len(set(ctrls)) != len(ctrls):
-        raise ConfigError(f"sweep.controllers: lists a controller twice: {ctrls!r}")
-    if "dist" not in table or not table["dist"]:
+    t = check_table("sweep", SWEEP, table)
+    ctrls = t["controllers"] or [default_controller]
+    if not t["dist"]:
         raise ConfigError('sweep.dist: no distributions; add e.g. [sweep.dist."payload.mass"] kind = "uniform", low = 0.0, high = 4.0')
-    dists = parse_distributions(table["dist"], "sweep.dist")
+    dists = parse_distributions(t["dist"], "sweep.dist")
     for key in dists:
-        t = key.split(".")[0]
-        if t in KINDS and t not in ctrls:
-            raise ConfigError(f"sweep.dist.{key}: a gain of {t}, which is not in sweep.controllers {ctrls!r}")
-    return SweepSpec(samples, seed, chunk, tuple(ctrls), dists)
+        table_name = key.split(".")[0]
+        if table_name in KINDS and table_name not in ctrls:
+            raise ConfigError(f"sweep.dist.{key}: a gain of {table_name}, which is not in sweep.controllers {ctrls!r}")
+    return SweepSpec(t["samples"], t["seed"], t["chunk"], tuple(ctrls), dists)
 
 
 def sweep_spec(cfg: Config, samples: int | None = None, seed: int | None = None, chunk: int | None = None) -> SweepSpec:
@@ -268,9 +212,7 @@ def sweep_spec(cfg: Config, samples: int | None = None, seed: int | None = None,
     check_shapes(spec.dists, cfg, "sweep.dist")
     over = {k: v for k, v in (("samples", samples), ("seed", seed), ("chunk", chunk)) if v is not None}
     for k, v in over.items():
-        _int(f"--{k}", v, 1 if k != "seed" else 0)
-    if seed is not None and seed >= 2**32:
-        raise ConfigError(f"--seed: must be below 2^32, got {seed}")
+        check_value(f"--{k}", SWEEP[k], v)
     return dataclasses.replace(spec, **over)
 
 
