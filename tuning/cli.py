@@ -14,8 +14,8 @@ from pathlib import Path
 
 from fatjax.cli.main import Parser, UsageError, run_with_subcommands
 from fatjax.config.load import ConfigError, check_running_gains, load_config, parse_override
-from fatjax.runs.simulate import json_safe
 from fatjax.util.interrupt import entry_point
+from fatjax.util.io import json_safe
 from tuning.spec import METHODS
 
 

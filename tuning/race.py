@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 from fatjax.config.load import Config
-from fatjax.runs.simulate import json_safe
+from fatjax.util.io import json_safe
 from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
 from tuning.report import fmt, mse_task_ratio, summarize

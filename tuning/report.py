@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from fatjax.runs.simulate import json_safe
+from fatjax.util.io import json_safe
 from tuning.objective import Theta, gains_of
 from tuning.train import TuneResult, make_evaluator
 

@@ -22,10 +22,9 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from fatjax.cli.main import UsageError
-    from fatjax.runs.simulate import json_safe
     from fatjax.studies.bench import figure, report
     from fatjax.studies.bench import run as run_bench
-    from fatjax.util.io import atomic_write_text, check_output_dir, check_output_file
+    from fatjax.util.io import atomic_write_text, check_output_dir, check_output_file, json_safe
 
     # The bench times first calls including compilation: the persistent cache that the command
     # line switches on would hand it programs compiled by earlier runs. (Its tuning-job row

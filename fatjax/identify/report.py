@@ -10,8 +10,7 @@ import numpy as np
 
 from fatjax.config.load import Config
 from fatjax.identify.run import Identification, column_labels, summary
-from fatjax.runs.simulate import json_safe
-from fatjax.util.io import atomic_savefig, atomic_write_text
+from fatjax.util.io import atomic_savefig, atomic_write_text, json_safe
 
 OUTPUT_FILES = ("fitted.toml", "report.md", "report.json", "residuals.png")
 

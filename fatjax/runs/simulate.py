@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +24,7 @@ class SimResult:
 
     def save(self, out: str | Path) -> list[Path]:
         """Write metrics.json and trajectory.npz into directory `out` (each atomically); returns the paths."""
-        from fatjax.util.io import atomic_savez, atomic_write_text, check_output_dir
+        from fatjax.util.io import atomic_savez, atomic_write_text, check_output_dir, json_safe
 
         out = check_output_dir(out, "out", OUTPUT_FILES)
         out.mkdir(parents=True, exist_ok=True)
@@ -37,17 +36,6 @@ class SimResult:
 
 OUTPUT_FILES = ("metrics.json", "trajectory.npz")
 """What SimResult.save writes into its directory."""
-
-
-def json_safe(obj: Any) -> Any:
-    """Replace non-finite floats with None (JSON has no inf/NaN)."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def metrics_dict(metrics: Any) -> dict[str, Any]:

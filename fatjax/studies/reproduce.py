@@ -31,9 +31,10 @@ import numpy as np
 
 from fatjax.config.load import Config, ConfigError, build, load_config, use_precision
 from fatjax.controllers import ControllerInputs, registry
-from fatjax.runs.simulate import json_safe, metrics_dict
+from fatjax.runs.simulate import metrics_dict
 from fatjax.sim.rollout import Static, controller_of, reference_signals, rollout
 from fatjax.studies.paper import PAPER, PAPER_CONTROLLERS, paper_matrices
+from fatjax.util.io import json_safe
 
 
 class Scenario(NamedTuple):

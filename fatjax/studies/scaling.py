@@ -40,10 +40,10 @@ from fatjax.controllers import ControllerInputs, make_controller, spec
 from fatjax.physics import plant as plant_mod
 from fatjax.physics.trajectory import task_start
 from fatjax.runs.batch import replace
-from fatjax.runs.simulate import json_safe
 from fatjax.sim.integrator import INTEGRATORS
 from fatjax.sim.rollout import Params, Static, closed_loop, controller_of, reference_signals, rollout
 from fatjax.studies.paper import PAPER_CONTROLLERS, paper_entries, paper_matrices
+from fatjax.util.io import json_safe
 
 SUPPORTED_N = (2, 3)
 CONTROLLERS = PAPER_CONTROLLERS  # the paper's claim is about its two controllers

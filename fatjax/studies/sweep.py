@@ -461,8 +461,7 @@ def output_names(spec: SweepSpec, plots: bool = True) -> list[str]:
 
 def write_outputs(result: SweepResult, out: str | Path, plots: bool = True) -> list[Path]:
     """DIR/scenarios.csv, DIR/summary.json and (plots) the figures; returns the paths."""
-    from fatjax.runs.simulate import json_safe
-    from fatjax.util.io import atomic_write_text, check_output_dir
+    from fatjax.util.io import atomic_write_text, check_output_dir, json_safe
 
     out = check_output_dir(out, "out", output_names(result.spec, plots))
     out.mkdir(parents=True, exist_ok=True)

@@ -15,6 +15,7 @@ half of one. The destination's folder must exist.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import tempfile
 from collections.abc import Iterator
@@ -176,3 +177,14 @@ def atomic_savefig(fig: Any, path: str | os.PathLike[str], **kwargs: Any) -> Pat
     with _atomic(path, "wb") as fh:
         fig.savefig(fh, **kwargs)
     return Path(path)
+
+
+def json_safe(obj: Any) -> Any:
+    """Replace non-finite floats with None (JSON has no inf/NaN)."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
