@@ -20,16 +20,15 @@ import csv
 import io
 import json
 import math
-import statistics
 import time
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
 from fatjax.config.load import Config
 from fatjax.util.io import json_safe
+from fatjax.util.timing import timed
 from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
 from tuning.report import fmt, mse_task_ratio, summarize
@@ -42,24 +41,14 @@ GRADIENT_METHODS = ("adam", "lbfgs")
 CSV_FIELDS = ("method", "iteration", "wall_s", "rollouts", "grad_evals", "rollout_equiv", "train_loss", "val_loss", "best_val_loss")
 
 
-def _timed(fn: Any, *args: Any, reps: int = 3) -> float:
-    """Median wall time of fn(*args) after one warm-up call (compilation excluded)."""
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def measure_grad_cost(pb: Any) -> dict[str, float]:
     """Seconds of one forward evaluation and one value_and_grad (tune.mode) on the training set, and their ratio."""
     obj = objective_of(pb)
     theta0 = initial_theta(pb.params, pb.spec)
     evaluate = make_evaluator(pb.static, pb.spec)  # the same loss, already compiled by setup for the training set
-    t_fwd = _timed(evaluate, theta0, pb.params, pb.train, pb.train_limits)
-    t_grad = _timed(full_value_and_grad(obj, pb.spec.mode), theta0, obj.data)
+    t_fwd = timed(lambda: evaluate(theta0, pb.params, pb.train, pb.train_limits), 3)["wall_s"]
+    grad = full_value_and_grad(obj, pb.spec.mode)
+    t_grad = timed(lambda: grad(theta0, obj.data), 3)["wall_s"]
     return {"forward_s": t_fwd, "value_and_grad_s": t_grad, "grad_cost": t_grad / t_fwd}
 
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,7 @@ from typing import Any
 
 from fatjax.config.load import CONVERGED_GRID
 from fatjax.controllers import registry
+from fatjax.util.timing import timed
 
 TARGETS = {
     "single_vs_diffrax": 10.0,  # one rollout, vs diffrax Tsit5 rtol 1e-4, at equal or better accuracy
@@ -107,23 +107,6 @@ def steal_fraction(start: list[int] | None, end: list[int] | None) -> float | No
 def usable_cores() -> int:
     """CPU cores this process may run on."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any]:
-    """Median wall and process-CPU seconds of fn() over `repeats` runs after `warmup` runs;
-    'value' holds the last result."""
-    import jax
-
-    out = None
-    for _ in range(warmup):
-        out = jax.block_until_ready(fn())
-    walls, cpus = [], []
-    for _ in range(repeats):
-        c0, t0 = time.process_time(), time.perf_counter()
-        out = jax.block_until_ready(fn())
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
-    return {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "repeats": repeats, "value": out}
 
 
 def _configs_dir() -> Path:

@@ -44,6 +44,7 @@ from fatjax.sim.integrator import INTEGRATORS
 from fatjax.sim.rollout import Params, Static, closed_loop, controller_of, reference_signals, rollout
 from fatjax.studies.paper import PAPER_CONTROLLERS, paper_entries, paper_matrices
 from fatjax.util.io import json_safe
+from fatjax.util.timing import once
 
 SUPPORTED_N = (2, 3)
 CONTROLLERS = PAPER_CONTROLLERS  # the paper's claim is about its two controllers
@@ -159,13 +160,6 @@ def _prepare(n: int, kind: str, steps: int, gradient: bool) -> _Case:
     return _Case(n, kind, static, forward, grad_fn, flops)
 
 
-def _timed(fn: Callable[[], Any]) -> tuple[float, float]:
-    """(process CPU time, wall time) of one call, s."""
-    c0, t0 = time.process_time(), time.perf_counter()
-    jax.block_until_ready(fn())
-    return time.process_time() - c0, time.perf_counter() - t0
-
-
 def run_scaling(
     steps: int = 5000, repeats: int = 5, gradient: bool = True, log: Callable[[str], None] = print
 ) -> list[Row]:
@@ -188,9 +182,9 @@ def run_scaling(
     bwd: list[list[tuple[float, float]]] = [[] for _ in cases]
     for _ in range(repeats):
         for i, c in enumerate(cases):
-            fwd[i].append(_timed(c.forward))
+            fwd[i].append(once(c.forward)[:2])
             if c.gradient is not None:
-                bwd[i].append(_timed(c.gradient))
+                bwd[i].append(once(c.gradient)[:2])
     rows = []
     for c, tf, tb in zip(cases, fwd, bwd, strict=True):
         beta = c.static.basis_terms
@@ -198,12 +192,13 @@ def run_scaling(
         n_steps = c.static.n_steps
 
         def per_step(samples: list[tuple[float, float]], which: int, n_steps: int = n_steps) -> float:
+            # samples: (wall, CPU) per repeat (fatjax.util.timing.once); which: 0 wall, 1 CPU
             return statistics.median(x[which] for x in samples) / n_steps if samples else math.nan
 
         rows.append(
             Row(
                 c.n, c.kind, beta, paper_matrices(c.kind, c.n, beta), paper_entries(c.kind, c.n, beta), weights,
-                c.flops[0], c.flops[1], per_step(tf, 0), per_step(tb, 0), per_step(tf, 1), per_step(tb, 1),
+                c.flops[0], c.flops[1], per_step(tf, 1), per_step(tb, 1), per_step(tf, 0), per_step(tb, 0),
             )
         )
     return rows

@@ -299,9 +299,8 @@ def measure_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: 
     (controller, B). Each B runs once to compile (timed as `first_s`), then `repeats` more times; the fastest gives run_s (wall),
     cpu_s (this process's CPU time, all threads) and steps_per_s = B steps / run_s.
     """
-    import time
-
     from fatjax.config.load import use_precision
+    from fatjax.util.timing import once, timed
 
     use_precision(cfg)
     values = sample(spec.dists, max(sizes), spec.seed)
@@ -310,16 +309,9 @@ def measure_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: 
         steps = time_grid(ck).n_steps  # the controllers' graded grids differ (their dt_max defaults do)
         for b in sizes:
             vals = {k: v[:b] for k, v in keys_for(kind, values).items()}
-            t0 = time.perf_counter()
-            simulate_batch(ck, vals, b)
-            first = time.perf_counter() - t0
-            best, cpu = math.inf, math.inf
-            for _ in range(max(repeats, 1)):
-                t0, c0 = time.perf_counter(), time.process_time()
-                simulate_batch(ck, vals, b)
-                wall = time.perf_counter() - t0
-                if wall < best:
-                    best, cpu = wall, time.process_time() - c0
+            first = once(lambda ck=ck, vals=vals, b=b: simulate_batch(ck, vals, b))[0]
+            t = timed(lambda ck=ck, vals=vals, b=b: simulate_batch(ck, vals, b), repeats, warmup=0)
+            best, cpu = t["best_wall_s"], t["best_cpu_s"]
             yield {"controller": kind, "B": b, "steps": steps, "first_s": first, "run_s": best, "cpu_s": cpu, "steps_per_s": b * steps / best}
 
 
