@@ -21,7 +21,7 @@ from jax import Array
 from fatjax.physics.impedance import ImpedanceParams
 from fatjax.physics.signals import ControlOutput, Measurement
 from fatjax.physics.trajectory import Desired
-from fatjax.util.schema import Field
+from fatjax.util.schema import Field, number
 
 
 class ModelParams(NamedTuple):
@@ -84,6 +84,29 @@ class LinearForm(NamedTuple):
     law: Callable[[ControllerParams, Any, Array, ControllerInputs], tuple[Any, Array, ControlOutput]]
     decay: Callable[[ControllerParams], Array]
     regressor: Callable[[Array], Array]
+
+
+BASIS_TABLE: dict[str, Field] = {
+    "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
+    "basis_period": number(2.0, "positive", "s, T_b"),
+}
+"""The Fourier basis keys of the FAT controllers' tables (docs/model.md §9): a static
+`basis_terms` option sizes Reference.z, and a `basis_period` gain sets its frequency."""
+
+
+def linear_step(form: LinearForm) -> Callable[[ControllerParams, Any, ControllerInputs], tuple[Any, ControlOutput]]:
+    """The `step` of a LinearForm controller, evaluated straightforwardly: the estimates
+    est = Wt Z and the weight rates Wt' = drive Z^T - decay Wt from the full weights at this
+    stage. (The fast rollout integrates the weights in closed form instead, docs/model.md §14.5.)"""
+
+    def step(params: ControllerParams, state: Any, inputs: ControllerInputs) -> tuple[Any, ControlOutput]:
+        low, wt = form.split(state)
+        zz = form.regressor(inputs.ref.z)
+        low_dot, drive, out = form.law(params, low, wt @ zz, inputs)
+        wt_dot = drive[:, None] * zz[None, :] - form.decay(params)[:, None] * wt
+        return form.join(low_dot, wt_dot), out
+
+    return step
 
 
 @dataclasses.dataclass(frozen=True)

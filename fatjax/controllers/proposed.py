@@ -7,7 +7,6 @@ with the signs of the Lyapunov derivation (eqs 26-28).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -15,6 +14,7 @@ import numpy as np
 from jax import Array
 
 from fatjax.controllers.base import (
+    BASIS_TABLE,
     Controller,
     ControllerDef,
     ControllerInputs,
@@ -22,6 +22,7 @@ from fatjax.controllers.base import (
     ControlOutput,
     LinearForm,
     current_loop_modes,
+    linear_step,
 )
 from fatjax.physics.arm import jacobian, matvec_t
 from fatjax.physics.basis import stacked_basis
@@ -143,16 +144,7 @@ def make_proposed(n: int, basis_terms: int, reference: str = "filtered") -> Cont
         # h_t(0) = h_d(0), h_t'(0) = h_d'(0); x_r(0) = [h_t(0); h_t'(0)]; weights 0 (paper).
         return ProposedState(d.pos, d.vel, d.pos, d.vel, zeros, zeros)
 
-    def step(params: ControllerParams, s: ProposedState, inputs: ControllerInputs) -> tuple[ProposedState, ControlOutput]:
-        # The straightforward evaluation: estimates W^T Z (eqs 17, 20) and the weight rates (eq 29)
-        # from the full weights at this stage. (The fast rollout integrates the weights in closed form.)
-        low, wt = form.split(s)
-        zz = form.regressor(inputs.ref.z)
-        low_dot, drive, out = form.law(params, low, wt @ zz, inputs)
-        wt_dot = drive[:, None] * zz[None, :] - form.decay(params)[:, None] * wt
-        return form.join(low_dot, wt_dot), out
-
-    return Controller("proposed", init, step, num_weights=2 * nb * n)
+    return Controller("proposed", init, linear_step(form), num_weights=2 * nb * n)
 
 
 TABLE = {
@@ -165,8 +157,7 @@ TABLE = {
     "sigma_f": number(0.0, "nonneg", "sigma-modification"),
     "lyapunov_q": vector([1.0, 1.0, 1.0, 1.0], length="2n", doc="diagonal of Q (eq 27), [h entries, h' entries]"),
     "reference": Field("str", "filtered", choices=READINGS, doc="reference-model reading (docs/model.md §10.2)"),
-    "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
-    "basis_period": number(2.0, "positive", "s, T_b"),
+    **BASIS_TABLE,
 }
 
 
@@ -187,14 +178,6 @@ def modes(cfg: Any) -> list[tuple[float, str]]:
     return out
 
 
-def _make(n: int, options: Mapping[str, Any]) -> Controller:
-    return make_proposed(n, options["basis_terms"], options["reference"])
-
-
-def _linear_form(n: int, options: Mapping[str, Any]) -> LinearForm:
-    return linear_form(n, options["basis_terms"], options["reference"])
-
-
 # The graded grid's dt_max share 0.6 leaves a margin below 0.8, where sigma-modification
 # (sigma_f = 0.05) already made the paper's circle unstable: the mode estimate is approximate.
 CONTROLLER = ControllerDef(
@@ -202,12 +185,12 @@ CONTROLLER = ControllerDef(
     summary="the paper's FAT-based robust adaptive impedance controller; knows J and H only (Section 4)",
     table=TABLE,
     gains=ProposedGains,
-    make=_make,
+    make=lambda n, options: make_proposed(n, **options),  # options: exactly the keys of `options` below
     options=("reference", "basis_terms"),
     tunable=("Kp", "Kd", "Kc", "gamma_xi", "gamma_f", "sigma_xi", "sigma_f", "lyapunov_q"),
     default_tuned=("Kp", "Kd", "Kc", "gamma_xi", "gamma_f"),
     modes=modes,
     dt_max_share=0.6,
-    linear_form=_linear_form,
+    linear_form=lambda n, options: linear_form(n, **options),
     estimates=("xi", "f"),
 )

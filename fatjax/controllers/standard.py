@@ -8,13 +8,13 @@ coefficients) and adapted by gradient laws from V = s^T M_x s / 2 + e_I^T L e_I 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
 
 from fatjax.controllers.base import (
+    BASIS_TABLE,
     Controller,
     ControllerDef,
     ControllerInputs,
@@ -22,11 +22,12 @@ from fatjax.controllers.base import (
     ControlOutput,
     LinearForm,
     current_loop_modes,
+    linear_step,
 )
 from fatjax.physics.arm import jacobian, matvec, matvec_t, small_solve
 from fatjax.physics.impedance import target_acceleration
 from fatjax.util.lanes import Lanes, concat, outer_flat, zeros_like
-from fatjax.util.schema import Field, number, vector
+from fatjax.util.schema import number, vector
 
 
 class StandardGains(NamedTuple):
@@ -131,16 +132,7 @@ def make_standard(n: int, basis_terms: int) -> Controller:
             d.pos, d.vel, jnp.zeros((n, n, b), dt), jnp.zeros((n, n, b), dt), jnp.zeros((n, b), dt), jnp.zeros((n, b), dt)
         )
 
-    def step(params: ControllerParams, s: StandardState, inputs: ControllerInputs) -> tuple[StandardState, ControlOutput]:
-        # The straightforward evaluation: estimates w z and weight rates from the full weights at
-        # this stage. (The fast rollout integrates the weights in closed form.)
-        low, wt = form.split(s)
-        z = inputs.ref.z
-        low_dot, drive, out = form.law(params, low, wt @ z, inputs)
-        wt_dot = drive[:, None] * z[None, :] - form.decay(params)[:, None] * wt
-        return form.join(low_dot, wt_dot), out
-
-    return Controller("standard", init, step, num_weights=2 * n * n * b + 2 * n * b)
+    return Controller("standard", init, linear_step(form), num_weights=2 * n * n * b + 2 * n * b)
 
 
 TABLE = {
@@ -152,8 +144,7 @@ TABLE = {
     "qg": number(100.0, "positive", "adaptation rate"),
     "qf": number(1e4, "positive", "adaptation rate"),
     "sigma": number(0.0, "nonneg", "sigma-modification"),
-    "basis_terms": Field("int", 11, "odd", doc="beta, odd"),
-    "basis_period": number(2.0, "positive", "s, T_b"),
+    **BASIS_TABLE,
 }
 
 
@@ -163,14 +154,6 @@ def modes(cfg: Any) -> list[tuple[float, str]]:
     return current_loop_modes(cfg, g["Kc"], g["qf"], (g["basis_terms"] + 1) / 2)
 
 
-def _make(n: int, options: Mapping[str, Any]) -> Controller:
-    return make_standard(n, options["basis_terms"])
-
-
-def _linear_form(n: int, options: Mapping[str, Any]) -> LinearForm:
-    return linear_form(n, options["basis_terms"])
-
-
 # dt_max share 0.3: its mse_current is 20x smaller than the proposed one's and its current
 # loop faster, so it needs the smaller share to stay within 1e-4 of a converged run.
 CONTROLLER = ControllerDef(
@@ -178,12 +161,12 @@ CONTROLLER = ControllerDef(
     summary="Huang and Chien's FAT adaptive impedance controller (a reconstruction, docs/model.md §11); knows J and H only",
     table=TABLE,
     gains=StandardGains,
-    make=_make,
+    make=lambda n, options: make_standard(n, **options),  # options: exactly the keys of `options` below
     options=("basis_terms",),
     tunable=("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf", "sigma"),
     default_tuned=("Lam", "Kd", "Kc", "qM", "qC", "qg", "qf"),
     modes=modes,
     dt_max_share=0.3,
-    linear_form=_linear_form,
+    linear_form=lambda n, options: linear_form(n, **options),
     estimates=("f",),
 )

@@ -13,6 +13,7 @@ import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,12 +34,20 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
 
 
-def _fit_parser() -> argparse.ArgumentParser:
-    p = Parser(prog=PROG, description="Fit plant constants to a recorded run by open-loop multiple-shooting replay.")
+def _parser(prog: str, description: str, func: Any, *arguments: tuple[str, dict[str, Any]]) -> argparse.ArgumentParser:
+    """A subcommand's parser: the common arguments (config, --out, --set), then `arguments`
+    ((flag, add_argument keywords) pairs), dispatching to func(args)."""
+    p = Parser(prog=prog, description=description)
     _common(p)
-    p.add_argument("--data", required=True, help="record: .npz (fatjax simulate's trajectory.npz) or .csv")
-    p.set_defaults(func=run_fit)
+    for flag, kwargs in arguments:
+        p.add_argument(flag, **kwargs)
+    p.set_defaults(func=func)
     return p
+
+
+def _fit_parser() -> argparse.ArgumentParser:
+    return _parser(PROG, "Fit plant constants to a recorded run by open-loop multiple-shooting replay.", run_fit,
+                   ("--data", {"required": True, "help": "record: .npz (fatjax simulate's trajectory.npz) or .csv"}))
 
 
 def _pos_int(text: str) -> int:
@@ -80,25 +89,23 @@ def _nonneg_float(text: str) -> float:
 
 
 def _calibrate_parser() -> argparse.ArgumentParser:
-    p = Parser(prog=f"{PROG} calibrate", description="Synthetic validation: refit a fatjax record under many noise seeds; "
-                "print the recovery errors and the coverage of the 2-sigma intervals.")
-    _common(p)
-    p.add_argument("--seeds", type=_pos_int, default=50, help="noise seeds (default 50)")
-    p.add_argument("--noise", type=_pos_float, default=0.01, help="noise 1-sigma as a fraction of each channel's RMS (default 0.01; > 0)")
-    p.add_argument("--offset", type=_nonneg_float, default=0.3, help="initial guesses this fraction off the truth, alternating +/- (default 0.3)")
-    p.set_defaults(func=run_calibrate)
-    return p
+    return _parser(
+        f"{PROG} calibrate", "Synthetic validation: refit a fatjax record under many noise seeds; "
+        "print the recovery errors and the coverage of the 2-sigma intervals.", run_calibrate,
+        ("--seeds", {"type": _pos_int, "default": 50, "help": "noise seeds (default 50)"}),
+        ("--noise", {"type": _pos_float, "default": 0.01, "help": "noise 1-sigma as a fraction of each channel's RMS (default 0.01; > 0)"}),
+        ("--offset", {"type": _nonneg_float, "default": 0.3, "help": "initial guesses this fraction off the truth, alternating +/- (default 0.3)"}),
+    )
 
 
 def _independent_parser() -> argparse.ArgumentParser:
-    p = Parser(prog=f"{PROG} independent", description="Independent validation: fit a record made by the numpy reference "
-                "plant and scipy's solve_ivp back to the constants it used (the config's, after --set).")
-    _common(p)
-    p.add_argument("--rate", type=float, default=5000.0, help="sample rate of the record, Hz (default 5000)")
-    p.add_argument("--noise", type=_nonneg_float, default=0.0, help="noise 1-sigma as a fraction of each channel's RMS (default 0)")
-    p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=run_independent)
-    return p
+    return _parser(
+        f"{PROG} independent", "Independent validation: fit a record made by the numpy reference "
+        "plant and scipy's solve_ivp back to the constants it used (the config's, after --set).", run_independent,
+        ("--rate", {"type": float, "default": 5000.0, "help": "sample rate of the record, Hz (default 5000)"}),
+        ("--noise", {"type": _nonneg_float, "default": 0.0, "help": "noise 1-sigma as a fraction of each channel's RMS (default 0)"}),
+        ("--seed", {"type": int, "default": 0}),
+    )
 
 
 def _load(path: str, overrides: list[str]):
