@@ -68,9 +68,9 @@ IDENTIFY: dict[str, Field] = {
     "initial": Field("table", {}, doc="{fitted key: value}, the fit's starting values, a number or one per entry (default: the config's)"),
     "initial_scale": Field("numbers", 1.0, "positive", doc="multiplies the default initial values (a number or one per fitted entry)"),
     "free_initial": Field("bool", True, doc="fit each window's initial state too (multiple shooting)"),
-    "iterations": Field("int", 50, low=1, doc="Levenberg-Marquardt iterations, at most"),
-    "tolerance": number(1e-7, "positive", "relative step size that counts as converged"),
-    "sv_threshold": Field("float", 1e-6, "positive", below=1.0, doc="relative singular value below which a direction is unidentified"),
+    "iterations": Field("int", 50, low=1, doc="Levenberg-Marquardt iterations per stage, at most"),
+    "tolerance": number(1e-7, "positive", "relative cost decrease that ends the fit"),
+    "sv_threshold": Field("float", 1e-6, "positive", below=1.0, doc="relative singular value below which a combination is unidentified"),
     "rate": Field("float", None, "positive", doc="Hz, the sample rate of a data file without a time column"),
     "voltage": Field("str", "linear", choices=VOLTAGE_MODES, doc="the voltage between recorded instants"),
 }
