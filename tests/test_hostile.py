@@ -10,6 +10,7 @@ that only fires after the run (work lost to a late check) fails its case.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -42,6 +43,7 @@ def no_work(monkeypatch):
     for module, name in (("runs.simulate", "rollout"), ("runs.batch", "batched_metrics"), ("studies.sweep", "sample"),
                          ("studies.reproduce", "rollout"), ("studies.scaling", "run_scaling"), ("studies.bench", "run")):
         monkeypatch.setattr(importlib.import_module(f"fatjax.{module}"), name, boom)
+    monkeypatch.setattr(importlib.import_module("tuning.train"), "setup", boom)
 
 
 def _tree(root: Path) -> dict[str, int]:
@@ -309,3 +311,175 @@ def test_tune_interrupt_uses_the_same_exit(monkeypatch, capsys):
     monkeypatch.setattr(tuning.cli, "run_with_subcommands", interrupted)  # outside run_main's own handler
     assert tuning.cli.main(["configs/tune_proposed.toml"]) == 130
     assert capsys.readouterr().err == "fatjax-tune: interrupted\n"
+
+
+# ----------------------------------------------------------------------------- checkpoints run no code
+class _Planted:
+    """Unpickling this calls os.system, which writes the marker file (what an attacker would plant)."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _old_pickled_checkpoint(d: Path) -> Path:
+    """The previous format (magic 1, SHA-256, pickle), valid hash, its body planting os.system."""
+    import hashlib
+    import pickle
+
+    body = pickle.dumps({"fingerprint": "x", "state": _Planted(d / "PWNED")})
+    (d / "out").mkdir()
+    path = d / "out" / "checkpoint.ckpt"
+    path.write_bytes(b"fatjax-tune checkpoint 1\n" + hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
+    return path
+
+
+def _forged_npz_checkpoint(d: Path) -> Path:
+    """The new format's header and a valid hash over an .npz whose array is a pickled object (planting os.system)."""
+    import hashlib
+    import io
+
+    from tuning.train import _MAGIC
+
+    buf = io.BytesIO()
+    np.savez(buf, __tree__=np.frombuffer(b'{"t":"array","v":"a0"}', np.uint8), a0=np.array([_Planted(d / "PWNED")], dtype=object))
+    body = buf.getvalue()
+    (d / "out").mkdir()
+    path = d / "out" / "checkpoint.ckpt"
+    path.write_bytes(_MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
+    return path
+
+
+def test_the_planted_payload_would_run_if_unpickled(tmp_path):
+    """The control for the test below: unpickling the planted object does write the marker."""
+    import pickle
+
+    pickle.loads(pickle.dumps(_Planted(tmp_path / "PWNED")))
+    assert (tmp_path / "PWNED").exists()
+
+
+@pytest.mark.parametrize("forge,why", [(_old_pickled_checkpoint, "old pickled checkpoint"), (_forged_npz_checkpoint, "unreadable body")],
+                         ids=["old-pickle-format", "object-array-in-npz"])
+def test_forged_checkpoint_runs_nothing_and_is_refused(forge, why, tmp_path, capsys, no_work):
+    """`fatjax-tune --resume` over a checkpoint whose payload would call os.system: nothing runs
+    (no marker file), one line naming the file, exit 2."""
+    from tuning.cli import main
+
+    path = forge(tmp_path)
+    capsys.readouterr()
+    assert main([str(REPO / "configs" / "tune_proposed.toml"), "--out", str(path.parent), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert not (tmp_path / "PWNED").exists(), "the checkpoint ran code"
+    assert err.count("\n") == 1 and "Traceback" not in err and str(path) in err and why in err, err
+
+
+def test_tune_without_resume_over_a_checkpoint_refuses(tmp_path, capsys, no_work):
+    """A fresh `fatjax-tune` into a folder holding a checkpoint would replace it: exit 2 naming --resume and --force."""
+    from tuning.cli import main
+    from tuning.train import save_checkpoint
+
+    path = save_checkpoint(tmp_path, {"fingerprint": "f", "method": "adam", "step": 1, "best_val": 0.5, "best_theta": {},
+                                      "history": [], "counters": {}, "state": []})
+    before = path.read_bytes()
+    assert main([str(REPO / "configs" / "tune_proposed.toml"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--resume" in err and "--force" in err, err
+    assert path.read_bytes() == before
+
+
+# ----------------------------------------------------------------------------- nothing lost at the end
+def _fake_rollouts(monkeypatch, fail_label: str):
+    """reproduce's rollout replaced by a cheap fake (metrics from the case's name) that raises for one
+    case; the costs and the weight count replaced too, the latter raising numpy's SVD error."""
+    import types
+
+    import fatjax.studies.reproduce as rep
+    from fatjax.sim.metrics import METRIC_NAMES
+
+    calls = []
+
+    def fake(params, static):
+        calls.append(static)
+        if len(calls) == fail_at[0]:
+            raise FloatingPointError("the rollout blew up")
+        return types.SimpleNamespace(metrics=types.SimpleNamespace(**{k: (False if k == "diverged" else 1e-3 * len(calls)) for k in METRIC_NAMES}), trajectory=None)
+
+    def svd(case):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    cases = rep.load_cases()
+    fail_at = [1 + [c.label for c in cases].index(fail_label)]
+    monkeypatch.setattr(rep, "rollout", fake)
+    monkeypatch.setattr(rep, "measure_costs", lambda *a, **k: {})
+    monkeypatch.setattr(rep, "independent_weights", svd)
+    return cases
+
+
+def test_reproduce_keeps_every_case_when_one_fails(tmp_path, monkeypatch, capsys):
+    """One case raising and the report's SVD failing: every other case's result is on disk (cases/),
+    the report is written and lists both failures, the INCOMPLETE marker is gone, exit 1."""
+    from fatjax.cli.main import main
+
+    cases = _fake_rollouts(monkeypatch, "square/standard")
+    out = tmp_path / "o"
+    assert main(["reproduce", "--no-figures", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "square/standard" in err and "Traceback" not in err
+    written = sorted(p.name for p in (out / "cases").iterdir())
+    assert written == sorted(f"{c.scenario}_{c.controller}.json" for c in cases)
+    failed = json.loads((out / "cases" / "square_standard.json").read_text())
+    assert "the rollout blew up" in failed["error"] and failed["ours"]["mse_task"] is None
+    assert json.loads((out / "cases" / "circle_proposed.json").read_text())["error"] is None
+    report = json.loads((out / "report.json").read_text())
+    stages = {(f["stage"], f["case"]) for f in report["failures"]}
+    assert ("run", "square/standard") in stages and any(s == "independent weights" for s, _ in stages)
+    assert "FAILURES" in (out / "report.md").read_text()
+    assert not (out / "INCOMPLETE").exists() and not (out / ".fatjax.lock").exists()
+
+
+def test_a_run_into_a_locked_folder_is_refused_with_one_line(tmp_path, capsys, no_work):
+    """A second run into a folder another live process holds: one line naming the lock, exit 2, nothing changed."""
+    from fatjax.cli.main import main
+
+    out = tmp_path / "o"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / ".fatjax.lock").write_text(json.dumps({"pid": holder.pid, "host": __import__("socket").gethostname(), "command": "x"}))
+        before = _tree(tmp_path)
+        assert main(["simulate", CIRCLE, "--out", str(out)]) == 2
+    finally:
+        holder.kill()
+        holder.wait()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "in use by another run" in err and "--out" in err and str(holder.pid) in err, err
+    assert _tree(tmp_path) == before
+
+
+def test_run_dir_removes_its_own_stale_files_and_marks_an_early_end(tmp_path):
+    """A second run into a folder removes the files the first run wrote and it did not (never the user's);
+    a run that raises leaves INCOMPLETE naming what it finished; a stale lock (dead pid) is taken over."""
+    from fatjax.util.io import atomic_write_text
+    from fatjax.util.rundir import INCOMPLETE, LOCK, MANIFEST, run_dir
+
+    out = tmp_path / "o"
+    with run_dir(out, "--out", "first"):
+        atomic_write_text(out / "a.png", "a")
+        atomic_write_text(out / "b.png", "b")
+    (out / "mine.txt").write_text("the user's")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (out / LOCK).write_text(json.dumps({"pid": dead.pid, "host": __import__("socket").gethostname()}))
+    with run_dir(out, "--out", "second"):
+        assert (out / INCOMPLETE).exists()
+        atomic_write_text(out / "a.png", "A")
+    assert sorted(p.name for p in out.iterdir()) == sorted([MANIFEST, "a.png", "mine.txt"])
+    assert json.loads((out / MANIFEST).read_text())["files"] == ["a.png"]
+    with pytest.raises(RuntimeError), run_dir(out, "--out", "third"):
+        atomic_write_text(out / "c.png", "c")
+        raise RuntimeError("boom")
+    marker = (out / INCOMPLETE).read_text()
+    assert "ended early (RuntimeError: boom)" in marker and "c.png" in marker
+    assert (out / "a.png").exists() and not (out / LOCK).exists()  # an early end removes nothing

@@ -112,10 +112,11 @@ def test_cmaes_and_random_are_deterministic_by_seed_and_ignore_numpys_global_rng
 
 
 @pytest.mark.parametrize("name", METHODS)
-def test_state_survives_a_pickled_checkpoint_exactly(spec, name):
-    """Two iterations, dump + pickle + load into a fresh method object (numpy's global RNG disturbed
-    in between), two more: bitwise the same point as four uninterrupted iterations."""
-    import pickle
+def test_state_survives_a_checkpoint_exactly(spec, name):
+    """Two iterations, dump + the checkpoint's encode/decode (arrays and JSON, no pickle) + load into a
+    fresh method object (numpy's global RNG disturbed in between), two more: bitwise the same point
+    as four uninterrupted iterations."""
+    from fatjax.util.checkpoint import decode, encode
 
     obj, box, _, th0 = quadratic(spec)
 
@@ -124,7 +125,7 @@ def test_state_survives_a_pickled_checkpoint_exactly(spec, name):
         state = m.init(th0)
         for k in range(4):
             if cut and k == 2:
-                blob = pickle.loads(pickle.dumps(m.dump(state)))
+                blob = decode(encode(m.dump(state)))
                 np.random.seed(5)
                 m = make_method(name, spec, obj, th0)
                 state = m.load(blob, th0)

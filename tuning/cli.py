@@ -24,6 +24,7 @@ def _tune_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
     p.add_argument("--out", type=Path, required=True, help="output and checkpoint directory")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--force", action="store_true", help="start afresh, replacing an earlier run's checkpoint in --out")
     p.add_argument("--seed", type=_int_arg, default=None, help="overrides tune.seed")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
     p.set_defaults(func=run_tune)
@@ -61,6 +62,7 @@ def _compare_parser() -> argparse.ArgumentParser:
     p.add_argument("configs", nargs="*", default=["configs/tune_proposed.toml", "configs/tune_standard.toml"], help="two tune configs")
     p.add_argument("--out", type=Path, default=Path("out/compare"))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE", help="applied to both")
+    p.add_argument("--force", action="store_true", help="replace an earlier comparison's checkpoints in --out")
     p.set_defaults(func=run_compare)
     return p
 
@@ -87,13 +89,17 @@ def _need_cma(methods: Sequence[str]) -> None:
 def run_tune(args: argparse.Namespace) -> int:
     from fatjax.util.io import check_output_dir
     from tuning.report import write_outputs
-    from tuning.train import check_resume, train
+    from tuning.train import check_resume, refuse_earlier_checkpoint, train
 
     out = check_output_dir(args.out, "--out", TUNE_FILES)
     cfg, spec = _load(args.config, args.overrides, args.seed)
     _need_cma([spec.method])
+    if args.resume and args.force:
+        raise UsageError("--force: cannot be combined with --resume (one continues the checkpoint, the other replaces it)")
     if args.resume:
         check_resume(cfg, out)  # a missing, corrupt or foreign checkpoint: one line, before compiling
+    elif not args.force:
+        refuse_earlier_checkpoint(out)
     result = train(cfg, out, resume=args.resume)
     report = write_outputs(result, out)
     print((out / "report.md").read_text())
@@ -155,6 +161,11 @@ def run_compare(args: argparse.Namespace) -> int:
         raise ConfigError(f"tune.{diff[0]}: differs between the two configs; a fair comparison needs the same budget")
     if {k: str(v) for k, v in specs[0].dists.items()} != {k: str(v) for k, v in specs[1].dists.items()}:
         raise ConfigError("tune.dist: the two configs sample different scenarios; a fair comparison needs the same")
+    if not args.force:
+        from tuning.train import refuse_earlier_checkpoint
+
+        for spec in specs:
+            refuse_earlier_checkpoint(out / spec.controller)
     reports = []
     for cfg, spec in zip(cfgs, specs, strict=True):
         print(f"== tuning the {spec.controller} controller ({cfg.source})", file=sys.stderr)

@@ -14,8 +14,9 @@ the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
 - random: candidates uniform in z (log-uniform gains), `population` per iteration, one
   batched call each; the floor every other method must beat.
 
-A method's state is a pytree or a small dict; `dump` makes it picklable (numpy only, the
-CMA-ES object pickled) and `load` restores it bit-exactly, so a resumed run equals an
+A method's state is a pytree or a small dict; `dump` turns it into arrays, numbers and
+lists (what fatjax.util.checkpoint stores, no pickle; CMA-ES as its seed's replay: every
+generation's fitness values) and `load` restores it bit-exactly, so a resumed run equals an
 uninterrupted one. Costs are counted per iteration: scenario-rollouts (every scenario
 simulated, forward or as part of a gradient) and scenario-gradients.
 """
@@ -25,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import pickle
 from collections.abc import Callable, Hashable, Iterator
 from typing import Any
 
@@ -376,14 +376,14 @@ class Cmaes(Method):
 
         z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
         seed = self.seed % (2**32 - 1) + 1
-        # pycma draws through opts["randn"]: our own RandomState, pickled with the strategy, so a
-        # resumed run continues the same stream (the default, np.random.randn, unpickles as a copy
-        # of whatever numpy's global state was when the checkpoint was written).
+        # pycma draws through opts["randn"]: our own RandomState seeded here, so the strategy is a
+        # function of the seed and the told values only, and `load` can rebuild it by replay.
         rs = np.random.RandomState(seed)
         opts = {"bounds": [0.0, 1.0], "popsize": self.population, "seed": seed, "randn": rs.randn, "verbose": -9}
         with _numpy_global_rng(None) as rng:
             es = cma.CMAEvolutionStrategy(z0, self.sigma0, opts)
-        return {"es": es, "rng": rng["state"], "best_z": z0, "best_f": math.inf}
+        fitness = np.zeros((0, self.population))  # every generation's told values: the checkpoint replays them
+        return {"es": es, "rng": rng["state"], "best_z": z0, "best_f": math.inf, "fitness": fitness}
 
     def ask(self, state: dict[str, Any]) -> tuple[list[np.ndarray], np.ndarray]:
         """The next generation's candidates, as pycma gives them and as evaluated (inside [0, 1])."""
@@ -395,9 +395,7 @@ class Cmaes(Method):
     def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
         X, Z = self.ask(state)
         f = _finite(np.asarray(self._losses(jnp.asarray(Z), self.obj.data)))
-        with _numpy_global_rng(state["rng"]) as rng:
-            state["es"].tell(X, f.tolist())
-        state["rng"] = rng["state"]
+        self.tell(state, X, f)
         i = int(np.argmin(f))
         if f[i] < state["best_f"]:
             state["best_z"], state["best_f"] = Z[i].copy(), float(f[i])
@@ -406,11 +404,28 @@ class Cmaes(Method):
     def point(self, state: Any) -> Theta:
         return self.box.host_theta(state["best_z"])
 
+    def tell(self, state: dict[str, Any], X: list[np.ndarray], f: np.ndarray) -> None:
+        """Tell pycma the generation's values (on its own RNG stream) and record them for replay."""
+        with _numpy_global_rng(state["rng"]) as rng:
+            state["es"].tell(X, f.tolist())
+        state["rng"] = rng["state"]
+        state["fitness"] = np.concatenate([state["fitness"], np.asarray(f, float)[None, :]])
+
     def dump(self, state: Any) -> Any:
-        return {**state, "es": pickle.dumps(state["es"])}
+        """Arrays only: pycma's object is never serialised (pickle could carry code). Its state is a
+        function of the seed and the told values, so `load` replays ask/tell from a fresh strategy."""
+        return {"best_z": np.asarray(state["best_z"]), "best_f": float(state["best_f"]), "fitness": np.asarray(state["fitness"])}
 
     def load(self, blob: Any, theta0: Theta) -> Any:
-        return {**blob, "es": pickle.loads(blob["es"])}
+        fitness = np.asarray(blob["fitness"], float)
+        if fitness.ndim != 2 or fitness.shape[1] != self.population:
+            raise ValueError(f"cmaes checkpoint: fitness of shape {fitness.shape}, expected (generations, {self.population})")
+        state = self.init(theta0)
+        for f in fitness:  # deterministic: the same seed and values give the same strategy, bit for bit
+            X, _ = self.ask(state)
+            self.tell(state, X, f)
+        state["best_z"], state["best_f"] = np.asarray(blob["best_z"], float), float(blob["best_f"])
+        return state
 
 
 class RandomSearch(Method):

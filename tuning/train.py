@@ -6,7 +6,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import pickle
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -108,48 +107,42 @@ def config_fingerprint(config: Config) -> str:
 
 # ----------------------------------------------------------------------------- checkpoints
 CHECKPOINT = "checkpoint.ckpt"
-_MAGIC = b"fatjax-tune checkpoint 1\n"
+_MAGIC = b"fatjax-tune checkpoint 2 npz+json\n"  # fatjax.util.checkpoint: no pickle, nothing executable
+_PICKLED = {b"fatjax-tune checkpoint 1\n": "an old pickled checkpoint, refused unread (loading it could run code planted in it); "
+                                            "delete it and run without --resume"}
 _FIELDS = frozenset({"fingerprint", "method", "step", "best_val", "best_theta", "history", "counters", "state"})
 
 
 def save_checkpoint(out: Path, payload: dict[str, Any]) -> Path:
-    """One file, DIR/checkpoint.ckpt: a header, the SHA-256 of the body, the pickled body; written atomically."""
-    from fatjax.util.io import atomic_write_bytes
+    """One file, DIR/checkpoint.ckpt (fatjax.util.checkpoint: arrays + JSON, SHA-256, atomic)."""
+    from fatjax.util.checkpoint import write_tree
 
-    body = pickle.dumps(payload, protocol=4)
-    digest = hashlib.sha256(body).hexdigest().encode()
-    return atomic_write_bytes(Path(out) / CHECKPOINT, _MAGIC + digest + b"\n" + body)
+    return write_tree(Path(out) / CHECKPOINT, payload, _MAGIC)
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The checkpoint's payload, its hash checked; a one-line UsageError naming the file otherwise."""
+    """The checkpoint's payload, its hash checked, never executed; a one-line UsageError naming the file otherwise."""
     from fatjax.cli.main import UsageError
+    from fatjax.util.checkpoint import CheckpointError, read_tree
 
     path = Path(path)
-
-    def bad(why: str) -> UsageError:
-        return UsageError(f"{path}: corrupt or truncated checkpoint ({why}); delete it, or run without --resume")
-
     if not path.is_file():
         raise UsageError(f"--resume: no checkpoint {path}")
     try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise UsageError(f"{path}: cannot read the checkpoint ({err.strerror or err})") from None
-    if not data.startswith(_MAGIC):
-        raise bad("not a fatjax-tune checkpoint")
-    digest, sep, body = data[len(_MAGIC):].partition(b"\n")
-    if not sep or len(digest) != 64:
-        raise bad("no content hash")
-    if hashlib.sha256(body).hexdigest().encode() != digest:
-        raise bad("content hash mismatch")
-    try:
-        payload = pickle.loads(body)
-    except Exception as err:  # the hash matched, so only a different program version gets here
-        raise bad(f"unreadable body: {type(err).__name__}") from None
+        payload = read_tree(path, _MAGIC, _PICKLED)
+    except CheckpointError as err:
+        raise UsageError(str(err)) from None
     if not isinstance(payload, dict) or not _FIELDS <= payload.keys():
-        raise bad("missing fields")
+        raise UsageError(f"{path}: corrupt or truncated checkpoint (missing fields); delete it, or run without --resume")
     return payload
+
+
+def refuse_earlier_checkpoint(out: str | Path) -> None:
+    """A fresh run must not silently replace an earlier run's checkpoint in `out`."""
+    from fatjax.cli.main import UsageError
+
+    if (Path(out) / CHECKPOINT).exists():
+        raise UsageError(f"--out: {out} holds the checkpoint of an earlier run; continue it with --resume, or replace it with --force")
 
 
 def check_resume(config: Config, out: str | Path) -> dict[str, Any]:
@@ -319,5 +312,5 @@ def _row(step: int, loss: float, gnorm: float, val: float, best: float, counters
 
 __all__ = [
     "CHECKPOINT", "Problem", "StepInfo", "TuneResult", "check_resume", "drive", "make_evaluator",
-    "objective_of", "problem_method", "project", "read_checkpoint", "save_checkpoint", "setup", "train",
+    "objective_of", "problem_method", "project", "read_checkpoint", "refuse_earlier_checkpoint", "save_checkpoint", "setup", "train",
 ]

@@ -36,4 +36,8 @@ def run(args: argparse.Namespace) -> int:
     report = reproduce(args.out, args.configs, args.overrides, figures=not args.no_figures, repeats=args.repeats, stream=sys.stderr, out_key="--out")
     print(format_markdown(report), end="")
     print(f"wrote {args.out}/report.md, {args.out}/report.json and {len(report['figures'])} figures ({report['seconds']:.0f} s)")
+    if report["failures"]:  # reported in report.md; the status says the run is not whole
+        sys.stderr.write(f"fatjax: {len(report['failures'])} part(s) failed (first: {report['failures'][0]['stage']} of "
+                         f"{report['failures'][0]['case']}: {report['failures'][0]['error']}); see {args.out}/report.md\n")
+        return 1
     return 0

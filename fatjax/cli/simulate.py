@@ -46,21 +46,23 @@ def run(args: argparse.Namespace) -> int:
     from fatjax.runs.simulate import OUTPUT_FILES, simulate
     from fatjax.studies.plots import simulation_figure_names, simulation_figures
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
 
     cfg = load_config(args.config, args.overrides)
     kind = cfg["controller"]["kind"]
     if args.out is not None:  # before the run: a bad --out must not cost the simulation
         check_output_dir(args.out, "--out", [*OUTPUT_FILES, *simulation_figure_names(Path(args.config).stem, kind)])
-    t0 = time.perf_counter()
-    result = simulate(cfg)
-    wall = time.perf_counter() - t0
-    sim = cfg["simulation"]
-    print(f"{Path(args.config).name}: controller {kind}, {sim['duration']} s, {_steps(cfg)} ({wall:.2f} s incl. compile)")
-    print(format_metrics(result.metrics))
-    if result.metrics["diverged"]:
-        print(f"  DIVERGED at t = {result.metrics['divergence_time']:.4f} s")
-    if args.out is not None:
-        files = result.save(args.out)
-        files += simulation_figures(result.trajectory, cfg["wall"]["position"], Path(args.config).stem, args.out, kind)
-        print(f"wrote {len(files)} files to {args.out}/")
+    with run_dir(args.out, "--out", f"fatjax simulate {args.config}"):  # lock, manifest, INCOMPLETE marker
+        t0 = time.perf_counter()
+        result = simulate(cfg)
+        wall = time.perf_counter() - t0
+        sim = cfg["simulation"]
+        print(f"{Path(args.config).name}: controller {kind}, {sim['duration']} s, {_steps(cfg)} ({wall:.2f} s incl. compile)")
+        print(format_metrics(result.metrics))
+        if result.metrics["diverged"]:
+            print(f"  DIVERGED at t = {result.metrics['divergence_time']:.4f} s")
+        if args.out is not None:
+            files = result.save(args.out)
+            files += simulation_figures(result.trajectory, cfg["wall"]["position"], Path(args.config).stem, args.out, kind)
+            print(f"wrote {len(files)} files to {args.out}/")
     return 0

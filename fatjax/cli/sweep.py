@@ -55,8 +55,9 @@ def _init_distributed(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fatjax.studies.sweep import format_summary, output_names, run_sweep, summary, sweep_spec, write_outputs
+    from fatjax.studies.sweep import check_sweep_memory, chunk_size, output_names, sweep_spec
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
 
     _init_distributed(args)  # before anything touches a JAX backend
     cfg = load_config(args.config, args.overrides, running=())
@@ -68,6 +69,17 @@ def run(args: argparse.Namespace) -> int:
         return _throughput(args, cfg, spec)
     # Before the sweep (minutes): a bad --out must not cost the run.
     check_output_dir(args.out, "--out", output_names(spec, plots=not args.no_plots))
+    check_sweep_memory(cfg, spec, chunk_size(spec.samples, spec.chunk, len(jax.devices())))  # before the folder is claimed
+    # One writer (process 0) holds the folder's lock, manifest and INCOMPLETE marker for the whole run.
+    with run_dir(args.out if jax.process_index() == 0 else None, "--out", f"fatjax sweep {args.config}"):
+        return _run(args, cfg, spec)
+
+
+def _run(args: argparse.Namespace, cfg, spec) -> int:
+    import jax
+
+    from fatjax.studies.sweep import format_summary, run_sweep, summary, write_outputs
+
     t0 = time.perf_counter()
     result = run_sweep(cfg, spec)
     wall = time.perf_counter() - t0

@@ -79,6 +79,7 @@ class CaseResult:
     metrics: dict[str, Any]
     trajectory: dict[str, np.ndarray] | None
     seconds: float
+    error: str | None = None  # why the case failed (its metrics are then NaN): reported, never fatal to the others
 
 
 def default_config_dir() -> Path:
@@ -142,12 +143,31 @@ def _log(stream: TextIO | None, text: str) -> None:
         stream.flush()
 
 
-def run_cases(cases: Sequence[Case], save_every: int | None = None, stream: TextIO | None = sys.stderr) -> list[CaseResult]:
+def _why(err: BaseException) -> str:
+    text = str(err).splitlines()[0] if str(err) else ""
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def failed_metrics() -> dict[str, Any]:
+    """A failed case's metrics: NaN everywhere (so no table or statistic mistakes it for a result)."""
+    from fatjax.sim.metrics import METRIC_NAMES
+
+    return {k: math.nan for k in METRIC_NAMES}
+
+
+def run_cases(
+    cases: Sequence[Case],
+    save_every: int | None = None,
+    stream: TextIO | None = sys.stderr,
+    on_result: Callable[[CaseResult], Any] | None = None,
+) -> list[CaseResult]:
     """Run each case's rollout; one progress line per case on `stream` (None: quiet).
 
     save_every: None uses each config's simulation.save_every; 0 records no trajectory.
     Cases that share a Static (same controller and trajectory kind, e.g. circle and
-    circle_payload: the payload is a parameter) reuse one compiled rollout.
+    circle_payload: the payload is a parameter) reuse one compiled rollout. A case that raises
+    is kept with its error (CaseResult.error, NaN metrics) and the others still run;
+    on_result(result) is called as soon as each case is done (reproduce writes it to disk).
     """
     from fatjax.runs.memory import check_trajectory
 
@@ -158,14 +178,24 @@ def run_cases(cases: Sequence[Case], save_every: int | None = None, stream: Text
     results = []
     seen: set[Static] = set()
     for i, case in enumerate(cases):
-        params, static = build(case.config, save_every=save_every)
         t0 = time.perf_counter()
-        res = rollout(params, static)
-        jax.block_until_ready(res)
-        seconds = time.perf_counter() - t0
-        metrics = metrics_dict(res.metrics)
-        traj = trajectory_dict(res.trajectory, case.config) if res.trajectory is not None else None
+        try:
+            params, static = build(case.config, save_every=save_every)
+            res = rollout(params, static)
+            jax.block_until_ready(res)
+            seconds = time.perf_counter() - t0
+            metrics = metrics_dict(res.metrics)
+            traj = trajectory_dict(res.trajectory, case.config) if res.trajectory is not None else None
+        except Exception as err:  # one case's failure must not take the others (or the report) down
+            result = CaseResult(case, failed_metrics(), None, time.perf_counter() - t0, _why(err))
+            results.append(result)
+            _log(stream, f"reproduce [{i + 1}/{len(cases)}] {case.label:<24} FAILED ({result.error})")
+            if on_result is not None:
+                on_result(result)
+            continue
         results.append(CaseResult(case, metrics, traj, seconds))
+        if on_result is not None:
+            on_result(results[-1])
         paper = PAPER.get((case.scenario, case.controller), {}).get("mse_task")
         note = "compile + run" if static not in seen else "run"
         seen.add(static)
@@ -357,6 +387,7 @@ def case_rows(results: Sequence[CaseResult]) -> list[dict[str, Any]]:
                 "peak_voltage": m["peak_voltage"],
                 "peak_force": m["peak_force"],
                 "diverged": m["diverged"],
+                "error": r.error,
             }
         )
     return rows
@@ -367,19 +398,29 @@ def build_report(results: Sequence[CaseResult], costs: Mapping[str, Mapping[str,
     scenario who wins, in the paper and in ours; per controller the adaptive weights (ours, how
     many are independent, the paper's claimed matrices) and the measured cost."""
     rows = case_rows(results)
+    failures: list[dict[str, str]] = [{"stage": "run", "case": r.case.label, "error": r.error} for r in results if r.error]
     controllers: dict[str, Any] = {}
     for r in results:
         kind = r.case.controller
         if kind in controllers:
             continue
-        params, static = build(r.case.config, save_every=0)
-        ctrl = controller_of(static)
-        shapes = weight_shapes(r.case)
-        mats = paper_matrices(kind, static.n_links, static.basis_terms)
+        try:
+            params, static = build(r.case.config, save_every=0)
+            ctrl = controller_of(static)
+            shapes = weight_shapes(r.case)
+            mats = paper_matrices(kind, static.n_links, static.basis_terms)
+        except Exception as err:  # the report is still written, with this controller's failure in it
+            failures.append({"stage": "weights", "case": r.case.label, "error": _why(err)})
+            continue
+        try:
+            independent = independent_weights(r.case)
+        except Exception as err:  # e.g. numpy's "SVD did not converge" on a non-finite Jacobian
+            independent = None
+            failures.append({"stage": "independent weights", "case": r.case.label, "error": _why(err)})
         controllers[kind] = {
             "summary": registry.get(kind).summary,
             "num_weights": ctrl.num_weights,
-            "independent_weights": independent_weights(r.case),
+            "independent_weights": independent,
             "weights": {k: list(v) for k, v in shapes.items()},
             "paper_matrices": {name: [rows_, cols] for name, rows_, cols in mats},
             "paper_matrix_entries": sum(rows_ * cols for _, rows_, cols in mats),
@@ -392,7 +433,7 @@ def build_report(results: Sequence[CaseResult], costs: Mapping[str, Mapping[str,
         if p is None or q is None:
             continue
         paper_ratio = q["paper"]["mse_task"] / p["paper"]["mse_task"]
-        ours_ratio = q["ours"]["mse_task"] / p["ours"]["mse_task"] if p["ours"]["mse_task"] > 0 else math.inf
+        ours_ratio = q["ours"]["mse_task"] / p["ours"]["mse_task"] if p["ours"]["mse_task"] > 0 else (math.nan if math.isnan(p["ours"]["mse_task"]) else math.inf)
         comparison.append({"scenario": s.name, "paper_standard_over_proposed": paper_ratio, "ours_standard_over_proposed": ours_ratio})
     return {
         "paper": "Izadbakhsh, Kheirkhahan, Khorashadizadeh, Robotica 2019, Section 5",
@@ -401,6 +442,7 @@ def build_report(results: Sequence[CaseResult], costs: Mapping[str, Mapping[str,
         "cases": rows,
         "comparison": comparison,
         "controllers": controllers,
+        "failures": failures,
     }
 
 
@@ -437,7 +479,7 @@ def format_markdown(report: Mapping[str, Any]) -> str:
         if r["controller"] not in PAPER_CONTROLLERS:
             continue
         o, p, q = r["ours"], r["paper"], r["ratio"]
-        div = " (diverged)" if r["diverged"] else ""
+        div = " (FAILED)" if r.get("error") else (" (diverged)" if r["diverged"] else "")
         extra = ""
         for b in baselines:
             br = base.get((r["scenario"], b))
@@ -470,7 +512,7 @@ def format_markdown(report: Mapping[str, Any]) -> str:
         paper = ", ".join(f"{k} {r}x{cc}" for k, (r, cc) in c["paper_matrices"].items())
         cost = c["cost"]
         lines.append(
-            f"| {kind} | {c['num_weights']} | {c['independent_weights']} | {ours} | {paper} | {c['paper_matrix_entries']} "
+            f"| {kind} | {c['num_weights']} | {_fmt(c['independent_weights'])} | {ours} | {paper} | {c['paper_matrix_entries']} "
             f"| {_cost(cost, 'rollout_us_per_step')} | {_cost(cost, 'controller_us_per_eval')} |"
         )
     lines += [
@@ -479,6 +521,9 @@ def format_markdown(report: Mapping[str, Any]) -> str:
         "(fatjax.studies.reproduce.independent_weights); the proposed law's Z = 1_n (x) z repeats z n times, so only the sum",
         "of the n copies of each coefficient acts (the copies start equal and stay equal under eq 29).",
     ]
+    if report.get("failures"):
+        lines += ["", f"FAILURES ({len(report['failures'])}): these parts have no result; everything else above is complete:", ""]
+        lines += [f"- {f['stage']} of {f['case']}: {f['error']}" for f in report["failures"]]
     if report.get("figures"):
         lines += ["", f"Figures ({len(report['figures'])} PNG files beside this report):", ""]
         lines += [f"- {Path(f).name}" for f in report["figures"]]
@@ -515,9 +560,12 @@ def output_names(cases: Sequence[Case], figures: bool = True) -> list[str]:
     return names
 
 
-def make_figures(results: Sequence[CaseResult], out: str | Path, stream: TextIO | None = sys.stderr) -> list[Path]:
+def make_figures(
+    results: Sequence[CaseResult], out: str | Path, stream: TextIO | None = sys.stderr, failures: list[dict[str, str]] | None = None,
+) -> list[Path]:
     """One PNG per figure: each case's Figs 1-6 / 7-14 style set, and per scenario the
-    comparison figures overlaying the controllers (Figs 15, 24 style)."""
+    comparison figures overlaying the controllers (Figs 15, 24 style). failures: a list that
+    collects the figures that could not be drawn (the others are still drawn); None: raise."""
     from fatjax.studies.plots import simulation_figures
     from fatjax.studies.plots_compare import comparison_figures, summary_figure
 
@@ -525,17 +573,27 @@ def make_figures(results: Sequence[CaseResult], out: str | Path, stream: TextIO 
     t0 = time.perf_counter()
     files: list[Path] = []
     by_scenario: dict[str, list[CaseResult]] = {}
+
+    def attempt(what: str, make: Callable[[], list[Path]]) -> None:
+        try:
+            files.extend(make())
+        except Exception as err:  # a figure that cannot be drawn (a diverged trajectory) costs only itself
+            if failures is None:
+                raise
+            failures.append({"stage": "figures", "case": what, "error": _why(err)})
+
     for r in results:
         if r.trajectory is None:
             continue
-        files += simulation_figures(r.trajectory, r.case.config["wall"]["position"], r.case.scenario, out, r.case.controller)
+        attempt(r.case.label, lambda r=r: simulation_figures(r.trajectory, r.case.config["wall"]["position"], r.case.scenario, out, r.case.controller))
         by_scenario.setdefault(r.case.scenario, []).append(r)
     for name, rs in by_scenario.items():
         if len(rs) > 1:
             title = dict(SCENARIOS).get(name, name)
-            files += comparison_figures([(r.case.controller, r.trajectory) for r in rs], rs[0].case.config["wall"]["position"], name, title, out)
+            attempt(f"{name} comparison", lambda rs=rs, name=name, title=title: comparison_figures(
+                [(r.case.controller, r.trajectory) for r in rs], rs[0].case.config["wall"]["position"], name, title, out))
     if results:
-        files.append(summary_figure(case_rows(results), out / "summary_mse_task.png"))
+        attempt("summary", lambda: [summary_figure(case_rows(results), out / "summary_mse_task.png")])
     _log(stream, f"reproduce: wrote {len(files)} figures to {out}/ ({time.perf_counter() - t0:.1f} s)")
     return files
 
@@ -552,17 +610,53 @@ def reproduce(
     """Run every scenario under every registered controller, measure the costs, write report.md, report.json and the figures into `out`.
 
     Every input, `out` and the memory of the trajectories are checked before the first case runs
-    (ConfigError naming the key or "out")."""
-    from fatjax.util.io import check_output_dir
+    (ConfigError naming the key or "out"). Nothing is lost at the end: each case's result is
+    written to out/cases/<scenario>_<controller>.json as soon as it exists, the report before
+    the figures (and again with them); a case, a cost measurement or a figure that fails is
+    listed in report["failures"] and the rest still runs. The folder is claimed with
+    fatjax.util.rundir (a lock, a manifest whose stale files are removed, an INCOMPLETE marker)."""
+    from fatjax.runs.memory import check_trajectory
+    from fatjax.util.io import atomic_write_text, check_output_dir
+    from fatjax.util.rundir import run_dir
 
     t0 = time.perf_counter()
     cases = load_cases(config_dir, overrides)
-    check_output_dir(out, out_key, output_names(cases, figures))
-    results = run_cases(cases, save_every=None if figures else 0, stream=stream)
-    costs = measure_costs(cases, repeats=repeats, stream=stream)
-    files = make_figures(results, out, stream) if figures else []
-    report = build_report(results, costs)
-    report["figures"] = [str(f) for f in files]
-    report["seconds"] = time.perf_counter() - t0
-    write_report(report, out)
+    out = check_output_dir(out, out_key, output_names(cases, figures))
+    check_output_dir(out / CASES_DIR, out_key, case_file_names(cases))
+    for case in cases:  # before the folder is claimed
+        check_trajectory(case.config, None if figures else 0)
+    with run_dir(out, out_key, "fatjax reproduce"):
+        (out / CASES_DIR).mkdir(parents=True, exist_ok=True)
+
+        def keep(r: CaseResult) -> None:
+            row = {**case_rows([r])[0], "seconds": r.seconds}
+            atomic_write_text(out / CASES_DIR / case_file_name(r.case), json.dumps(json_safe(row), indent=2, default=str) + "\n")
+
+        results = run_cases(cases, save_every=None if figures else 0, stream=stream, on_result=keep)
+        cost_failure = []
+        try:
+            costs = measure_costs([c for c, r in zip(cases, results, strict=True) if r.error is None], repeats=repeats, stream=stream)
+        except Exception as err:
+            costs, cost_failure = {}, [{"stage": "cost", "case": "all", "error": _why(err)}]
+        report = build_report(results, costs)
+        report["failures"] += cost_failure
+        report["figures"] = []
+        report["seconds"] = time.perf_counter() - t0
+        write_report(report, out)  # before the figures: a figure that fails cannot cost the report
+        if figures:
+            report["figures"] = [str(f) for f in make_figures(results, out, stream, failures=report["failures"])]
+            report["seconds"] = time.perf_counter() - t0
+            write_report(report, out)
     return report
+
+
+CASES_DIR = "cases"
+
+
+def case_file_name(case: Case) -> str:
+    return f"{case.scenario}_{case.controller}.json"
+
+
+def case_file_names(cases: Sequence[Case]) -> list[str]:
+    """The per-case result files, in out/cases/ (written as each case finishes)."""
+    return [case_file_name(c) for c in cases]

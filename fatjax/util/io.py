@@ -24,8 +24,8 @@ from typing import IO, Any
 from fatjax.util.schema import ConfigError
 
 __all__ = [
-    "OutputError", "atomic_savefig", "atomic_savez", "atomic_write_bytes", "atomic_write_text",
-    "check_output_dir", "check_output_file", "remove_temporaries",
+    "OutputError", "add_write_hook", "atomic_savefig", "atomic_savez", "atomic_write_bytes", "atomic_write_text",
+    "check_output_dir", "check_output_file", "remove_temporaries", "remove_write_hook",
 ]
 
 
@@ -103,6 +103,19 @@ def check_output_file(path: str | os.PathLike[str], key: str, create_parent: boo
     return p
 
 
+_WRITE_HOOKS: list[Any] = []  # called with each destination written (fatjax.util.rundir's manifests)
+
+
+def add_write_hook(hook: Any) -> None:
+    """Call hook(dest: Path) after every atomic write (fatjax.util.rundir records its run's files)."""
+    _WRITE_HOOKS.append(hook)
+
+
+def remove_write_hook(hook: Any) -> None:
+    with contextlib.suppress(ValueError):
+        _WRITE_HOOKS.remove(hook)
+
+
 _ACTIVE_TEMPS: set[str] = set()  # temporaries being written (removed on Ctrl-C: fatjax.util.interrupt)
 
 
@@ -138,6 +151,8 @@ def _atomic(path: str | os.PathLike[str], mode: str) -> Iterator[IO[Any]]:
             os.fsync(dfd)
         finally:
             os.close(dfd)
+    for hook in list(_WRITE_HOOKS):
+        hook(dest)
 
 
 def _read_umask() -> int:
