@@ -88,8 +88,9 @@ def _need_cma(methods: Sequence[str]) -> None:
 
 def run_tune(args: argparse.Namespace) -> int:
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
     from tuning.report import write_outputs
-    from tuning.train import check_resume, refuse_earlier_checkpoint, train
+    from tuning.train import CHECKPOINT, check_resume, refuse_earlier_checkpoint, train
 
     out = check_output_dir(args.out, "--out", TUNE_FILES)
     cfg, spec = _load(args.config, args.overrides, args.seed)
@@ -100,11 +101,12 @@ def run_tune(args: argparse.Namespace) -> int:
         check_resume(cfg, out)  # a missing, corrupt or foreign checkpoint: one line, before compiling
     elif not args.force:
         refuse_earlier_checkpoint(out)
-    result = train(cfg, out, resume=args.resume)
-    report = write_outputs(result, out)
-    print((out / "report.md").read_text())
-    print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
-    return 0
+    with run_dir(out, "--out", f"fatjax-tune {args.config}", keep=(CHECKPOINT,)):
+        result = train(cfg, out, resume=args.resume)
+        report = write_outputs(result, out)
+        print((out / "report.md").read_text())
+        print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
+        return 0
 
 
 def parse_methods(text: str) -> list[str]:

@@ -26,6 +26,7 @@ def run(args: argparse.Namespace) -> int:
     from fatjax.studies.bench import figure, report
     from fatjax.studies.bench import run as run_bench
     from fatjax.util.io import atomic_write_text, check_output_dir, check_output_file
+    from fatjax.util.rundir import run_dir
 
     # The bench times first calls including compilation: the persistent cache that the command
     # line switches on would hand it programs compiled by earlier runs. (Its tuning-job row
@@ -40,20 +41,21 @@ def run(args: argparse.Namespace) -> int:
             __import__(module)
         except ImportError:
             raise UsageError(f"bench: the peers need {module}; install it with pip install -e '.[{extra}]'") from None
-    res = run_bench(quick=args.quick, tune=not args.no_tune, log=lambda s: print(s, file=sys.stderr, flush=True))
-    text = report(res)
-    print(text)
-    out.mkdir(parents=True, exist_ok=True)
-    payload = json.dumps(json_safe(res), indent=2, default=str) + "\n"
-    atomic_write_text(out / "bench.txt", text + "\n")
-    atomic_write_text(out / "bench.json", payload)
-    figure(res, out / "work_precision.png")
-    written = [out / "bench.txt", out / "bench.json", out / "work_precision.png"]
-    if args.json is not None:
-        try:
-            atomic_write_text(args.json, payload)
-        except OSError as err:
-            raise UsageError(f"--json: cannot write {str(args.json)!r}: {err.strerror or err}") from None
-        written.append(Path(args.json))
-    print("wrote " + ", ".join(str(w) for w in written))
-    return 0
+    with run_dir(out, "--out", "fatjax bench"):
+        res = run_bench(quick=args.quick, tune=not args.no_tune, log=lambda s: print(s, file=sys.stderr, flush=True))
+        text = report(res)
+        print(text)
+        out.mkdir(parents=True, exist_ok=True)
+        payload = json.dumps(json_safe(res), indent=2, default=str) + "\n"
+        atomic_write_text(out / "bench.txt", text + "\n")
+        atomic_write_text(out / "bench.json", payload)
+        figure(res, out / "work_precision.png")
+        written = [out / "bench.txt", out / "bench.json", out / "work_precision.png"]
+        if args.json is not None:
+            try:
+                atomic_write_text(args.json, payload)
+            except OSError as err:
+                raise UsageError(f"--json: cannot write {str(args.json)!r}: {err.strerror or err}") from None
+            written.append(Path(args.json))
+        print("wrote " + ", ".join(str(w) for w in written))
+        return 0

@@ -275,6 +275,7 @@ def _check_physics(cfg: Config) -> None:
     sim, pay = cfg["simulation"], cfg["payload"]
     if pay["t_off"] < pay["t_on"]:
         raise ConfigError(f"payload.t_off: {pay['t_off']} is before payload.t_on {pay['t_on']}")
+    _check_plausible(cfg)  # before the step checks: an absurd input is named, not the step it implies
     duration = sim["duration"]
     if sim["grid"] == "uniform":
         dt, dt_key = sim["dt"], "simulation.dt"
@@ -288,6 +289,12 @@ def _check_physics(cfg: Config) -> None:
         if dt > duration:
             raise ConfigError(f"simulation.dt_max: {dt} exceeds simulation.duration {duration}")
         if sim["dt_min"] > dt:
+            if sim["dt_max"] is None:  # derived from the fastest mode: name the inputs behind it
+                from fatjax.config.plausible import mode_keys
+
+                lam, what = fastest_mode(cfg)
+                raise ConfigError(f"{mode_keys(what, cfg['controller']['kind'])}: make the fastest mode ({what}) {lam:.4g} 1/s, "
+                                  f"so the stable step {dt:.3g} s is below simulation.dt_min {sim['dt_min']}")
             raise ConfigError(f"simulation.dt_min: {sim['dt_min']} exceeds simulation.dt_max {dt}")
         if not 1.0 < sim["growth"] <= 2.0:
             raise ConfigError(f"simulation.growth: must lie in (1, 2] (the ratio of consecutive steps), got {sim['growth']}")
@@ -300,13 +307,31 @@ def _check_physics(cfg: Config) -> None:
     if lam * dt >= limit:
         raise ConfigError(
             f"{dt_key}: {dt} s is beyond the {sim['integrator']} stability limit {limit / lam:.3g} s "
-            f"of the fastest mode ({what}, about {lam:.4g} 1/s)"
+            f"of the fastest mode ({what}, about {lam:.4g} 1/s, set by {_mode_keys(what, cfg)})"
         )
-    lc, ll = cfg["robot"]["link_com"], cfg["robot"]["link_lengths"]
-    for i, (c, length) in enumerate(zip(lc, ll, strict=True)):
-        if c > length:
-            raise ConfigError(f"robot.link_com: entry {i + 1} ({c} m) lies beyond its link ({length} m)")
     _check_workspace(cfg)
+
+
+def _mode_keys(what: str, cfg: Config) -> str:
+    from fatjax.config.plausible import mode_keys
+
+    return mode_keys(what, cfg["controller"]["kind"])
+
+
+def _check_plausible(cfg: Config) -> None:
+    """The first rule of fatjax.config.plausible.implausible that this config breaks, as a ConfigError
+    (the same rules flag scenarios of a batch infeasible)."""
+    from fatjax.config.plausible import implausible
+
+    for flag in implausible(cfg):
+        if flag.key == "trajectory.start" and ("reach" in flag.reason or "singular" in flag.reason):
+            _check_workspace(cfg)  # the workspace message, with the point and the reach
+        if flag.key == "robot.link_com":
+            lc, ll = cfg["robot"]["link_com"], cfg["robot"]["link_lengths"]
+            i = next(i for i, (c, length) in enumerate(zip(lc, ll, strict=True)) if not 0 <= c <= length)
+            raise ConfigError(f"robot.link_com: entry {i + 1} ({lc[i]} m) lies {'beyond' if lc[i] > ll[i] else 'before the start of'} "
+                              f"its link ({ll[i]} m): the centre of mass must lie on its link")
+        raise ConfigError(f"{flag.key}: {cfg.get(flag.key)!r} is {flag.reason}")
 
 
 def time_grid(cfg: Config):
@@ -350,20 +375,19 @@ def _check_workspace(cfg: Config) -> None:
     n = 3: the test applies to the wrist point h - l3 (cos phi, sin phi) and links 1, 2,
     since det J = l1 l2 sin q2 (the tool link's angle q3 never makes J singular).
     """
+    from fatjax.config.plausible import reach
+
     lengths = cfg["robot"]["link_lengths"]
     l1, l2 = lengths[0], lengths[1]
     margin = cfg["simulation"]["singularity_margin"]
     pts = [("trajectory.start", np.asarray(cfg["trajectory"]["start"])[None, :])]
     key = {"circle": "trajectory.center", "square": "trajectory.corners", "hold": "trajectory.center"}[cfg["trajectory"]["kind"]]
     pts.append((key, desired_path(cfg)))
-    wrist = ""
-    if len(lengths) == 3:
-        phi = cfg["trajectory"]["orientation"]
-        offset = lengths[2] * np.array([math.cos(phi), math.sin(phi)])
-        pts = [(name, p - offset) for name, p in pts]
-        wrist = f" (wrist point, trajectory.orientation = {phi:.3g} rad)"
-    for name, p in pts:
-        c2 = (np.sum(p**2, axis=1) - l1**2 - l2**2) / (2 * l1 * l2)
+    phi = cfg["trajectory"]["orientation"]
+    wrist = f" (wrist point, trajectory.orientation = {phi:.3g} rad)" if len(lengths) == 3 else ""
+    for name, h in pts:
+        c2 = reach(h[None], np.asarray(lengths, float)[None], phi, margin)[0][0]
+        p = h - lengths[2] * np.array([math.cos(phi), math.sin(phi)]) if len(lengths) == 3 else h  # the point tested
         if np.any(np.abs(c2) > 1.0):
             i = int(np.argmax(np.abs(c2)))
             raise ConfigError(

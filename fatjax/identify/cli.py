@@ -113,24 +113,26 @@ def run_fit(args: argparse.Namespace) -> int:
     from fatjax.identify.report import OUTPUT_FILES, write_outputs
     from fatjax.identify.run import identify, make_problem, needed_channels
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
 
     start = time.perf_counter()
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
     cfg, spec = _load(args.config, args.overrides)
     rec = load_record(args.data, cfg.n_links, needed_channels(spec), spec.rate)
     problem = make_problem(cfg, spec, rec)  # the window check; still nothing compiled
-    w = problem.windows
-    _say(f"{PROG}: {len(rec.t)} samples over {rec.t[-1] - rec.t[0]:.4g} s, {w.t0.size} windows of {spec.window:g} s "
-         f"(padded to {w.h.shape[1] + 1} samples, {problem.structure.substeps} RK4 steps per interval), "
-         f"{spec.n_params} constants: {', '.join(spec.names)}")
-    ident = identify(problem, progress=_say)
-    s = write_outputs(cfg, ident, out, args.data, rec.t)
-    print((out / "report.md").read_text())
-    total = time.perf_counter() - start
-    _say(f"fit of {spec.n_params} constants to a {rec.t[-1] - rec.t[0]:.3g} s record: {ident.wall_s:.2f} s "
-         f"(compile {s['timing']['first_jacobian_incl_compile_s']:.2f} s); total wall time {total:.2f} s")
-    _say(f"wrote {', '.join(OUTPUT_FILES)} to {out}/")
-    return 0
+    with run_dir(out, "--out", f"fatjax-identify {args.config}"):  # lock, manifest, INCOMPLETE marker
+        w = problem.windows
+        _say(f"{PROG}: {len(rec.t)} samples over {rec.t[-1] - rec.t[0]:.4g} s, {w.t0.size} windows of {spec.window:g} s "
+             f"(padded to {w.h.shape[1] + 1} samples, {problem.structure.substeps} RK4 steps per interval), "
+             f"{spec.n_params} constants: {', '.join(spec.names)}")
+        ident = identify(problem, progress=_say)
+        s = write_outputs(cfg, ident, out, args.data, rec.t)
+        print((out / "report.md").read_text())
+        total = time.perf_counter() - start
+        _say(f"fit of {spec.n_params} constants to a {rec.t[-1] - rec.t[0]:.3g} s record: {ident.wall_s:.2f} s "
+             f"(compile {s['timing']['first_jacobian_incl_compile_s']:.2f} s); total wall time {total:.2f} s")
+        _say(f"wrote {', '.join(OUTPUT_FILES)} to {out}/")
+        return 0
 
 
 def _rms_noise(rec_channels: dict[str, np.ndarray], frac: float) -> dict[str, np.ndarray]:
@@ -174,6 +176,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from fatjax.identify.spec import STATE_CHANNELS
     from fatjax.runs.simulate import simulate
     from fatjax.util.io import atomic_write_text, check_output_dir
+    from fatjax.util.rundir import run_dir
 
     start = time.perf_counter()
     out = check_output_dir(args.out, "--out", ("calibrate.json", "calibrate.md"))
@@ -186,62 +189,63 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
     grid, every = time_grid(cfg), cfg["simulation"]["save_every"]
     _check_windows(cfg, spec, np.asarray(grid.times(np.arange(0, grid.n_steps - grid.n_steps % every, every)), float))
-    _say(f"{PROG} calibrate: simulating {cfg.source} ({cfg['simulation']['duration']:g} s) for the record")
-    traj = simulate(cfg).trajectory
-    names = ("q", "qd", "current", "voltage", "force")
-    clean = Record(np.asarray(traj["t"], float), {c: np.asarray(traj[c], float) for c in names}, "fatjax simulate")
-    measured = tuple(dict.fromkeys((*STATE_CHANNELS, *spec.channels)))
-    sig = _rms_noise({c: clean.channels[c] for c in measured}, args.noise)
-    spec = spec.with_noise({c: sig[c] for c in spec.channels})
-    base = make_problem(cfg, spec, clean)
-    rows = []
-    for seed in range(args.seeds):
-        rec = _noisy(clean, sig, np.random.default_rng(seed))
-        win = cut_windows(rec, spec.channels, dict(spec.noise), spec.window, cfg.n_links)
-        problem = base._replace(windows=win, data=make_data(base.data.params, spec, win))
-        ident = identify(problem)
-        err = ident.fitted / truth - 1.0
-        ok = ident.unc.identified
-        inside = np.abs(ident.fitted - truth) <= 2.0 * ident.unc.se
-        rows.append({"seed": seed, "fitted": ident.fitted.tolist(), "rel_error": err.tolist(), "se": ident.unc.se.tolist(),
-                     "identified": ok.tolist(), "inside_2se": inside.tolist(), "s": float(np.sqrt(ident.unc.s2)),
-                     "iterations": sum(1 for h in ident.fit.history if h["iteration"] > 0), "wall_s": ident.wall_s})
-        _say(f"seed {seed:3d}: max |rel error| {np.max(np.abs(err[ok])) if ok.any() else float('nan'):.2e}  "
-             f"inside 2 s.e. {int(np.sum(inside[ok]))}/{int(ok.sum())}  s {np.sqrt(ident.unc.s2):.3f}  "
-             f"{sum(1 for h in ident.fit.history if h['iteration'] > 0)} iterations  {ident.wall_s:.2f} s")
-    ident_mask = np.array([r["identified"] for r in rows])
-    inside = np.array([r["inside_2se"] for r in rows]) & ident_mask
-    errs = np.abs(np.array([r["rel_error"] for r in rows]))
-    per = {name: {"coverage": float(inside[:, i].sum() / max(ident_mask[:, i].sum(), 1)), "identified_in": int(ident_mask[:, i].sum()),
-                  "max_abs_rel_error": float(errs[ident_mask[:, i], i].max()) if ident_mask[:, i].any() else None,
-                  "rms_rel_error": float(np.sqrt(np.mean(errs[ident_mask[:, i], i] ** 2))) if ident_mask[:, i].any() else None,
-                  "within_1pct": float(np.mean(errs[ident_mask[:, i], i] <= 0.01)) if ident_mask[:, i].any() else None}
-           for i, name in enumerate(spec.names)}
-    coverage = float(inside.sum() / max(ident_mask.sum(), 1))
-    result = {
-        "config": cfg.source, "seeds": args.seeds, "noise_fraction": args.noise, "offset": args.offset,
-        "truth": dict(zip(spec.names, truth.tolist(), strict=True)), "initial": dict(zip(spec.names, initial.tolist(), strict=True)),
-        "coverage_2se": coverage, "per_parameter": per, "max_abs_rel_error": float(errs[ident_mask].max()) if ident_mask.any() else None,
-        "median_fit_s": float(np.median([r["wall_s"] for r in rows])), "rows": rows, "wall_s": time.perf_counter() - start,
-    }
-    largest = "-" if result["max_abs_rel_error"] is None else f"{result['max_abs_rel_error']:.3g}"
-    lines = [f"# Calibration of fatjax-identify on {cfg.source}", "",
-             f"{args.seeds} noise seeds, noise {args.noise:g} x RMS per channel component, initial guesses {args.offset:g} off.", "",
-             "| parameter | truth | max abs rel error | RMS rel error | share within 1% | 2 s.e. coverage |", "|---|---|---|---|---|---|"]
-    for i, name in enumerate(spec.names):
-        q = per[name]
-        lines.append(f"| {name} | {truth[i]:.6g} | {q['max_abs_rel_error']:.3g} | {q['rms_rel_error']:.3g} | {q['within_1pct']:.2f} | "
-                     f"{q['coverage']:.3f} |" if q["max_abs_rel_error"] is not None else f"| {name} | {truth[i]:.6g} | not identified | - | - | - |")
-    lines += ["", f"Coverage of the 2-sigma intervals over all identified parameters and seeds: {coverage:.3f} "
-              f"({int(inside.sum())}/{int(ident_mask.sum())}); largest relative error {largest}.", ""]
-    text = "\n".join(lines)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "calibrate.json", json.dumps(result, indent=2) + "\n")
-    atomic_write_text(out / "calibrate.md", text)
-    print(text)
-    _say(f"coverage {coverage:.3f} over {args.seeds} seeds; largest relative error {largest}; "
-         f"total wall time {result['wall_s']:.1f} s")
-    return 0
+    with run_dir(out, "--out", f"fatjax-identify calibrate {args.config}"):
+        _say(f"{PROG} calibrate: simulating {cfg.source} ({cfg['simulation']['duration']:g} s) for the record")
+        traj = simulate(cfg).trajectory
+        names = ("q", "qd", "current", "voltage", "force")
+        clean = Record(np.asarray(traj["t"], float), {c: np.asarray(traj[c], float) for c in names}, "fatjax simulate")
+        measured = tuple(dict.fromkeys((*STATE_CHANNELS, *spec.channels)))
+        sig = _rms_noise({c: clean.channels[c] for c in measured}, args.noise)
+        spec = spec.with_noise({c: sig[c] for c in spec.channels})
+        base = make_problem(cfg, spec, clean)
+        rows = []
+        for seed in range(args.seeds):
+            rec = _noisy(clean, sig, np.random.default_rng(seed))
+            win = cut_windows(rec, spec.channels, dict(spec.noise), spec.window, cfg.n_links)
+            problem = base._replace(windows=win, data=make_data(base.data.params, spec, win))
+            ident = identify(problem)
+            err = ident.fitted / truth - 1.0
+            ok = ident.unc.identified
+            inside = np.abs(ident.fitted - truth) <= 2.0 * ident.unc.se
+            rows.append({"seed": seed, "fitted": ident.fitted.tolist(), "rel_error": err.tolist(), "se": ident.unc.se.tolist(),
+                         "identified": ok.tolist(), "inside_2se": inside.tolist(), "s": float(np.sqrt(ident.unc.s2)),
+                         "iterations": sum(1 for h in ident.fit.history if h["iteration"] > 0), "wall_s": ident.wall_s})
+            _say(f"seed {seed:3d}: max |rel error| {np.max(np.abs(err[ok])) if ok.any() else float('nan'):.2e}  "
+                 f"inside 2 s.e. {int(np.sum(inside[ok]))}/{int(ok.sum())}  s {np.sqrt(ident.unc.s2):.3f}  "
+                 f"{sum(1 for h in ident.fit.history if h['iteration'] > 0)} iterations  {ident.wall_s:.2f} s")
+        ident_mask = np.array([r["identified"] for r in rows])
+        inside = np.array([r["inside_2se"] for r in rows]) & ident_mask
+        errs = np.abs(np.array([r["rel_error"] for r in rows]))
+        per = {name: {"coverage": float(inside[:, i].sum() / max(ident_mask[:, i].sum(), 1)), "identified_in": int(ident_mask[:, i].sum()),
+                      "max_abs_rel_error": float(errs[ident_mask[:, i], i].max()) if ident_mask[:, i].any() else None,
+                      "rms_rel_error": float(np.sqrt(np.mean(errs[ident_mask[:, i], i] ** 2))) if ident_mask[:, i].any() else None,
+                      "within_1pct": float(np.mean(errs[ident_mask[:, i], i] <= 0.01)) if ident_mask[:, i].any() else None}
+               for i, name in enumerate(spec.names)}
+        coverage = float(inside.sum() / max(ident_mask.sum(), 1))
+        result = {
+            "config": cfg.source, "seeds": args.seeds, "noise_fraction": args.noise, "offset": args.offset,
+            "truth": dict(zip(spec.names, truth.tolist(), strict=True)), "initial": dict(zip(spec.names, initial.tolist(), strict=True)),
+            "coverage_2se": coverage, "per_parameter": per, "max_abs_rel_error": float(errs[ident_mask].max()) if ident_mask.any() else None,
+            "median_fit_s": float(np.median([r["wall_s"] for r in rows])), "rows": rows, "wall_s": time.perf_counter() - start,
+        }
+        largest = "-" if result["max_abs_rel_error"] is None else f"{result['max_abs_rel_error']:.3g}"
+        lines = [f"# Calibration of fatjax-identify on {cfg.source}", "",
+                 f"{args.seeds} noise seeds, noise {args.noise:g} x RMS per channel component, initial guesses {args.offset:g} off.", "",
+                 "| parameter | truth | max abs rel error | RMS rel error | share within 1% | 2 s.e. coverage |", "|---|---|---|---|---|---|"]
+        for i, name in enumerate(spec.names):
+            q = per[name]
+            lines.append(f"| {name} | {truth[i]:.6g} | {q['max_abs_rel_error']:.3g} | {q['rms_rel_error']:.3g} | {q['within_1pct']:.2f} | "
+                         f"{q['coverage']:.3f} |" if q["max_abs_rel_error"] is not None else f"| {name} | {truth[i]:.6g} | not identified | - | - | - |")
+        lines += ["", f"Coverage of the 2-sigma intervals over all identified parameters and seeds: {coverage:.3f} "
+                  f"({int(inside.sum())}/{int(ident_mask.sum())}); largest relative error {largest}.", ""]
+        text = "\n".join(lines)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "calibrate.json", json.dumps(result, indent=2) + "\n")
+        atomic_write_text(out / "calibrate.md", text)
+        print(text)
+        _say(f"coverage {coverage:.3f} over {args.seeds} seeds; largest relative error {largest}; "
+             f"total wall time {result['wall_s']:.1f} s")
+        return 0
 
 
 def run_independent(args: argparse.Namespace) -> int:
@@ -251,6 +255,7 @@ def run_independent(args: argparse.Namespace) -> int:
     from fatjax.identify.run import identify, make_problem
     from fatjax.identify.spec import STATE_CHANNELS
     from fatjax.util.io import atomic_savez, check_output_dir
+    from fatjax.util.rundir import run_dir
 
     start = time.perf_counter()
     if not (np.isfinite(args.rate) and args.rate > 0):
@@ -260,30 +265,31 @@ def run_independent(args: argparse.Namespace) -> int:
     truth = spec.config_values
     duration = cfg["simulation"]["duration"]
     _check_windows(cfg, spec, np.arange(int(np.floor(duration * args.rate + 1e-9))) / args.rate)  # independent_record's instants
-    _say(f"{PROG} independent: numpy reference + scipy solve_ivp (DOP853), {cfg['simulation']['duration']:g} s at {args.rate:g} Hz")
-    arrays = independent_record(cfg, rate=args.rate)
-    rec = Record(arrays["t"], {k: v for k, v in arrays.items() if k != "t"}, "independent")
-    if args.noise > 0:
-        measured = tuple(dict.fromkeys((*STATE_CHANNELS, *spec.channels)))
-        sig = _rms_noise({c: rec.channels[c] for c in measured}, args.noise)
-        rec = _noisy(rec, sig, np.random.default_rng(args.seed))
-        spec = spec.with_noise({c: sig[c] for c in spec.channels})
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_savez(out / "independent.npz", t=rec.t, **rec.channels)
-    _say(f"record: {rec.t.size} samples ({time.perf_counter() - start:.1f} s); fitting")
-    ident = identify(make_problem(cfg, spec, rec), progress=_say)
-    err = ident.fitted / truth - 1.0
-    write_outputs(cfg, ident, out, str(out / "independent.npz"), rec.t,
-                  extra={"independent": {"truth": truth.tolist(), "rel_error": err.tolist(), "rate_hz": args.rate}})
-    _say("| parameter | truth (independent simulator) | initial | fitted | rel. error | standard error |")
-    _say("|---|---|---|---|---|---|")
-    for i, name in enumerate(spec.names):
-        se = f"{ident.unc.se[i]:.3g}" if ident.unc.identified[i] else "not identified"
-        _say(f"| {name} | {truth[i]:.6g} | {spec.initial[i]:.6g} | {ident.fitted[i]:.6g} | {err[i]:+.2e} | {se} |")
-    ok = ident.unc.identified
-    _say(f"largest relative error of the identified constants {np.max(np.abs(err[ok])) if ok.any() else float('nan'):.2e}; "
-         f"fit {ident.wall_s:.2f} s; total wall time {time.perf_counter() - start:.1f} s")
-    return 0
+    with run_dir(out, "--out", f"fatjax-identify independent {args.config}"):
+        _say(f"{PROG} independent: numpy reference + scipy solve_ivp (DOP853), {cfg['simulation']['duration']:g} s at {args.rate:g} Hz")
+        arrays = independent_record(cfg, rate=args.rate)
+        rec = Record(arrays["t"], {k: v for k, v in arrays.items() if k != "t"}, "independent")
+        if args.noise > 0:
+            measured = tuple(dict.fromkeys((*STATE_CHANNELS, *spec.channels)))
+            sig = _rms_noise({c: rec.channels[c] for c in measured}, args.noise)
+            rec = _noisy(rec, sig, np.random.default_rng(args.seed))
+            spec = spec.with_noise({c: sig[c] for c in spec.channels})
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_savez(out / "independent.npz", t=rec.t, **rec.channels)
+        _say(f"record: {rec.t.size} samples ({time.perf_counter() - start:.1f} s); fitting")
+        ident = identify(make_problem(cfg, spec, rec), progress=_say)
+        err = ident.fitted / truth - 1.0
+        write_outputs(cfg, ident, out, str(out / "independent.npz"), rec.t,
+                      extra={"independent": {"truth": truth.tolist(), "rel_error": err.tolist(), "rate_hz": args.rate}})
+        _say("| parameter | truth (independent simulator) | initial | fitted | rel. error | standard error |")
+        _say("|---|---|---|---|---|---|")
+        for i, name in enumerate(spec.names):
+            se = f"{ident.unc.se[i]:.3g}" if ident.unc.identified[i] else "not identified"
+            _say(f"| {name} | {truth[i]:.6g} | {spec.initial[i]:.6g} | {ident.fitted[i]:.6g} | {err[i]:+.2e} | {se} |")
+        ok = ident.unc.identified
+        _say(f"largest relative error of the identified constants {np.max(np.abs(err[ok])) if ok.any() else float('nan'):.2e}; "
+             f"fit {ident.wall_s:.2f} s; total wall time {time.perf_counter() - start:.1f} s")
+        return 0
 
 
 @entry_point(PROG)

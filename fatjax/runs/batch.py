@@ -304,22 +304,18 @@ INFEASIBLE = "infeasible"
 def infeasible_scenarios(config: Config, scenarios: Mapping[str, np.ndarray], size: int) -> tuple[np.ndarray, dict[str, int]]:
     """Scenarios that cannot be run as given, before running them: (bool (B,), {reason: count}).
 
-    A scenario is infeasible when its trajectory.start cannot be reached by its arm
-    (robot.link_lengths, elbow up: the inverse kinematics would silently clip it) or lies within
-    simulation.singularity_margin of a singular pose; when its arm cannot follow the desired
-    path h_d (leaves the workspace or comes within the margin); or when its payload.t_off is
-    before its payload.t_on. The same rules the config applies to a single run (config.py).
+    The rules of a single run (fatjax.config.plausible.implausible, which load_config applies
+    too), per scenario: a trajectory.start out of its arm's reach (robot.link_lengths, elbow up:
+    the inverse kinematics would silently clip it), within simulation.singularity_margin of a
+    singular pose, or inside the wall; a centre of mass off its link; a payload window that is
+    reversed, empty or after the run; a value outside its plausible range. And an arm that
+    cannot follow the desired path h_d (when robot.link_lengths vary).
     """
     from fatjax.config.load import desired_path
+    from fatjax.config.plausible import implausible, reach
 
     bad = np.zeros(size, bool)
     reasons: dict[str, int] = {}
-
-    def per_scenario(key: str, width: int) -> np.ndarray:
-        if key in scenarios:
-            a = np.asarray(scenarios[key], float).reshape(size, -1)
-            return np.broadcast_to(a, (size, width)) if a.shape[1] == 1 else a
-        return np.broadcast_to(np.asarray(config.get(key), float).reshape(1, -1), (size, width))
 
     def flag(mask: np.ndarray, reason: str) -> None:
         new = mask & ~bad
@@ -327,37 +323,20 @@ def infeasible_scenarios(config: Config, scenarios: Mapping[str, np.ndarray], si
             reasons[reason] = reasons.get(reason, 0) + int(new.sum())
         bad[:] |= mask
 
-    if "payload.t_on" in scenarios or "payload.t_off" in scenarios:
-        t_on, t_off = per_scenario("payload.t_on", 1)[:, 0], per_scenario("payload.t_off", 1)[:, 0]
-        flag(t_off < t_on, "payload.t_off before payload.t_on")
-    if "trajectory.start" not in scenarios and "robot.link_lengths" not in scenarios:
-        return bad, reasons
-    n = config.n_links
-    lengths = per_scenario("robot.link_lengths", n)
-    margin = config["simulation"]["singularity_margin"]
-    phi = config["trajectory"]["orientation"]
-
-    def reach(points: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """points (B, P, 2), lengths (B, n) -> (unreachable (B,), too close to singular (B,)) for each scenario's arm."""
-        if n == 3:
-            points = points - lengths[:, None, 2:3] * np.array([math.cos(phi), math.sin(phi)])
-        l1, l2 = lengths[:, None, 0], lengths[:, None, 1]
-        c2 = (np.sum(points**2, axis=-1) - l1**2 - l2**2) / (2 * l1 * l2)
-        out = np.abs(c2) > 1.0
-        s2 = np.sqrt(np.clip(1.0 - c2**2, 0.0, None))
-        return out.any(axis=1), (~out & (s2 < margin)).any(axis=1)
-
-    start = per_scenario("trajectory.start", 2)[:, None, :]
-    unreachable, singular = reach(start, lengths)
-    flag(unreachable, "trajectory.start out of the arm's reach")
-    flag(singular, "trajectory.start within simulation.singularity_margin of a singular pose")
+    for f in implausible(config, scenarios, size):
+        flag(f.mask, f"{f.key} {f.reason}")
     if "robot.link_lengths" in scenarios:
+        n = config.n_links
+        a = np.asarray(scenarios["robot.link_lengths"], float).reshape(size, -1)
+        lengths = np.broadcast_to(a, (size, n)) if a.shape[1] == 1 else a
+        margin = config["simulation"]["singularity_margin"]
+        phi = config["trajectory"]["orientation"]
         path = desired_path(config, 401)[None, :, :]
         for lo in range(0, size, 4096):  # bounded temporaries
             part = lengths[lo : lo + 4096]
-            u, g = reach(np.broadcast_to(path, (part.shape[0], *path.shape[1:])), part)
-            flag(np.pad(u, (lo, size - lo - u.size)), "h_d out of the arm's reach")
-            flag(np.pad(g, (lo, size - lo - g.size)), "h_d within simulation.singularity_margin of a singular pose")
+            _, u, g = reach(np.broadcast_to(path, (part.shape[0], *path.shape[1:])), part, phi, margin)
+            flag(np.pad(u.any(axis=1), (lo, size - lo - u.shape[0])), "h_d out of the arm's reach")
+            flag(np.pad(g.any(axis=1), (lo, size - lo - g.shape[0])), "h_d within simulation.singularity_margin of a singular pose")
     return bad, reasons
 
 

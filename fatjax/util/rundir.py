@@ -56,8 +56,8 @@ def _alive(pid: int) -> bool:
 class RunDir:
     """The lock, manifest and marker of one run writing into `path` (see the module docstring)."""
 
-    def __init__(self, path: str | os.PathLike[str], key: str, command: str = ""):
-        self.path, self.key, self.command = Path(path), key, command
+    def __init__(self, path: str | os.PathLike[str], key: str, command: str = "", keep: tuple[str, ...] = ()):
+        self.path, self.key, self.command, self.keep = Path(path), key, command, keep
         self.written: list[str] = []
         self.previous: list[str] = []
         self._locked = False
@@ -156,7 +156,7 @@ class RunDir:
         """Delete the previous run's files that this run did not write again (only files the manifest lists)."""
         root = self.path.absolute()
         for name in self.previous:
-            if name in self.written or name in _OWN:
+            if name in self.written or name in _OWN or name in self.keep:
                 continue
             p = (self.path / name).absolute()
             if root not in p.parents or ".." in Path(name).parts:  # a manifest cannot send us outside the folder
@@ -167,10 +167,11 @@ class RunDir:
 
 
 @contextlib.contextmanager
-def run_dir(path: str | os.PathLike[str] | None, key: str, command: str = "") -> Iterator[RunDir | None]:
-    """RunDir(path, key, command) as a context; a no-op for path None (a command told not to write)."""
+def run_dir(path: str | os.PathLike[str] | None, key: str, command: str = "", keep: tuple[str, ...] = ()) -> Iterator[RunDir | None]:
+    """RunDir(path, key, command, keep) as a context; a no-op for path None (a command told not to write).
+    keep: names never removed as stale (a checkpoint that a resumed run may not rewrite)."""
     if path is None:
         yield None
         return
-    with RunDir(path, key, command) as rd:
+    with RunDir(path, key, command, keep) as rd:
         yield rd
