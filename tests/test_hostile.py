@@ -248,6 +248,17 @@ API_CASES = [
     ("reproduce-out-file", _api_reproduce_out_file, "out"),
     ("sweep-spec-three-entries", _api_sweep_spec_three_entries, "sweep.dist.robot.link_masses"),
     ("sweep-write-outputs-to-file", _api_write_outputs_to_file, "out"),
+    # physical plausibility (fatjax.config.plausible): the input that causes it is named
+    ("start-inside-the-wall", lambda d: load_config(CIRCLE, {"trajectory.start": [1.0, 0.5]}), "trajectory.start: [1.0, 0.5] is inside the wall"),
+    ("com-beyond-its-link", lambda d: load_config(CIRCLE, {"robot.link_com": [0.9, 0.375]}), "robot.link_com: entry 1"),
+    ("payload-window-empty", lambda d: load_config(CIRCLE, {"payload.mass": 1.0, "payload.t_on": 1.0, "payload.t_off": 1.0}), "payload.t_off: 1.0 is the same as payload.t_on"),
+    ("payload-after-the-run", lambda d: load_config(CIRCLE, {"payload.mass": 1.0, "payload.t_on": 5.0, "payload.t_off": 6.0}), "payload.t_on: 5.0 is at or after the end of the run"),
+    ("absurd-inductance", lambda d: load_config(CIRCLE, {"motor.inductance": [1e-12, 1e-12]}), "motor.inductance: [1e-12, 1e-12] is outside the plausible range"),
+    ("absurd-resistance", lambda d: load_config(CIRCLE, {"motor.resistance": [1e9, 1e9]}), "motor.resistance: "),
+    ("absurd-wall-stiffness", lambda d: load_config(CIRCLE, {"wall.stiffness": 1e12}), "wall.stiffness: "),
+    ("absurd-link-mass", lambda d: load_config(CIRCLE, {"robot.link_masses": [1e6, 0.5]}), "robot.link_masses: "),
+    ("derived-step-names-its-inputs", lambda d: load_config(CIRCLE, {"motor.inductance": [1e-6, 1e-6]}), "motor.inductance / motor.resistance"),
+    ("uniform-dt-names-the-mode-inputs", lambda d: load_config(CIRCLE, {"simulation.dt": 1e-3, "motor.inductance": [1e-5, 1e-5]}), "set by motor.inductance"),
 ]
 
 
@@ -483,3 +494,40 @@ def test_run_dir_removes_its_own_stale_files_and_marks_an_early_end(tmp_path):
     marker = (out / INCOMPLETE).read_text()
     assert "ended early (RuntimeError: boom)" in marker and "c.png" in marker
     assert (out / "a.png").exists() and not (out / LOCK).exists()  # an early end removes nothing
+
+
+# ----------------------------------------------------------------------------- plausibility per scenario in batches
+BATCH_IMPLAUSIBLE = [
+    ("com-beyond-its-link", {"robot.link_com": [[0.375, 0.375], [0.9, 0.375]]}, "robot.link_com beyond its link"),
+    ("start-inside-the-wall", {"trajectory.start": [[0.8, 0.75], [1.0, 0.5]]}, "trajectory.start inside the wall"),
+    ("payload-window-empty", {"payload.mass": [1.0, 1.0], "payload.t_on": [0.01, 0.02], "payload.t_off": [0.03, 0.02]}, "payload.t_off the same as payload.t_on"),
+    ("absurd-inductance", {"motor.inductance": [0.025, 1e-12]}, "motor.inductance outside the plausible range"),
+    ("absurd-link-mass", {"robot.link_masses": [0.5, 1e6]}, "robot.link_masses outside the plausible range"),
+]
+
+
+@pytest.mark.parametrize("scen,reason", [c[1:] for c in BATCH_IMPLAUSIBLE], ids=[c[0] for c in BATCH_IMPLAUSIBLE])
+def test_implausible_scenario_in_a_batch_is_flagged_not_run(scen, reason):
+    """The rules load_config refuses with are applied per scenario in a batch: the second scenario
+    is flagged infeasible with its reason counted, the first is not (fatjax.config.plausible, one function)."""
+    from fatjax.runs.batch import infeasible_scenarios
+
+    bad, reasons = infeasible_scenarios(_cfg(), {k: np.asarray(v, float) for k, v in scen.items()}, 2)
+    assert bad.tolist() == [False, True]
+    assert any(r.startswith(reason) for r in reasons) and sum(reasons.values()) == 1, reasons
+
+
+def test_sweep_flags_and_counts_an_implausible_scenario_without_simulating_it(monkeypatch):
+    """simulate_batch leaves an implausible scenario out of the simulation (NaN metrics, infeasible True)."""
+    import fatjax.runs.batch as batch
+
+    seen = []
+    real = batch.batched_metrics
+
+    def spy(*a, **k):
+        seen.append(True)
+        return real(*a, **k)
+
+    out = batch.simulate_batch(_cfg(**{"simulation.duration": 0.01}), {"robot.link_com": [[0.375, 0.375], [0.9, 0.375]]})
+    assert out["infeasible"].tolist() == [False, True]
+    assert np.isnan(out["mse_task"][1]) and np.isfinite(out["mse_task"][0])

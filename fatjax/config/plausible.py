@@ -72,10 +72,15 @@ def reach(points: np.ndarray, lengths: np.ndarray, phi: float, margin: float) ->
     return c2, out, ~out & (s2 < margin)
 
 
-def implausible(cfg: Any, scenarios: Mapping[str, Any] | None = None, size: int = 1) -> list[Flag]:
+def implausible(cfg: Any, scenarios: Mapping[str, Any] | None = None, size: int = 1, window_in_run: bool = True) -> list[Flag]:
     """The plausibility rules (module docstring) for `size` scenarios of `cfg`, each key taken from
     `scenarios` ({dotted key: (B,) or (B, k)}) where given, else from the config. Returns the
-    rules that reject at least one scenario, in the order a single run reports them."""
+    rules that reject at least one scenario, in the order a single run reports them.
+
+    window_in_run: apply the rule "a payload starts inside the run". Batches pass False: a sweep
+    shortened below its base config's payload window is a payload-free sweep, which the sweep
+    says in a warning line (its extreme-value check runs load_config's rules) rather than by
+    flagging every scenario."""
     scenarios = scenarios or {}
     n = cfg.n_links
 
@@ -99,8 +104,8 @@ def implausible(cfg: Any, scenarios: Mapping[str, Any] | None = None, size: int 
     mass, t_on, t_off = per("payload.mass", 1)[:, 0], per("payload.t_on", 1)[:, 0], per("payload.t_off", 1)[:, 0]
     duration = float(cfg["simulation"]["duration"])
     rule(t_off < t_on, "payload.t_off", "before payload.t_on")
-    rule((mass > 0) & (t_off == t_on), "payload.t_off", "equals payload.t_on: the payload window is empty")
-    rule((mass > 0) & (t_on >= duration) & (t_off > t_on), "payload.t_on", f"at or after the end of the run (simulation.duration = {duration:g} s): the payload never rides")
+    rule((mass > 0) & (t_off == t_on), "payload.t_off", "the same as payload.t_on: the payload window is empty")
+    rule((mass > 0) & (t_on >= duration) & (t_off > t_on) & window_in_run, "payload.t_on", f"at or after the end of the run (simulation.duration = {duration:g} s): the payload never rides")
     com, lengths = per("robot.link_com", n), per("robot.link_lengths", n)
     rule((com < 0).any(axis=1), "robot.link_com", "negative: the centre of mass must lie on its link")
     rule((com > lengths).any(axis=1), "robot.link_com", "beyond its link (robot.link_lengths): the centre of mass must lie on its link")

@@ -323,7 +323,7 @@ def infeasible_scenarios(config: Config, scenarios: Mapping[str, np.ndarray], si
             reasons[reason] = reasons.get(reason, 0) + int(new.sum())
         bad[:] |= mask
 
-    for f in implausible(config, scenarios, size):
+    for f in implausible(config, scenarios, size, window_in_run=False):
         flag(f.mask, f"{f.key} {f.reason}")
     if "robot.link_lengths" in scenarios:
         n = config.n_links
