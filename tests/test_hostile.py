@@ -531,3 +531,85 @@ def test_sweep_flags_and_counts_an_implausible_scenario_without_simulating_it(mo
     out = batch.simulate_batch(_cfg(**{"simulation.duration": 0.01}), {"robot.link_com": [[0.375, 0.375], [0.9, 0.375]]})
     assert out["infeasible"].tolist() == [False, True]
     assert np.isnan(out["mse_task"][1]) and np.isfinite(out["mse_task"][0])
+
+
+# ----------------------------------------------------------------------------- fits that did nothing useful say so
+def _ident(s: float, fitted: list[float]):
+    import types
+
+    from fatjax.identify.fit import Uncertainty
+    from fatjax.identify.run import Identification
+
+    spec = types.SimpleNamespace(names=("motor.resistance[0]", "motor.inductance[0]"), lower=np.array([0.1, 1e-3]), upper=np.array([10.0, 1.0]))
+    unc = Uncertainty(s * s, 100, np.ones(2), np.eye(2), [], np.ones(2, bool), np.zeros(2), np.zeros(2))
+    return Identification(types.SimpleNamespace(spec=spec), np.array(fitted), None, unc, None, {"q[0]": s, "current[0]": 0.5 * s}, {"q[0]": s, "current[0]": 0.5 * s}, 0.0)
+
+
+@pytest.mark.parametrize("s,fitted,identified,says", [
+    (1.02, [1.0, 0.025], [True, True], []),
+    (15.0, [1.0, 0.025], [False, False], ["MISFIT: the residuals are s = 15 times the stated noise"]),
+    (1.0, [10.0, 0.025], [False, True], ["ON A BOUND: motor.resistance[0] = 10 sits on its upper bound"]),
+    (1.0, [1.0, 1.0000001e-3], [True, False], ["ON A BOUND: motor.inductance[0] = 0.001 sits on its lower bound"]),
+], ids=["good-fit", "residuals-15x-the-noise", "on-the-upper-bound", "on-the-lower-bound"])
+def test_identification_that_explains_nothing_is_not_called_identified(s, fitted, identified, says):
+    """A fit whose residuals are far above the stated noise, or whose value sits on a bound, is
+    flagged: its parameters are not identified, and the report says why (fatjax.identify.quality)."""
+    from fatjax.identify.quality import judge
+    from fatjax.identify.report import report_markdown
+
+    ident, q = judge(_ident(s, fitted))
+    assert ident.unc.identified.tolist() == identified
+    assert len(q["notes"]) == len(says) and all(a in n for a, n in zip(says, q["notes"], strict=True)), q["notes"]
+    summary = {"windows": {"count": 1, "length_s": 0.1}, "n_residuals": 10, "iterations": 1, "converged": True,
+               "cost": {"initial": 1.0, "final": 0.5}, "s2": s * s, "quality": q, "sv_threshold": 1e-6,
+               "parameters": [{"name": n, "config": 1.0, "initial": 1.0, "fitted": f, "identified": bool(i), "standard_error": 0.1,
+                               "relative_standard_error": 0.1} for n, f, i in zip(ident.problem.spec.names, fitted, identified, strict=True)],
+               "singular_values": [1.0, 1.0], "singular_values_relative": [1.0, 1.0], "unidentified_combinations": [],
+               "determined_combinations": [], "residual_rms": {}, "residual_rms_over_noise": {}, "timing": {"total_fit_s": 0.0, "first_jacobian_incl_compile_s": 0.0}}
+    md = report_markdown(summary, "rec.npz", "c.toml")
+    assert ("Every fitted parameter is identified" in md) == all(identified)
+    assert all(a in md for a in says)
+
+
+TUNE = str(REPO / "configs" / "tune_proposed.toml")
+TUNE_CASES = [
+    ("tune-no-distribution", lambda d: [TUNE, "--set", "tune.dist={}", "--out", str(d / "o")], "tune.dist: no scenario distribution"),
+    ("race-no-distribution", lambda d: ["race", TUNE, "--set", "tune.dist={}", "--out", str(d / "o")], "tune.dist: no scenario distribution"),
+    ("tune-resume-and-force", lambda d: [TUNE, "--resume", "--force", "--out", str(d / "o")], "--force"),
+]
+
+
+@pytest.mark.parametrize("argv_of,key", [c[1:] for c in TUNE_CASES], ids=[c[0] for c in TUNE_CASES])
+def test_tune_refuses_a_run_that_would_do_nothing_useful(argv_of, key, tmp_path, capsys, no_work):
+    from tuning.cli import main
+
+    argv = argv_of(tmp_path)
+    before = _tree(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and key in err, err
+    assert _tree(tmp_path) == before
+
+
+def test_tune_whose_every_step_was_skipped_exits_non_zero_with_the_reason(tmp_path, monkeypatch, capsys):
+    """A run whose every step was skipped (non-finite gradients) writes its outputs and exits 1 saying so."""
+    import types
+
+    import tuning.report
+    import tuning.train
+
+    fake = types.SimpleNamespace(history=[{}] * 5, skipped=4)
+    monkeypatch.setattr(tuning.train, "train", lambda *a, **k: fake)
+
+    def write(result, out):
+        (out / "report.md").write_text("report\n")
+        return {"wall_time_s": 0.0}
+
+    monkeypatch.setattr(tuning.report, "write_outputs", write)
+    from tuning.cli import main
+
+    assert main([TUNE, "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "every one of the 4 steps was skipped" in err, err
+    fake.skipped = 1
+    assert main([TUNE, "--out", str(tmp_path / "p")]) == 0

@@ -89,12 +89,14 @@ def _need_cma(methods: Sequence[str]) -> None:
 def run_tune(args: argparse.Namespace) -> int:
     from fatjax.util.io import check_output_dir
     from fatjax.util.rundir import run_dir
+    from tuning.checks import all_steps_skipped, check_validation_set
     from tuning.report import write_outputs
     from tuning.train import CHECKPOINT, check_resume, refuse_earlier_checkpoint, train
 
     out = check_output_dir(args.out, "--out", TUNE_FILES)
     cfg, spec = _load(args.config, args.overrides, args.seed)
     _need_cma([spec.method])
+    check_validation_set(spec)
     if args.resume and args.force:
         raise UsageError("--force: cannot be combined with --resume (one continues the checkpoint, the other replaces it)")
     if args.resume:
@@ -106,7 +108,11 @@ def run_tune(args: argparse.Namespace) -> int:
         report = write_outputs(result, out)
         print((out / "report.md").read_text())
         print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
-        return 0
+    why = all_steps_skipped(result)
+    if why:  # the outputs are written (they show it), but the run did nothing: say so in the status
+        sys.stderr.write(f"fatjax-tune: error: {why}\n")
+        return 1
+    return 0
 
 
 def parse_methods(text: str) -> list[str]:
@@ -134,7 +140,10 @@ def run_race_cmd(args: argparse.Namespace) -> int:
             raise UsageError(f"{key}: must be a positive number, got {v!r}")
     methods = parse_methods(args.methods)
     out = check_output_dir(args.out, "--out", RACE_FILES)
-    cfg, _ = _load(args.config, args.overrides, args.seed)
+    cfg, race_spec = _load(args.config, args.overrides, args.seed)
+    from tuning.checks import check_validation_set
+
+    check_validation_set(race_spec)
     _need_cma(methods)
     race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
     command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
@@ -154,6 +163,10 @@ def run_compare(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out, "--out", ("compare.json", "compare.md"))
     loaded = [_load(c, args.overrides, running=()) for c in args.configs]
     cfgs, specs = [c for c, _ in loaded], [s for _, s in loaded]
+    from tuning.checks import check_validation_set
+
+    for spec in specs:
+        check_validation_set(spec)
     # The overrides apply to both configs: a gain override must name one of the two controllers.
     check_running_gains([parse_override(o)[0] for o in args.overrides or ()], tuple(s.controller for s in specs))
     if specs[0].controller == specs[1].controller:

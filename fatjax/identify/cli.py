@@ -126,6 +126,7 @@ def run_fit(args: argparse.Namespace) -> int:
              f"(padded to {w.h.shape[1] + 1} samples, {problem.structure.substeps} RK4 steps per interval), "
              f"{spec.n_params} constants: {', '.join(spec.names)}")
         ident = identify(problem, progress=_say)
+        _warn_quality(ident)
         s = write_outputs(cfg, ident, out, args.data, rec.t)
         print((out / "report.md").read_text())
         total = time.perf_counter() - start
@@ -166,6 +167,12 @@ def _check_bounds(spec, initial: np.ndarray) -> None:
         if not spec.lower[i] < initial[i] < spec.upper[i]:
             raise ConfigError(f"identify.bounds.{spec.entries[i][0]}: does not contain the initial value {initial[i]:g} of {name} "
                               "(--offset too large for the bounds)")
+
+
+def _warn_quality(ident) -> None:
+    """A misfit or a parameter on its bound, on the terminal as well as in report.md (fatjax.identify.quality)."""
+    for note in (ident.quality or {}).get("notes", []):
+        _say(f"{PROG}: warning: {note}")
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
@@ -278,6 +285,7 @@ def run_independent(args: argparse.Namespace) -> int:
         atomic_savez(out / "independent.npz", t=rec.t, **rec.channels)
         _say(f"record: {rec.t.size} samples ({time.perf_counter() - start:.1f} s); fitting")
         ident = identify(make_problem(cfg, spec, rec), progress=_say)
+        _warn_quality(ident)
         err = ident.fitted / truth - 1.0
         write_outputs(cfg, ident, out, str(out / "independent.npz"), rec.t,
                       extra={"independent": {"truth": truth.tolist(), "rel_error": err.tolist(), "rate_hz": args.rate}})

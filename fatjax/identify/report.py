@@ -55,6 +55,7 @@ def report_markdown(s: dict[str, Any], source: str, config: str) -> str:
         f"({s['n_residuals']} residuals), {s['iterations']} Levenberg-Marquardt iterations "
         f"({'converged' if s['converged'] else 'iteration limit'}), cost {s['cost']['initial']:.6g} -> {s['cost']['final']:.6g}, "
         f"s = {np.sqrt(s['s2']):.4g} (residual RMS over the stated noise).", "",
+        *[f"**{note}**\n" for note in s.get("quality", {}).get("notes", [])],
         "| parameter | config | initial | fitted | standard error | rel. s.e. |", "|---|---|---|---|---|---|",
     ]
     for p in s["parameters"]:
@@ -81,8 +82,10 @@ def report_markdown(s: dict[str, Any], source: str, config: str) -> str:
         for c in s["determined_combinations"]:
             terms = " ".join(f"{w:+.3f} log {n}" for n, w in c["log_weights"].items())
             lines.append(f"- s.e. {c['standard_error']:.2e}: {terms}")
-    else:
+    elif all(p["identified"] for p in s["parameters"]):
         lines.append("Every fitted parameter is identified (no singular value below the threshold).")
+    else:
+        lines.append("No singular value is below the threshold, but the fit is not trusted (see the notes at the top).")
     lines += ["", "## Residual RMS per channel", "", "| channel | RMS | RMS / noise |", "|---|---|---|"]
     for k, v in s["residual_rms"].items():
         lines.append(f"| {k} | {v:.4g} | {s['residual_rms_over_noise'][k]:.4g} |")

@@ -50,6 +50,7 @@ class Identification(NamedTuple):
     rms: dict[str, float]
     rms_norm: dict[str, float]
     wall_s: float
+    quality: dict[str, Any] | None = None  # fatjax.identify.quality.judge: misfit, parameters on a bound, notes
 
 
 def needed_channels(spec: IdentifySpec) -> tuple[str, ...]:
@@ -108,7 +109,9 @@ def identify(problem: Problem, progress: Callable[[str], None] | None = None, in
         err = (sim - win.meas)[:, :, j][m]
         rms[label] = float(np.sqrt(np.mean(err**2)))
         rms_norm[label] = float(np.sqrt(np.mean(r[:, :, j][m] ** 2)))
-    return Identification(problem, fitted, res, unc, sim, rms, rms_norm, time.perf_counter() - start)
+    from fatjax.identify.quality import judge
+
+    return judge(Identification(problem, fitted, res, unc, sim, rms, rms_norm, time.perf_counter() - start))[0]
 
 
 def summary(ident: Identification) -> dict[str, Any]:
@@ -165,6 +168,7 @@ def summary(ident: Identification) -> dict[str, Any]:
         "n_residuals": res.n_residuals,
         "timing": {"first_jacobian_incl_compile_s": res.compile_s, "lm_s": res.wall_s, "total_fit_s": ident.wall_s},
         "history": res.history,
+        "quality": ident.quality or {},
     }
 
 
