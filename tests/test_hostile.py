@@ -122,6 +122,14 @@ CLI_CASES = [
     ("sweep-coordinator-alone", lambda d: ["sweep", SWEEP, "--coordinator", "127.0.0.1:1", "--out", str(d / "o")], "--coordinator"),
     ("sweep-process-id-alone", lambda d: ["sweep", SWEEP, "--process-id", "0", "--out", str(d / "o")], "--coordinator"),
     ("sweep-throughput-zero", lambda d: [*SWEEP_ARGS, "--throughput", "0"], "--throughput"),
+    # the work budget (fatjax.runs.memory.check_run), before any work
+    ("simulate-basis-terms-huge", lambda d: ["simulate", CIRCLE, "--set", "proposed.basis_terms=100001", "--out", str(d / "o")], "proposed.basis_terms: a basis of 1e+05, beyond the limit"),
+    ("simulate-steps-beyond-budget", lambda d: ["simulate", CIRCLE, "--set", "simulation.dt=1e-7", "--set", "simulation.duration=20.0"], "simulation.duration (with simulation.dt): a rollout of 2e+08"),
+    ("sweep-basis-terms-huge", lambda d: ["sweep", SWEEP, "--set", "proposed.basis_terms=100001", "--out", str(d / "o")], "proposed.basis_terms"),
+    ("sweep-scenario-steps-beyond-budget", lambda d: ["sweep", SWEEP, "--samples", str(10**7), "--out", str(d / "o")], "sweep.samples (--samples)"),
+    ("reproduce-basis-terms-huge", lambda d: ["reproduce", "--set", "proposed.basis_terms=100001", "--out", str(d / "o")], "proposed.basis_terms"),
+    ("scaling-steps-beyond-budget", lambda d: ["scaling", "--steps", str(10**9), "--out", str(d / "o")], "--steps: a timing of 1e+09"),
+    ("convergence-reference-beyond-budget", lambda d: ["convergence", CIRCLE, "--set", "simulation.duration=500.0"], "simulation.duration"),
     # reproduce
     ("reproduce-out-empty", lambda d: ["reproduce", "--out", ""], "--out"),
     ("reproduce-out-is-file", lambda d: ["reproduce", "--out", _file(d)], "--out"),
@@ -576,6 +584,8 @@ TUNE_CASES = [
     ("tune-no-distribution", lambda d: [TUNE, "--set", "tune.dist={}", "--out", str(d / "o")], "tune.dist: no scenario distribution"),
     ("race-no-distribution", lambda d: ["race", TUNE, "--set", "tune.dist={}", "--out", str(d / "o")], "tune.dist: no scenario distribution"),
     ("tune-resume-and-force", lambda d: [TUNE, "--resume", "--force", "--out", str(d / "o")], "--force"),
+    ("tune-train-samples-beyond-memory", lambda d: [TUNE, "--set", "tune.train_samples=1000000000", "--out", str(d / "o")], "tune.train_samples"),
+    ("tune-iterations-beyond-budget", lambda d: [TUNE, "--set", "tune.iterations=100000000", "--out", str(d / "o")], "tune.iterations"),
 ]
 
 
@@ -613,3 +623,16 @@ def test_tune_whose_every_step_was_skipped_exits_non_zero_with_the_reason(tmp_pa
     assert err.count("\n") == 1 and "every one of the 4 steps was skipped" in err, err
     fake.skipped = 1
     assert main([TUNE, "--out", str(tmp_path / "p")]) == 0
+
+
+def test_identify_independent_record_beyond_the_budget_is_refused(tmp_path, capsys):
+    """`fatjax-identify independent --rate` at an extreme rate: refused naming --rate before the record is generated."""
+    from fatjax.identify.cli import main
+
+    cfg = tmp_path / "id.toml"
+    cfg.write_text(f'include = "{CIRCLE}"\n[identify]\nfit = ["wall.stiffness"]\n')
+    before = _tree(tmp_path)
+    assert main(["independent", str(cfg), "--rate", "1e9", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--rate: 2 s at 1e+09 Hz is a record of 2e+09" in err, err
+    assert _tree(tmp_path) == before

@@ -142,6 +142,7 @@ IDENTIFY_CASES = {
     "table key": ('fit = ["wall.stiffness"]\nwindows = 0.1', "identify.windows: unknown key; did you mean 'window'?"),
     "noise length": ('fit = ["wall.stiffness"]\n[identify.noise]\nq = [1e-3, 1e-3, 1e-3]', "identify.noise.q: expected 2 values"),
     "short window": ('fit = ["wall.stiffness"]\nwindow = 0.002', "identify.window: window 0"),
+    "tiny max_step": ('fit = ["wall.stiffness"]\nwindow = 0.02\nmax_step = 1e-9', "identify.max_step: the record's longest interval 0.001 s needs RK4 sub-steps"),
 }
 
 

@@ -30,3 +30,34 @@ def all_steps_skipped(result: Any) -> str | None:
                 "the loss is not finite at the initial gains for these scenarios (diverging runs?): check the bounds, the "
                 "scenario distribution and simulation.duration")
     return None
+
+
+def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = None) -> None:
+    """The work budget and memory of a tuning run, from the config, before anything compiles
+    (fatjax.runs.memory: ConfigError naming the key that drives the estimate).
+
+    Work: steps x (training scenario-evaluations per iteration x tune.iterations + the validation
+    set at each validation). Memory: the initial gains are evaluated on the whole training and
+    validation sets in one batch, and a reverse-mode gradient keeps about one state per step for
+    each scenario of its batch (tune.batch for adam, the whole training set for lbfgs)."""
+    from fatjax.runs.memory import BATCH_STATE_COPIES, _gb, available_bytes, check_batch, check_run, scenario_bytes
+
+    methods = methods or (spec.method,)
+    steps = check_run(cfg, spec.train_samples, 1, "tune.train_samples")
+    for m in methods:
+        o = spec.opts(m)
+        per_iter = {"adam": min(spec.batch, spec.train_samples), "lbfgs": spec.train_samples * (1 + int(o.get("max_linesearch_steps", 0) or 0))}.get(
+            m, spec.train_samples * int(o.get("population", 0) or 16))
+        evals = per_iter * spec.iterations + spec.validation_samples * (spec.iterations // spec.validate_every + 1)
+        check_run(cfg, evals, 1, "tune.iterations (with tune.train_samples, tune.batch)")
+    for n, key in ((spec.train_samples, "tune.train_samples"), (spec.validation_samples, "tune.validation_samples")):
+        check_batch(cfg, n, n, 1, 1, keys=(key, key))
+    grad = [min(spec.batch, spec.train_samples) if m == "adam" else spec.train_samples for m in methods if m in ("adam", "lbfgs")]
+    if grad and spec.mode == "reverse":
+        b = max(grad)
+        need = b * steps * scenario_bytes(cfg) // BATCH_STATE_COPIES * 2  # the carry saved per step, and its cotangent
+        have = available_bytes()
+        if need > have:
+            key = "tune.batch" if "adam" in methods and b == min(spec.batch, spec.train_samples) else "tune.train_samples"
+            raise ConfigError(f"{key}: a reverse-mode gradient over {b} scenarios of {steps} steps needs about {_gb(need)}, more than the "
+                              f"{_gb(have)} of memory available; lower {key}, shorten simulation.duration, or set tune.mode = \"forward\"")

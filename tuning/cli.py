@@ -89,7 +89,7 @@ def _need_cma(methods: Sequence[str]) -> None:
 def run_tune(args: argparse.Namespace) -> int:
     from fatjax.util.io import check_output_dir
     from fatjax.util.rundir import run_dir
-    from tuning.checks import all_steps_skipped, check_validation_set
+    from tuning.checks import all_steps_skipped, check_tune_budget, check_validation_set
     from tuning.report import write_outputs
     from tuning.train import CHECKPOINT, check_resume, refuse_earlier_checkpoint, train
 
@@ -97,6 +97,7 @@ def run_tune(args: argparse.Namespace) -> int:
     cfg, spec = _load(args.config, args.overrides, args.seed)
     _need_cma([spec.method])
     check_validation_set(spec)
+    check_tune_budget(cfg, spec)
     if args.resume and args.force:
         raise UsageError("--force: cannot be combined with --resume (one continues the checkpoint, the other replaces it)")
     if args.resume:
@@ -141,9 +142,10 @@ def run_race_cmd(args: argparse.Namespace) -> int:
     methods = parse_methods(args.methods)
     out = check_output_dir(args.out, "--out", RACE_FILES)
     cfg, race_spec = _load(args.config, args.overrides, args.seed)
-    from tuning.checks import check_validation_set
+    from tuning.checks import check_tune_budget, check_validation_set
 
     check_validation_set(race_spec)
+    check_tune_budget(cfg, race_spec, tuple(methods))
     _need_cma(methods)
     race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
     command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
@@ -163,10 +165,11 @@ def run_compare(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out, "--out", ("compare.json", "compare.md"))
     loaded = [_load(c, args.overrides, running=()) for c in args.configs]
     cfgs, specs = [c for c, _ in loaded], [s for _, s in loaded]
-    from tuning.checks import check_validation_set
+    from tuning.checks import check_tune_budget, check_validation_set
 
-    for spec in specs:
+    for cfg, spec in zip(cfgs, specs, strict=True):
         check_validation_set(spec)
+        check_tune_budget(cfg, spec)
     # The overrides apply to both configs: a gain override must name one of the two controllers.
     check_running_gains([parse_override(o)[0] for o in args.overrides or ()], tuple(s.controller for s in specs))
     if specs[0].controller == specs[1].controller:

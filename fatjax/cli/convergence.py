@@ -53,6 +53,12 @@ def run(args: argparse.Namespace) -> int:
         except ConfigError as err:  # e.g. beyond the stability limit: report, do not run
             configs.append((label, str(err)))
     fine = base.with_values(CONVERGED_GRID)
+    from fatjax.runs.memory import check_run
+
+    check_run(fine)  # the converged reference is the longest run: its steps bound the command's work
+    for _, cfg in configs:
+        if not isinstance(cfg, str):
+            check_run(cfg)
 
     import jax
 
@@ -77,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
         if m["diverged"]:
             print(f"{label:<22} {static.n_steps:>7}  DIVERGED")
             continue
-        errs = [abs(m[k] / ref[k] - 1.0) for k in METRICS]
-        print(f"{label:<22} {static.n_steps:>7}  {errs[0]:>14.1e}  {errs[1]:>17.1e}")
+        # A zero reference (no current error, a trajectory the plant follows exactly): the absolute error instead.
+        errs = [abs(m[k] / ref[k] - 1.0) if ref[k] != 0 else abs(m[k]) for k in METRICS]
+        note = "  (absolute: the reference is 0)" if any(ref[k] == 0 for k in METRICS) else ""
+        print(f"{label:<22} {static.n_steps:>7}  {errs[0]:>14.1e}  {errs[1]:>17.1e}{note}")
     return 0

@@ -29,6 +29,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--steps: must be a positive integer, got {args.steps}")
     if args.repeats < 1:
         raise UsageError(f"--repeats: must be a positive integer, got {args.repeats}")
+    from fatjax.runs.memory import check_limit
+
+    check_limit("steps", args.steps, "--steps", "a timing of")
     from fatjax.util.io import check_output_dir
 
     check_output_dir(args.out, "--out", ["scaling.md", "scaling.json", "scaling.png"])  # before the timings (minutes)

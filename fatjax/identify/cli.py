@@ -269,6 +269,9 @@ def run_independent(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate: must be a positive number, got {args.rate!r}")
     out = check_output_dir(args.out, "--out", (*OUTPUT_FILES, "independent.npz"))
     cfg, spec = _load(args.config, args.overrides)
+    from fatjax.runs.memory import check_limit
+
+    check_limit("samples", cfg["simulation"]["duration"] * args.rate, "--rate", f"{cfg['simulation']['duration']:g} s at {args.rate:g} Hz is a record of")
     truth = spec.config_values
     duration = cfg["simulation"]["duration"]
     _check_windows(cfg, spec, np.arange(int(np.floor(duration * args.rate + 1e-9))) / args.rate)  # independent_record's instants

@@ -70,7 +70,11 @@ def make_problem(cfg: Config, spec: IdentifySpec, rec: Record) -> Problem:
         weight[:, 0, first] = 0.0
         win = win._replace(weight=weight)
     params, _ = build(cfg)
-    st = Structure(spec.entries, spec.channels, substeps_for(win, spec.max_step), spec.free_initial, spec.voltage)
+    from fatjax.runs.memory import check_limit
+
+    substeps = substeps_for(win, spec.max_step)  # unrolled when traced: bounded before anything compiles
+    check_limit("substeps", substeps, "identify.max_step", f"the record's longest interval {float(np.max(win.h)):.3g} s needs RK4 sub-steps per interval:")
+    st = Structure(spec.entries, spec.channels, substeps, spec.free_initial, spec.voltage)
     return Problem(spec, win, st, make_data(params, spec, win), n)
 
 

@@ -359,7 +359,7 @@ def simulate_batch(
     when the batch will not fit in memory (naming chunk).
     """
     from fatjax.config.load import use_precision
-    from fatjax.runs.memory import check_batch
+    from fatjax.runs.memory import check_batch, check_run
 
     if not isinstance(scenarios, Mapping):
         raise ConfigError(f"scenarios: expected a mapping {{dotted key: values}}, got {type(scenarios).__name__}")
@@ -369,6 +369,7 @@ def simulate_batch(
     values, size = scenario_arrays(params, scenarios)
     check_values(values)
     c = chunk_size(size, chunk, len(jax.devices()))
+    check_run(config, size, 1, "scenarios")
     check_batch(config, size, c, sum(int(np.prod(v.shape[1:])) for v in values.values()), keys=("scenarios", "chunk"))
     bad, _ = infeasible_scenarios(config, values, size)
     m = batched_metrics(params, static, values, c, progress)

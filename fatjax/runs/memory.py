@@ -145,3 +145,62 @@ def check_batch(
         f"{keys[0]}: {scenarios} scenarios need about {_gb(need)} for their values and metrics, more than the "
         f"{_gb(have)} of memory available; lower {keys[0]} or run the sweep in parts (different seeds)"
     )
+
+
+# ----------------------------------------------------------------------------- the work budget
+# Limits on the work a command may start, checked from the config before anything compiles or
+# runs. Each can be raised for one run with the environment variable FATJAX_MAX_<NAME> (for
+# example FATJAX_MAX_STEPS=1e9 fatjax simulate ...): they catch a typo's order of magnitude,
+# not a deliberate large job.
+LIMITS: dict[str, float] = {
+    "steps": 2e7,  # rollout steps of one scenario (a 2 s paper case on its default grid: a few 1e4)
+    "scenario_steps": 2e10,  # steps x scenarios x evaluations of a sweep or a tuning run
+    "basis_terms": 1000,  # harmonics of a controller's basis (the paper's: a handful)
+    "substeps": 1000,  # identify: RK4 sub-steps per recorded interval, unrolled when traced
+    "samples": 2e7,  # samples of a generated record (fatjax-identify independent --rate)
+}
+
+
+def limit(name: str) -> float:
+    """LIMITS[name], or FATJAX_MAX_<NAME> from the environment (a number) when set."""
+    import os
+
+    text = os.environ.get(f"FATJAX_MAX_{name.upper()}")
+    if text is None:
+        return LIMITS[name]
+    try:
+        value = float(text)
+    except ValueError:
+        raise ConfigError(f"FATJAX_MAX_{name.upper()}: expected a number, got {text!r}") from None
+    if not value > 0:
+        raise ConfigError(f"FATJAX_MAX_{name.upper()}: must be positive, got {text!r}")
+    return value
+
+
+def check_limit(name: str, value: float, key: str, what: str) -> None:
+    """ConfigError naming `key` (the input that drives `value`) when value exceeds limit(name)."""
+    lim = limit(name)
+    if value > lim:
+        raise ConfigError(f"{key}: {what} {value:.4g}, beyond the limit {lim:.4g} on {name.replace('_', ' ')} "
+                          f"(raise it with FATJAX_MAX_{name.upper()}=N if you mean it)")
+
+
+def _steps_key(cfg: Config) -> str:
+    sim = cfg["simulation"]
+    if sim["grid"] == "uniform":
+        return "simulation.duration (with simulation.dt)"
+    return "simulation.duration (with simulation.dt_min, dt_max, growth)"
+
+
+def check_run(cfg: Config, scenarios: int = 1, evaluations: int = 1, scenarios_key: str = "scenarios") -> int:
+    """The budget of `evaluations` passes over `scenarios` rollouts of cfg: steps per rollout, the
+    controller's basis terms, and scenario-steps in all. Returns the steps per rollout."""
+    kind = cfg["controller"]["kind"]
+    terms = cfg[kind].get("basis_terms") if kind in cfg.tables else None
+    if terms is not None:
+        check_limit("basis_terms", terms, f"{kind}.basis_terms", "a basis of")
+    steps = n_steps(cfg)
+    check_limit("steps", steps, _steps_key(cfg), "a rollout of")
+    check_limit("scenario_steps", float(steps) * scenarios * evaluations, scenarios_key,
+                f"{scenarios} scenario(s) x {evaluations} evaluation(s) x {steps} steps =")
+    return steps

@@ -65,9 +65,10 @@ def simulate(config: Config) -> SimResult:
     The trajectory also carries `f_true`, the true current-loop term f = L I_d' + R I + Kb q'
     (eq 20), with I_d' from a numerical derivative of the recorded I_d.
     """
-    from fatjax.runs.memory import check_trajectory
+    from fatjax.runs.memory import check_run, check_trajectory
 
-    check_trajectory(config)  # before any compile: refuse what will not fit in memory
+    check_run(config)  # before any compile: the work budget (steps, basis terms) ...
+    check_trajectory(config)  # ... and what will not fit in memory
     use_precision(config)
     params, static = build(config)
     res = rollout(params, static)

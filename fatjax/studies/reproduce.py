@@ -169,9 +169,10 @@ def run_cases(
     is kept with its error (CaseResult.error, NaN metrics) and the others still run;
     on_result(result) is called as soon as each case is done (reproduce writes it to disk).
     """
-    from fatjax.runs.memory import check_trajectory
+    from fatjax.runs.memory import check_run, check_trajectory
 
-    for case in cases:  # before the first run: every case's trajectory must fit
+    for case in cases:  # before the first run: every case's work and trajectory must fit
+        check_run(case.config)
         check_trajectory(case.config, save_every)
     if cases:
         use_precision(cases[0].config)
@@ -615,7 +616,7 @@ def reproduce(
     the figures (and again with them); a case, a cost measurement or a figure that fails is
     listed in report["failures"] and the rest still runs. The folder is claimed with
     fatjax.util.rundir (a lock, a manifest whose stale files are removed, an INCOMPLETE marker)."""
-    from fatjax.runs.memory import check_trajectory
+    from fatjax.runs.memory import check_run, check_trajectory
     from fatjax.util.io import atomic_write_text, check_output_dir
     from fatjax.util.rundir import run_dir
 
@@ -623,7 +624,8 @@ def reproduce(
     cases = load_cases(config_dir, overrides)
     out = check_output_dir(out, out_key, output_names(cases, figures))
     check_output_dir(out / CASES_DIR, out_key, case_file_names(cases))
-    for case in cases:  # before the folder is claimed
+    for case in cases:  # before the folder is claimed: the work budget and the memory
+        check_run(case.config)
         check_trajectory(case.config, None if figures else 0)
     with run_dir(out, out_key, "fatjax reproduce"):
         (out / CASES_DIR).mkdir(parents=True, exist_ok=True)

@@ -342,11 +342,12 @@ def run_sweep(cfg: Config, spec: SweepSpec, show_progress: bool = True) -> Sweep
 
 def check_sweep_memory(cfg: Config, spec: SweepSpec, chunk: int) -> None:
     """ConfigError naming sweep.samples / sweep.chunk when the sweep will not fit in memory (fatjax.runs.memory)."""
-    from fatjax.runs.memory import check_batch
+    from fatjax.runs.memory import check_batch, check_run
 
     per = sum(int(np.prod(np.shape(cfg.get(k)) or (1,))) for k in spec.dists)
     for kind in spec.controllers:
         ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+        check_run(ck, spec.samples, 1, "sweep.samples (--samples)")  # the work budget
         check_batch(ck, spec.samples, chunk, per, len(spec.controllers), keys=("sweep.samples (--samples)", "sweep.chunk (--chunk)"))
 
 
