@@ -84,6 +84,26 @@ BAD_KIND = _sweep_cfg('[sweep]\nsamples = 4\n[sweep.dist."payload.mass"]\nkind =
 NO_DIST = _sweep_cfg("[sweep]\nsamples = 4")
 BAD_SWEEP_KEY = _sweep_cfg('[sweep]\nsampels = 4\n[sweep.dist."payload.mass"]\nkind = "uniform"\nlow = 0.0\nhigh = 1.0')
 
+def _not_utf8(d: Path) -> str:
+    (d / "latin1.toml").write_bytes(b"[payload]\nmass = 1.0  # caf\xe9\n")
+    return str(d / "latin1.toml")
+
+
+def _include_dir(d: Path) -> str:
+    (d / "sub").mkdir()
+    (d / "inc.toml").write_text('include = "sub"\n')
+    return str(d / "inc.toml")
+
+
+def _deep_includes(d: Path) -> str:
+    for i in range(40):
+        (d / f"c{i}.toml").write_text(f'include = "c{i - 1}.toml"\n' if i else "")
+    return str(d / "c39.toml")
+
+
+LIST_KIND = _sweep_cfg('[sweep]\nsamples = 4\n[sweep.dist."payload.mass"]\nkind = ["uniform"]\nlow = 0.0\nhigh = 1.0')
+LONG = "x" * 300
+
 SWEEP_ARGS = ("sweep", SWEEP, "--samples", "8", "--set", "simulation.duration=0.1")
 # (id, argv builder: scratch dir -> argv, the key the one line must name)
 CLI_CASES = [
@@ -122,6 +142,18 @@ CLI_CASES = [
     ("sweep-coordinator-alone", lambda d: ["sweep", SWEEP, "--coordinator", "127.0.0.1:1", "--out", str(d / "o")], "--coordinator"),
     ("sweep-process-id-alone", lambda d: ["sweep", SWEEP, "--process-id", "0", "--out", str(d / "o")], "--coordinator"),
     ("sweep-throughput-zero", lambda d: [*SWEEP_ARGS, "--throughput", "0"], "--throughput"),
+    # edges: config paths and includes, recording, names, distribution kinds, distributed flags
+    ("simulate-config-is-a-directory", lambda d: ["simulate", str(REPO / "configs")], "is a directory"),
+    ("simulate-config-not-utf8", lambda d: ["simulate", _not_utf8(d)], "not UTF-8"),
+    ("simulate-include-is-a-directory", lambda d: ["simulate", _include_dir(d)], "include: "),
+    ("simulate-deep-include-chain", lambda d: ["simulate", _deep_includes(d)], "include: "),
+    ("simulate-save-every-beyond-the-steps", lambda d: ["simulate", CIRCLE, "--set", "simulation.save_every=1000000", "--out", str(d / "o")], "simulation.save_every"),
+    ("simulate-out-name-too-long", lambda d: ["simulate", CIRCLE, "--out", str(d / LONG)], "--out"),
+    ("sweep-out-name-too-long", lambda d: [*SWEEP_ARGS, "--out", str(d / LONG / "o")], "--out"),
+    ("bench-json-name-too-long", lambda d: ["bench", "--quick", "--json", str(d / (LONG + ".json"))], "--json"),
+    ("sweep-distribution-kind-is-a-list", lambda d: ["sweep", LIST_KIND(d), "--out", str(d / "o")], "sweep.dist.payload.mass.kind"),
+    ("sweep-num-processes-zero", lambda d: ["sweep", SWEEP, "--coordinator", "127.0.0.1:1", "--num-processes", "0", "--process-id", "0", "--out", str(d / "o")], "--num-processes"),
+    ("sweep-process-id-beyond-count", lambda d: ["sweep", SWEEP, "--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2", "--out", str(d / "o")], "--process-id"),
     # the work budget (fatjax.runs.memory.check_run), before any work
     ("simulate-basis-terms-huge", lambda d: ["simulate", CIRCLE, "--set", "proposed.basis_terms=100001", "--out", str(d / "o")], "proposed.basis_terms: a basis of 1e+05, beyond the limit"),
     ("simulate-steps-beyond-budget", lambda d: ["simulate", CIRCLE, "--set", "simulation.dt=1e-7", "--set", "simulation.duration=20.0"], "simulation.duration (with simulation.dt): a rollout of 2e+08"),
@@ -256,6 +288,11 @@ API_CASES = [
     ("reproduce-out-file", _api_reproduce_out_file, "out"),
     ("sweep-spec-three-entries", _api_sweep_spec_three_entries, "sweep.dist.robot.link_masses"),
     ("sweep-write-outputs-to-file", _api_write_outputs_to_file, "out"),
+    # the Python API's edges
+    ("load-config-empty-path", lambda d: load_config(""), "config path"),
+    ("load-config-a-directory", lambda d: load_config(str(REPO / "configs")), "is a directory"),
+    ("replace-beyond-float-range", lambda d: __import__("fatjax").replace(__import__("fatjax").build(_cfg())[0], {"payload.mass": 10**400}), "payload.mass"),
+    ("replace-not-params", lambda d: __import__("fatjax").replace(object(), {"payload.mass": 1.0}), "replace: params"),
     # physical plausibility (fatjax.config.plausible): the input that causes it is named
     ("start-inside-the-wall", lambda d: load_config(CIRCLE, {"trajectory.start": [1.0, 0.5]}), "trajectory.start: [1.0, 0.5] is inside the wall"),
     ("com-beyond-its-link", lambda d: load_config(CIRCLE, {"robot.link_com": [0.9, 0.375]}), "robot.link_com: entry 1"),
@@ -636,3 +673,21 @@ def test_identify_independent_record_beyond_the_budget_is_refused(tmp_path, caps
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--rate: 2 s at 1e+09 Hz is a record of 2e+09" in err, err
     assert _tree(tmp_path) == before
+
+
+def test_convergence_with_a_zero_reference_reports_absolute_errors(monkeypatch, capsys):
+    """`fatjax convergence` whose converged run has mse_current = 0 (a division by the reference before):
+    absolute errors, said so, exit 0, no traceback. The rollout is a fake: only the report is tested."""
+    import types
+
+    import fatjax.sim.rollout
+
+    def fake(params, static):
+        return types.SimpleNamespace(metrics=types.SimpleNamespace(mse_task=1e-3 * (1 + 1e-4 * static.n_steps % 3), mse_current=0.0, diverged=False))
+
+    monkeypatch.setattr(fatjax.sim.rollout, "rollout", fake)
+    from fatjax.cli.main import main
+
+    assert main(["convergence", CIRCLE, "--set", "simulation.duration=0.02", "--dt-max", "5e-3", "--growth", "1.1", "--uniform", "1e-3"]) == 0
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err and "(absolute: the reference is 0)" in out, out

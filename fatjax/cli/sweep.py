@@ -48,6 +48,10 @@ def _init_distributed(args: argparse.Namespace) -> None:
     if args.coordinator:
         if args.num_processes is None or args.process_id is None:
             raise UsageError("--coordinator needs --num-processes and --process-id")
+        if args.num_processes < 1:
+            raise UsageError(f"--num-processes: must be at least 1, got {args.num_processes}")
+        if not 0 <= args.process_id < args.num_processes:
+            raise UsageError(f"--process-id: must lie in [0, --num-processes = {args.num_processes}), got {args.process_id}")
         kw = {"coordinator_address": args.coordinator, "num_processes": args.num_processes, "process_id": args.process_id}
     # CPU processes gather results through gloo (GPU and TPU backends bring their own collectives).
     jax.config.update("jax_cpu_collectives_implementation", "gloo")

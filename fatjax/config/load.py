@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -404,9 +405,18 @@ def _check_workspace(cfg: Config) -> None:
 
 
 # ----------------------------------------------------------------------------- loading
+MAX_INCLUDE_DEPTH = 16  # nested includes; a longer chain is a mistake (or a generated loop through copies)
+
+
 def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     if path in seen:
         raise ConfigError(f"include: {path} includes itself")
+    if len(seen) >= MAX_INCLUDE_DEPTH:
+        raise ConfigError(f"include: {path} is nested more than {MAX_INCLUDE_DEPTH} includes deep (from {seen[0]})")
+    if path.is_dir():
+        if seen:
+            raise ConfigError(f"include: {path} (included from {seen[-1]}) is a directory, not a config file")
+        raise ConfigError(f"{path}: is a directory, not a config file")
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
@@ -414,6 +424,10 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
         raise ConfigError(f"{path}: no such config file") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}); a TOML config must be UTF-8") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read the config ({err.strerror or err})") from None
     includes = data.pop("include", [])
     if isinstance(includes, str):
         includes = [includes]
@@ -447,6 +461,8 @@ def load_config(
     controller's gains is refused (check_running_gains), () checks none.
     Raises ConfigError with a one-line message naming the key.
     """
+    if path is not None and (not isinstance(path, (str, os.PathLike)) or str(path).strip() == ""):
+        raise ConfigError(f"config path: expected a file name, got {path!r}")
     raw: dict[str, Any] = {} if path is None else _read_toml(Path(path).resolve())
     for table, body in raw.items():
         if not isinstance(body, Mapping):

@@ -119,6 +119,8 @@ def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
         v = jnp.asarray(value, dtype=leaf.dtype)
     except (TypeError, ValueError):
         raise ConfigError(f"{key}: expected a number or an array of numbers, got {value!r}") from None
+    except OverflowError:  # a Python int beyond float range (10**400)
+        raise ConfigError(f"{key}: {str(value)[:20]}... is beyond the range of a {jnp.dtype(leaf.dtype).name}") from None
     if v.shape == leaf.shape:
         return v
     if v.ndim == 0:
@@ -138,6 +140,8 @@ def replace(params: Params, values: Mapping[str, Any]) -> Params:
     An unknown or static key, a gain of the controller not being run, a wrong shape or a
     non-numeric value is a ConfigError naming the key.
     """
+    if not isinstance(params, Params):
+        raise ConfigError(f"replace: params must be the Params of fatjax.build(config), got {type(params).__name__}")
     if not isinstance(values, Mapping):
         raise ConfigError(f"replace: expected a mapping of dotted config keys to values, got {type(values).__name__}")
     check_keys(values, gains_kind(params.controller.gains))

@@ -97,6 +97,10 @@ def _gb(b: float) -> str:
 
 def check_trajectory(cfg: Config, save_every: int | None = None, available: int | None = None) -> None:
     """ConfigError (naming simulation.duration and simulation.save_every) if the trajectory will not fit."""
+    every = cfg["simulation"]["save_every"] if save_every is None else save_every
+    if every and every > n_steps(cfg):
+        raise ConfigError(f"simulation.save_every: {every} exceeds the run's {n_steps(cfg)} steps, so no sample after t = 0 "
+                          "would be recorded; lower it")
     need = trajectory_bytes(cfg, save_every)
     have = available_bytes() if available is None else available
     if need > have:

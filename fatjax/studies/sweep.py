@@ -102,7 +102,7 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
         kind = body.get("kind")
         if kind is None:
             raise ConfigError(f"{name}.kind: missing; expected one of {', '.join(DISTRIBUTIONS)}")
-        if kind not in DISTRIBUTIONS:
+        if not isinstance(kind, str) or kind not in DISTRIBUTIONS:  # a list or table here is unhashable: not a kind either
             raise ConfigError(f"{name}.kind: unknown distribution {kind!r}; expected one of {', '.join(DISTRIBUTIONS)}{suggest(str(kind), DISTRIBUTIONS)}")
         required, optional = DISTRIBUTIONS[kind]
         for p in body:

@@ -39,7 +39,22 @@ def _as_path(path: str | os.PathLike[str], key: str) -> Path:
         raise OutputError(f"{key}: empty path; give a directory or file name")
     if "\x00" in text:
         raise OutputError(f"{key}: path contains a NUL character")
+    _check_name_lengths(Path(text), key)
     return Path(text)
+
+
+def _check_name_lengths(p: Path, key: str) -> None:
+    """Each component within NAME_MAX and the whole within PATH_MAX (else mkdir or open fail late, with a traceback)."""
+    name_max, path_max = 255, 4096
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        base = _nearest_existing(p)
+        base = base if base.is_dir() else base.parent
+        name_max, path_max = os.pathconf(base, "PC_NAME_MAX"), os.pathconf(base, "PC_PATH_MAX")
+    for part in p.parts:
+        if len(os.fsencode(part)) > name_max:
+            raise OutputError(f"{key}: the name {part[:24]!r}... is {len(os.fsencode(part))} bytes long, beyond this file system's {name_max}")
+    if len(os.fsencode(str(p.absolute()))) >= path_max:
+        raise OutputError(f"{key}: the path is {len(os.fsencode(str(p.absolute())))} bytes long, beyond this file system's {path_max}")
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -80,6 +95,7 @@ def check_output_dir(path: str | os.PathLike[str], key: str, files: tuple[str, .
     _check_folder_chain(p, key, p)
     for name in files:
         target = p / name
+        _check_name_lengths(target, key)
         if target.is_dir():
             raise OutputError(f"{key}: {str(target)!r} is a directory; it would be overwritten by a file")
         if target.is_symlink() and not target.exists():
