@@ -134,6 +134,7 @@ def run_race_cmd(args: argparse.Namespace) -> int:
     import math
 
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
     from tuning.race import RACE_FILES, run_race, write_race
 
     for key, v in (("--budget-s", args.budget_s), ("--budget-rollouts", args.budget_rollouts)):
@@ -147,16 +148,18 @@ def run_race_cmd(args: argparse.Namespace) -> int:
     check_validation_set(race_spec)
     check_tune_budget(cfg, race_spec, tuple(methods))
     _need_cma(methods)
-    race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
-    command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
-    write_race(race, out, command)
-    print((out / "race.md").read_text())
-    print(f"wrote {', '.join(RACE_FILES)} to {out}/ ({race['total_wall_s']:.0f} s)")
-    return 0
+    with run_dir(out, "--out", f"fatjax-tune race {args.config}"):
+        race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
+        command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
+        write_race(race, out, command)
+        print((out / "race.md").read_text())
+        print(f"wrote {', '.join(RACE_FILES)} to {out}/ ({race['total_wall_s']:.0f} s)")
+        return 0
 
 
 def run_compare(args: argparse.Namespace) -> int:
     from fatjax.util.io import atomic_write_text, check_output_dir
+    from fatjax.util.rundir import run_dir
     from tuning.report import write_outputs
     from tuning.train import train
 
@@ -184,17 +187,18 @@ def run_compare(args: argparse.Namespace) -> int:
 
         for spec in specs:
             refuse_earlier_checkpoint(out / spec.controller)
-    reports = []
-    for cfg, spec in zip(cfgs, specs, strict=True):
-        print(f"== tuning the {spec.controller} controller ({cfg.source})", file=sys.stderr)
-        sub = out / spec.controller
-        reports.append(write_outputs(train(cfg, sub), sub))
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "compare.json", json.dumps(json_safe(reports), indent=2) + "\n")
-    text = compare_markdown(reports)
-    atomic_write_text(out / "compare.md", text)
-    print(text)
-    return 0
+    with run_dir(out, "--out", "fatjax-tune compare", keep=tuple(f"{s.controller}/checkpoint.ckpt" for s in specs)):
+        reports = []
+        for cfg, spec in zip(cfgs, specs, strict=True):
+            print(f"== tuning the {spec.controller} controller ({cfg.source})", file=sys.stderr)
+            sub = out / spec.controller
+            reports.append(write_outputs(train(cfg, sub), sub))
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "compare.json", json.dumps(json_safe(reports), indent=2) + "\n")
+        text = compare_markdown(reports)
+        atomic_write_text(out / "compare.md", text)
+        print(text)
+        return 0
 
 
 def compare_markdown(reports: list[dict]) -> str:
