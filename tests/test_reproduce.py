@@ -165,7 +165,7 @@ def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
     import fatjax.studies.reproduce as rep
 
     circle = [CaseResult(r.case, r.metrics, _fake_trajectory(seed=i), r.seconds) for i, r in enumerate(results) if r.case.scenario == "circle"]
-    monkeypatch.setattr(rep, "run_cases", lambda cases, save_every=None, stream=None: circle)
+    monkeypatch.setattr(rep, "run_cases", lambda cases, save_every=None, stream=None, on_result=None: circle)
     costs = {k: {"rollout_us_per_step": 7.0, "controller_us_per_eval": 1.0} for k in controllers()}
     monkeypatch.setattr(rep, "measure_costs", lambda cases, repeats=5, stream=None: costs)
     assert main(["reproduce", "--out", str(tmp_path), "--repeats", "1"]) == 0

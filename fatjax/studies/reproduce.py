@@ -637,7 +637,8 @@ def reproduce(
         results = run_cases(cases, save_every=None if figures else 0, stream=stream, on_result=keep)
         cost_failure = []
         try:
-            costs = measure_costs([c for c, r in zip(cases, results, strict=True) if r.error is None], repeats=repeats, stream=stream)
+            failed = {r.case.label for r in results if r.error}
+            costs = measure_costs([c for c in cases if c.label not in failed], repeats=repeats, stream=stream)
         except Exception as err:
             costs, cost_failure = {}, [{"stage": "cost", "case": "all", "error": _why(err)}]
         report = build_report(results, costs)
