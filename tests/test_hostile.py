@@ -691,3 +691,20 @@ def test_convergence_with_a_zero_reference_reports_absolute_errors(monkeypatch, 
     assert main(["convergence", CIRCLE, "--set", "simulation.duration=0.02", "--dt-max", "5e-3", "--growth", "1.1", "--uniform", "1e-3"]) == 0
     out, err = capsys.readouterr()
     assert "Traceback" not in out + err and "(absolute: the reference is 0)" in out, out
+
+
+def test_an_interrupted_run_leaves_the_folder_as_found_or_marked(tmp_path):
+    """Ctrl-C before anything was written: the folder is as it was (a new one removed); after a file was
+    written, the hard exit's abandon_all (fatjax.util.interrupt) leaves INCOMPLETE saying so and no lock."""
+    from fatjax.util import rundir
+    from fatjax.util.io import atomic_write_text
+
+    out = tmp_path / "o"
+    with pytest.raises(KeyboardInterrupt), rundir.run_dir(out, "--out", "x"):
+        raise KeyboardInterrupt
+    assert not out.exists()
+    rd = rundir.RunDir(out, "--out", "y").__enter__()
+    atomic_write_text(out / "a.csv", "1\n")
+    rundir.abandon_all()
+    assert "ended early (interrupted)" in (out / rundir.INCOMPLETE).read_text() and "a.csv" in (out / rundir.INCOMPLETE).read_text()
+    assert not (out / rundir.LOCK).exists() and rd not in rundir._ACTIVE

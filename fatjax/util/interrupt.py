@@ -37,6 +37,12 @@ def _exit_now(prog: str) -> None:
     io = sys.modules.get("fatjax.util.io")
     if io is not None:
         io.remove_temporaries()
+    rundir = sys.modules.get("fatjax.util.rundir")
+    if rundir is not None:  # the output folders of this run: marked INCOMPLETE (or left as found), unlocked
+        try:
+            rundir.abandon_all()
+        except Exception:  # noqa: BLE001 - nothing may stop the exit
+            pass
     with _lock:
         if not _reported:
             _reported = True

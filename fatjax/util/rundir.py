@@ -15,8 +15,8 @@ which promises:
   wrote; when a new run ends, the files of the previous manifest that it did not write again
   are removed (only those: files the user put there are never touched), so an old sweep's
   figures do not sit beside the new sweep's;
-- a run refused for its input (a ConfigError) before it wrote anything leaves the folder as it
-  found it (a folder it created is removed);
+- a run refused for its input (a ConfigError) or interrupted (Ctrl-C) before it wrote anything
+  leaves the folder as it found it (a folder it created is removed);
 - a run that ends early (an exception, Ctrl-C, a kill) leaves `INCOMPLETE`, a text file that
   says when the run started, what it was and which files it did finish; a completed run
   removes it.
@@ -35,12 +35,13 @@ from pathlib import Path
 from fatjax.util.io import OutputError, add_write_hook, atomic_write_text, remove_write_hook
 from fatjax.util.schema import ConfigError
 
-__all__ = ["INCOMPLETE", "LOCK", "MANIFEST", "RunDir", "run_dir"]
+__all__ = ["INCOMPLETE", "LOCK", "MANIFEST", "RunDir", "abandon_all", "run_dir"]
 
 LOCK = ".fatjax.lock"
 MANIFEST = ".fatjax-manifest.json"
 INCOMPLETE = "INCOMPLETE"
 _OWN = (LOCK, MANIFEST, INCOMPLETE)
+_ACTIVE: list[RunDir] = []  # entered and not yet left: what a hard exit (Ctrl-C, fatjax.util.interrupt) must settle
 
 
 def _alive(pid: int) -> bool:
@@ -123,13 +124,16 @@ class RunDir:
         except BaseException:
             self._unlock()
             raise
+        _ACTIVE.append(self)
         return self
 
     def __exit__(self, kind: type[BaseException] | None, err: BaseException | None, tb: object) -> None:
         remove_write_hook(self._note)
+        if self in _ACTIVE:
+            _ACTIVE.remove(self)
         try:
-            if kind is not None and issubclass(kind, ConfigError) and not self.written:
-                self._undo()  # input refused before anything was written: leave the folder as it was
+            if kind is not None and issubclass(kind, (ConfigError, KeyboardInterrupt)) and not self.written:
+                self._undo()  # refused or interrupted before anything was written: leave the folder as it was
             elif kind is None:
                 self._remove_stale()
                 self._manifest(True)
@@ -143,6 +147,17 @@ class RunDir:
                                   f"finished files: {done}; anything else this command writes is missing or from an earlier run\n")
         finally:
             self._unlock()
+
+    def abandon(self) -> None:
+        """Settle the folder at a hard exit (no unwinding): as found if nothing was written, else marked INCOMPLETE."""
+        remove_write_hook(self._note)
+        if not self.written:
+            self._undo()
+            return
+        self._manifest(False)
+        atomic_write_text(self.path / INCOMPLETE, f"started {self._started}: {self.command}\nended early (interrupted); "
+                          f"finished files: {', '.join(self.written)}; anything else this command writes is missing or from an earlier run\n")
+        self._unlock()
 
     def _undo(self) -> None:
         with contextlib.suppress(OSError):
@@ -164,6 +179,12 @@ class RunDir:
             if p.is_file() or p.is_symlink():
                 with contextlib.suppress(OSError):
                     p.unlink()
+
+
+def abandon_all() -> None:
+    """Settle every folder still claimed (called by fatjax.util.interrupt before os._exit)."""
+    while _ACTIVE:
+        _ACTIVE.pop().abandon()
 
 
 @contextlib.contextmanager
