@@ -77,7 +77,8 @@ def test_payload_window_is_exactly_the_step_window():
     a run with the payload matches the payload-free run bit for bit up to the state that starts
     step k_on and differs from the next one on; it matches a run whose payload is never removed
     up to the state that starts step k_off and differs after."""
-    cfg = load_config("configs/circle.toml", {"simulation.duration": 0.03, "payload.mass": 4.0, "simulation.dt": 1e-4})
+    cfg = load_config("configs/circle.toml", {"simulation.duration": 0.03, "payload.mass": 4.0, "simulation.dt": 1e-4,
+                                              "payload.t_on": 0.01, "payload.t_off": 0.02})  # a window inside the run
     params, static = build(cfg, save_every=1)  # a uniform grid: the window is a step-index window
     dt = static.dt
     t_on, t_off = 0.01004, 0.02  # t_on off the step grid: rounds to step 100
@@ -164,7 +165,7 @@ def test_cli_writes_report_and_figures(results, tmp_path, monkeypatch, capsys):
     import fatjax.studies.reproduce as rep
 
     circle = [CaseResult(r.case, r.metrics, _fake_trajectory(seed=i), r.seconds) for i, r in enumerate(results) if r.case.scenario == "circle"]
-    monkeypatch.setattr(rep, "run_cases", lambda cases, save_every=None, stream=None: circle)
+    monkeypatch.setattr(rep, "run_cases", lambda cases, save_every=None, stream=None, on_result=None: circle)
     costs = {k: {"rollout_us_per_step": 7.0, "controller_us_per_eval": 1.0} for k in controllers()}
     monkeypatch.setattr(rep, "measure_costs", lambda cases, repeats=5, stream=None: costs)
     assert main(["reproduce", "--out", str(tmp_path), "--repeats", "1"]) == 0

@@ -24,6 +24,7 @@ def _tune_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
     p.add_argument("--out", type=Path, required=True, help="output and checkpoint directory")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--force", action="store_true", help="start afresh, replacing an earlier run's checkpoint in --out")
     p.add_argument("--seed", type=_int_arg, default=None, help="overrides tune.seed")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
     p.set_defaults(func=run_tune)
@@ -61,6 +62,7 @@ def _compare_parser() -> argparse.ArgumentParser:
     p.add_argument("configs", nargs="*", default=["configs/tune_proposed.toml", "configs/tune_standard.toml"], help="two tune configs")
     p.add_argument("--out", type=Path, default=Path("out/compare"))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE", help="applied to both")
+    p.add_argument("--force", action="store_true", help="replace an earlier comparison's checkpoints in --out")
     p.set_defaults(func=run_compare)
     return p
 
@@ -86,18 +88,31 @@ def _need_cma(methods: Sequence[str]) -> None:
 
 def run_tune(args: argparse.Namespace) -> int:
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
+    from tuning.checks import all_steps_skipped, check_tune_budget, check_validation_set
     from tuning.report import write_outputs
-    from tuning.train import check_resume, train
+    from tuning.train import CHECKPOINT, check_resume, refuse_earlier_checkpoint, train
 
     out = check_output_dir(args.out, "--out", TUNE_FILES)
     cfg, spec = _load(args.config, args.overrides, args.seed)
     _need_cma([spec.method])
+    check_validation_set(spec)
+    check_tune_budget(cfg, spec)
+    if args.resume and args.force:
+        raise UsageError("--force: cannot be combined with --resume (one continues the checkpoint, the other replaces it)")
     if args.resume:
         check_resume(cfg, out)  # a missing, corrupt or foreign checkpoint: one line, before compiling
-    result = train(cfg, out, resume=args.resume)
-    report = write_outputs(result, out)
-    print((out / "report.md").read_text())
-    print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
+    elif not args.force:
+        refuse_earlier_checkpoint(out)
+    with run_dir(out, "--out", f"fatjax-tune {args.config}", keep=(CHECKPOINT,)):
+        result = train(cfg, out, resume=args.resume)
+        report = write_outputs(result, out)
+        print((out / "report.md").read_text())
+        print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
+    why = all_steps_skipped(result)
+    if why:  # the outputs are written (they show it), but the run did nothing: say so in the status
+        sys.stderr.write(f"fatjax-tune: error: {why}\n")
+        return 1
     return 0
 
 
@@ -119,6 +134,7 @@ def run_race_cmd(args: argparse.Namespace) -> int:
     import math
 
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
     from tuning.race import RACE_FILES, run_race, write_race
 
     for key, v in (("--budget-s", args.budget_s), ("--budget-rollouts", args.budget_rollouts)):
@@ -126,18 +142,24 @@ def run_race_cmd(args: argparse.Namespace) -> int:
             raise UsageError(f"{key}: must be a positive number, got {v!r}")
     methods = parse_methods(args.methods)
     out = check_output_dir(args.out, "--out", RACE_FILES)
-    cfg, _ = _load(args.config, args.overrides, args.seed)
+    cfg, race_spec = _load(args.config, args.overrides, args.seed)
+    from tuning.checks import check_tune_budget, check_validation_set
+
+    check_validation_set(race_spec)
+    check_tune_budget(cfg, race_spec, tuple(methods))
     _need_cma(methods)
-    race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
-    command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
-    write_race(race, out, command)
-    print((out / "race.md").read_text())
-    print(f"wrote {', '.join(RACE_FILES)} to {out}/ ({race['total_wall_s']:.0f} s)")
-    return 0
+    with run_dir(out, "--out", f"fatjax-tune race {args.config}"):
+        race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
+        command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
+        write_race(race, out, command)
+        print((out / "race.md").read_text())
+        print(f"wrote {', '.join(RACE_FILES)} to {out}/ ({race['total_wall_s']:.0f} s)")
+        return 0
 
 
 def run_compare(args: argparse.Namespace) -> int:
     from fatjax.util.io import atomic_write_text, check_output_dir
+    from fatjax.util.rundir import run_dir
     from tuning.report import write_outputs
     from tuning.train import train
 
@@ -146,6 +168,11 @@ def run_compare(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out, "--out", ("compare.json", "compare.md"))
     loaded = [_load(c, args.overrides, running=()) for c in args.configs]
     cfgs, specs = [c for c, _ in loaded], [s for _, s in loaded]
+    from tuning.checks import check_tune_budget, check_validation_set
+
+    for cfg, spec in zip(cfgs, specs, strict=True):
+        check_validation_set(spec)
+        check_tune_budget(cfg, spec)
     # The overrides apply to both configs: a gain override must name one of the two controllers.
     check_running_gains([parse_override(o)[0] for o in args.overrides or ()], tuple(s.controller for s in specs))
     if specs[0].controller == specs[1].controller:
@@ -155,17 +182,23 @@ def run_compare(args: argparse.Namespace) -> int:
         raise ConfigError(f"tune.{diff[0]}: differs between the two configs; a fair comparison needs the same budget")
     if {k: str(v) for k, v in specs[0].dists.items()} != {k: str(v) for k, v in specs[1].dists.items()}:
         raise ConfigError("tune.dist: the two configs sample different scenarios; a fair comparison needs the same")
-    reports = []
-    for cfg, spec in zip(cfgs, specs, strict=True):
-        print(f"== tuning the {spec.controller} controller ({cfg.source})", file=sys.stderr)
-        sub = out / spec.controller
-        reports.append(write_outputs(train(cfg, sub), sub))
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "compare.json", json.dumps(json_safe(reports), indent=2) + "\n")
-    text = compare_markdown(reports)
-    atomic_write_text(out / "compare.md", text)
-    print(text)
-    return 0
+    if not args.force:
+        from tuning.train import refuse_earlier_checkpoint
+
+        for spec in specs:
+            refuse_earlier_checkpoint(out / spec.controller)
+    with run_dir(out, "--out", "fatjax-tune compare", keep=tuple(f"{s.controller}/checkpoint.ckpt" for s in specs)):
+        reports = []
+        for cfg, spec in zip(cfgs, specs, strict=True):
+            print(f"== tuning the {spec.controller} controller ({cfg.source})", file=sys.stderr)
+            sub = out / spec.controller
+            reports.append(write_outputs(train(cfg, sub), sub))
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "compare.json", json.dumps(json_safe(reports), indent=2) + "\n")
+        text = compare_markdown(reports)
+        atomic_write_text(out / "compare.md", text)
+        print(text)
+        return 0
 
 
 def compare_markdown(reports: list[dict]) -> str:

@@ -48,6 +48,10 @@ def _init_distributed(args: argparse.Namespace) -> None:
     if args.coordinator:
         if args.num_processes is None or args.process_id is None:
             raise UsageError("--coordinator needs --num-processes and --process-id")
+        if args.num_processes < 1:
+            raise UsageError(f"--num-processes: must be at least 1, got {args.num_processes}")
+        if not 0 <= args.process_id < args.num_processes:
+            raise UsageError(f"--process-id: must lie in [0, --num-processes = {args.num_processes}), got {args.process_id}")
         kw = {"coordinator_address": args.coordinator, "num_processes": args.num_processes, "process_id": args.process_id}
     # CPU processes gather results through gloo (GPU and TPU backends bring their own collectives).
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
@@ -55,8 +59,9 @@ def _init_distributed(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fatjax.studies.sweep import format_summary, output_names, run_sweep, summary, sweep_spec, write_outputs
+    from fatjax.studies.sweep import check_sweep_memory, chunk_size, output_names, sweep_spec
     from fatjax.util.io import check_output_dir
+    from fatjax.util.rundir import run_dir
 
     _init_distributed(args)  # before anything touches a JAX backend
     cfg = load_config(args.config, args.overrides, running=())
@@ -68,6 +73,17 @@ def run(args: argparse.Namespace) -> int:
         return _throughput(args, cfg, spec)
     # Before the sweep (minutes): a bad --out must not cost the run.
     check_output_dir(args.out, "--out", output_names(spec, plots=not args.no_plots))
+    check_sweep_memory(cfg, spec, chunk_size(spec.samples, spec.chunk, len(jax.devices())))  # before the folder is claimed
+    # One writer (process 0) holds the folder's lock, manifest and INCOMPLETE marker for the whole run.
+    with run_dir(args.out if jax.process_index() == 0 else None, "--out", f"fatjax sweep {args.config}"):
+        return _run(args, cfg, spec)
+
+
+def _run(args: argparse.Namespace, cfg, spec) -> int:
+    import jax
+
+    from fatjax.studies.sweep import format_summary, run_sweep, summary, write_outputs
+
     t0 = time.perf_counter()
     result = run_sweep(cfg, spec)
     wall = time.perf_counter() - t0

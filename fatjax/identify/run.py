@@ -50,6 +50,7 @@ class Identification(NamedTuple):
     rms: dict[str, float]
     rms_norm: dict[str, float]
     wall_s: float
+    quality: dict[str, Any] | None = None  # fatjax.identify.quality.judge: misfit, parameters on a bound, notes
 
 
 def needed_channels(spec: IdentifySpec) -> tuple[str, ...]:
@@ -69,7 +70,11 @@ def make_problem(cfg: Config, spec: IdentifySpec, rec: Record) -> Problem:
         weight[:, 0, first] = 0.0
         win = win._replace(weight=weight)
     params, _ = build(cfg)
-    st = Structure(spec.entries, spec.channels, substeps_for(win, spec.max_step), spec.free_initial, spec.voltage)
+    from fatjax.runs.memory import check_limit
+
+    substeps = substeps_for(win, spec.max_step)  # unrolled when traced: bounded before anything compiles
+    check_limit("substeps", substeps, "identify.max_step", f"the record's longest interval {float(np.max(win.h)):.3g} s needs RK4 sub-steps per interval:")
+    st = Structure(spec.entries, spec.channels, substeps, spec.free_initial, spec.voltage)
     return Problem(spec, win, st, make_data(params, spec, win), n)
 
 
@@ -108,7 +113,9 @@ def identify(problem: Problem, progress: Callable[[str], None] | None = None, in
         err = (sim - win.meas)[:, :, j][m]
         rms[label] = float(np.sqrt(np.mean(err**2)))
         rms_norm[label] = float(np.sqrt(np.mean(r[:, :, j][m] ** 2)))
-    return Identification(problem, fitted, res, unc, sim, rms, rms_norm, time.perf_counter() - start)
+    from fatjax.identify.quality import judge
+
+    return judge(Identification(problem, fitted, res, unc, sim, rms, rms_norm, time.perf_counter() - start))[0]
 
 
 def summary(ident: Identification) -> dict[str, Any]:
@@ -165,6 +172,7 @@ def summary(ident: Identification) -> dict[str, Any]:
         "n_residuals": res.n_residuals,
         "timing": {"first_jacobian_incl_compile_s": res.compile_s, "lm_s": res.wall_s, "total_fit_s": ident.wall_s},
         "history": res.history,
+        "quality": ident.quality or {},
     }
 
 

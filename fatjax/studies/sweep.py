@@ -78,7 +78,7 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
         kind = body.get("kind")
         if kind is None:
             raise ConfigError(f"{name}.kind: missing; expected one of {', '.join(DISTRIBUTIONS)}")
-        if kind not in DISTRIBUTIONS:
+        if not isinstance(kind, str) or kind not in DISTRIBUTIONS:  # a list or table here is unhashable: not a kind either
             raise ConfigError(f"{name}.kind: unknown distribution {kind!r}; expected one of {', '.join(DISTRIBUTIONS)}{suggest(str(kind), DISTRIBUTIONS)}")
         fields = DISTRIBUTIONS[kind]
         checked = check_table(name, fields, {p: v for p, v in body.items() if p != "kind"},
@@ -284,11 +284,12 @@ def run_sweep(cfg: Config, spec: SweepSpec, show_progress: bool = True) -> Sweep
 
 def check_sweep_memory(cfg: Config, spec: SweepSpec, chunk: int) -> None:
     """ConfigError naming sweep.samples / sweep.chunk when the sweep will not fit in memory (fatjax.runs.memory)."""
-    from fatjax.runs.memory import check_batch
+    from fatjax.runs.memory import check_batch, check_run
 
     per = sum(int(np.prod(np.shape(cfg.get(k)) or (1,))) for k in spec.dists)
     for kind in spec.controllers:
         ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+        check_run(ck, spec.samples, 1, "sweep.samples (--samples)")  # the work budget
         check_batch(ck, spec.samples, chunk, per, len(spec.controllers), keys=("sweep.samples (--samples)", "sweep.chunk (--chunk)"))
 
 

@@ -25,8 +25,8 @@ from typing import IO, Any
 from fatjax.util.schema import ConfigError
 
 __all__ = [
-    "OutputError", "atomic_savefig", "atomic_savez", "atomic_write_bytes", "atomic_write_text",
-    "check_output_dir", "check_output_file", "remove_temporaries",
+    "OutputError", "add_write_hook", "atomic_savefig", "atomic_savez", "atomic_write_bytes", "atomic_write_text",
+    "check_output_dir", "check_output_file", "remove_temporaries", "remove_write_hook",
 ]
 
 
@@ -40,7 +40,22 @@ def _as_path(path: str | os.PathLike[str], key: str) -> Path:
         raise OutputError(f"{key}: empty path; give a directory or file name")
     if "\x00" in text:
         raise OutputError(f"{key}: path contains a NUL character")
+    _check_name_lengths(Path(text), key)
     return Path(text)
+
+
+def _check_name_lengths(p: Path, key: str) -> None:
+    """Each component within NAME_MAX and the whole within PATH_MAX (else mkdir or open fail late, with a traceback)."""
+    name_max, path_max = 255, 4096
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        base = _nearest_existing(p)
+        base = base if base.is_dir() else base.parent
+        name_max, path_max = os.pathconf(base, "PC_NAME_MAX"), os.pathconf(base, "PC_PATH_MAX")
+    for part in p.parts:
+        if len(os.fsencode(part)) > name_max:
+            raise OutputError(f"{key}: the name {part[:24]!r}... is {len(os.fsencode(part))} bytes long, beyond this file system's {name_max}")
+    if len(os.fsencode(str(p.absolute()))) >= path_max:
+        raise OutputError(f"{key}: the path is {len(os.fsencode(str(p.absolute())))} bytes long, beyond this file system's {path_max}")
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -81,6 +96,7 @@ def check_output_dir(path: str | os.PathLike[str], key: str, files: tuple[str, .
     _check_folder_chain(p, key, p)
     for name in files:
         target = p / name
+        _check_name_lengths(target, key)
         if target.is_dir():
             raise OutputError(f"{key}: {str(target)!r} is a directory; it would be overwritten by a file")
         if target.is_symlink() and not target.exists():
@@ -102,6 +118,19 @@ def check_output_file(path: str | os.PathLike[str], key: str, create_parent: boo
         raise OutputError(f"{key}: {str(p)!r} is a dangling link")
     _check_folder_chain(p.parent, key, p)
     return p
+
+
+_WRITE_HOOKS: list[Any] = []  # called with each destination written (fatjax.util.rundir's manifests)
+
+
+def add_write_hook(hook: Any) -> None:
+    """Call hook(dest: Path) after every atomic write (fatjax.util.rundir records its run's files)."""
+    _WRITE_HOOKS.append(hook)
+
+
+def remove_write_hook(hook: Any) -> None:
+    with contextlib.suppress(ValueError):
+        _WRITE_HOOKS.remove(hook)
 
 
 _ACTIVE_TEMPS: set[str] = set()  # temporaries being written (removed on Ctrl-C: fatjax.util.interrupt)
@@ -139,6 +168,8 @@ def _atomic(path: str | os.PathLike[str], mode: str) -> Iterator[IO[Any]]:
             os.fsync(dfd)
         finally:
             os.close(dfd)
+    for hook in list(_WRITE_HOOKS):
+        hook(dest)
 
 
 def _read_umask() -> int:

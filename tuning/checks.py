@@ -1,0 +1,63 @@
+"""Tuning runs that would do nothing useful say so: no held-out set, every step skipped.
+
+`check_validation_set` runs before any work (one line, exit 2); `all_steps_skipped` after the
+run, so `fatjax-tune` can end with a non-zero status and the reason instead of exit 0 with the
+gains unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fatjax.config.load import ConfigError
+
+__all__ = ["all_steps_skipped", "check_validation_set"]
+
+
+def check_validation_set(spec: Any) -> None:
+    """Without a scenario distribution every training and validation scenario is the nominal one:
+    the "held-out" loss would be the training loss. Refused (ConfigError naming tune.dist)."""
+    if not spec.dists:
+        raise ConfigError('tune.dist: no scenario distribution, so the validation set would be the training set (every scenario '
+                          'the nominal one); add at least one [tune.dist."TABLE.KEY"] table, as in configs/tune_proposed.toml')
+
+
+def all_steps_skipped(result: Any) -> str | None:
+    """The reason, when every step of the run was skipped (non-finite gradients: the gains never moved); else None."""
+    steps = len(result.history) - 1
+    if steps > 0 and result.skipped >= steps:
+        return (f"every one of the {steps} steps was skipped (non-finite loss or gradient), so the gains are the initial ones; "
+                "the loss is not finite at the initial gains for these scenarios (diverging runs?): check the bounds, the "
+                "scenario distribution and simulation.duration")
+    return None
+
+
+def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = None) -> None:
+    """The work budget and memory of a tuning run, from the config, before anything compiles
+    (fatjax.runs.memory: ConfigError naming the key that drives the estimate).
+
+    Work: steps x (training scenario-evaluations per iteration x tune.iterations + the validation
+    set at each validation). Memory: the initial gains are evaluated on the whole training and
+    validation sets in one batch, and a reverse-mode gradient keeps about one state per step for
+    each scenario of its batch (tune.batch for adam, the whole training set for lbfgs)."""
+    from fatjax.runs.memory import BATCH_STATE_COPIES, _gb, available_bytes, check_batch, check_run, scenario_bytes
+
+    methods = methods or (spec.method,)
+    steps = check_run(cfg, spec.train_samples, 1, "tune.train_samples")
+    for m in methods:
+        o = spec.opts(m)
+        per_iter = {"adam": min(spec.batch, spec.train_samples), "lbfgs": spec.train_samples * (1 + int(o.get("max_linesearch_steps", 0) or 0))}.get(
+            m, spec.train_samples * int(o.get("population", 0) or 16))
+        evals = per_iter * spec.iterations + spec.validation_samples * (spec.iterations // spec.validate_every + 1)
+        check_run(cfg, evals, 1, "tune.iterations (with tune.train_samples, tune.batch)")
+    for n, key in ((spec.train_samples, "tune.train_samples"), (spec.validation_samples, "tune.validation_samples")):
+        check_batch(cfg, n, n, 1, 1, keys=(key, key))
+    grad = [min(spec.batch, spec.train_samples) if m == "adam" else spec.train_samples for m in methods if m in ("adam", "lbfgs")]
+    if grad and spec.mode == "reverse":
+        b = max(grad)
+        need = b * steps * scenario_bytes(cfg) // BATCH_STATE_COPIES * 2  # the carry saved per step, and its cotangent
+        have = available_bytes()
+        if need > have:
+            key = "tune.batch" if "adam" in methods and b == min(spec.batch, spec.train_samples) else "tune.train_samples"
+            raise ConfigError(f"{key}: a reverse-mode gradient over {b} scenarios of {steps} steps needs about {_gb(need)}, more than the "
+                              f"{_gb(have)} of memory available; lower {key}, shorten simulation.duration, or set tune.mode = \"forward\"")
