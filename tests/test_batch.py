@@ -17,17 +17,18 @@ from fatjax.runs.batch import batch_function, batchable, check_keys, chunk_size,
 from fatjax.sim.metrics import METRIC_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
-# 0.03 s; the payload is on from t = 0 and the walls at x <= 0.795 m touch from the start
-# (h(0) = (0.8, 0.75) m), so every batched key changes the result.
+# 0.03 s; the payload is on from t = 0 and the walls 0.5 mm beyond the start (h(0) = (0.8, 0.75) m)
+# are touched within the run, so every batched key changes the result. (A start inside the wall
+# is implausible input: fatjax.config.plausible.)
 OVERRIDES = {"simulation.duration": 0.03, "simulation.save_every": 10, "payload.t_on": 0.0}
 SCEN = {
     "payload.mass": [0.0, 2.5, 1.0],
-    "wall.position": [0.79, 0.795, 0.95],
+    "wall.position": [0.8005, 0.7905, 0.95],
     "wall.stiffness": [1e3, 2e4, 5e3],
     "robot.link_masses": [[0.5, 0.5], [0.7, 0.4], [0.6, 0.6]],
     "motor.resistance": [1.0, 1.3, 0.8],
     "proposed.Kc": [100.0, 100.0, 80.0],
-    "trajectory.start": [[0.8, 0.75], [0.81, 0.74], [0.8, 0.75]],
+    "trajectory.start": [[0.8, 0.75], [0.79, 0.74], [0.8, 0.75]],
 }
 B = 3
 # Ten scenarios with the same keys and shapes (chunks of 8 reuse the fixture's compile); rows
@@ -35,13 +36,14 @@ B = 3
 _rng = np.random.default_rng(0)
 SCEN10 = {
     "payload.mass": _rng.uniform(0.0, 3.0, 10),
-    "wall.position": _rng.uniform(0.785, 0.96, 10),
+    "wall.position": _rng.uniform(0.0005, 0.15, 10),  # beyond the start's x, added below
     "wall.stiffness": _rng.uniform(1e3, 2e4, 10),
     "robot.link_masses": _rng.uniform(0.4, 0.7, (10, 2)),
     "motor.resistance": _rng.uniform(0.8, 1.3, 10),
     "proposed.Kc": _rng.uniform(70.0, 120.0, 10),
     "trajectory.start": np.stack([_rng.uniform(0.79, 0.81, 10), np.full(10, 0.75)], axis=1),
 }
+SCEN10["wall.position"] += SCEN10["trajectory.start"][:, 0]
 SCEN_ROWS = [8, 9, 5]
 for _k, _v in SCEN.items():
     SCEN10[_k][SCEN_ROWS] = _v

@@ -38,7 +38,7 @@ mean = 8.4
 std = 0.5
 [sweep.dist."wall.position"]
 kind = "choice"
-values = [0.79, 0.95]
+values = [0.8005, 0.95]  # 0.5 mm beyond the start (x = 0.8 m): contact within 0.02 s
 weights = [3.0, 1.0]
 [sweep.dist."robot.link_masses"]
 kind = "normal"
@@ -203,6 +203,7 @@ def test_cli_sweep_is_reproducible_and_consistent(tmp_path, capsys):
     rows = _read_csv(a / "scenarios.csv")
     assert [r["controller"] for r in rows] == ["proposed"] * 5 + ["standard"] * 5
     assert {"payload.mass", "wall.stiffness", "wall.position", "robot.link_masses[0]", "robot.link_masses[1]", "mse_task", "diverged"} <= set(rows[0])
+    assert all(r["infeasible"] == "False" for r in rows)
     # the sampled values are those of sample() with the config's seed, the same for both controllers
     spec = sweep_spec(load_config(path))
     vals = sample(spec.dists, 5, 3)
@@ -218,7 +219,7 @@ def test_cli_sweep_is_reproducible_and_consistent(tmp_path, capsys):
         assert s["scenarios"] == 5 and s["diverged"] == 5 - len(ok)
         np.testing.assert_allclose(s["metrics"]["mse_task"]["mean"], np.mean(ok), rtol=1e-12)
         np.testing.assert_allclose(s["metrics"]["peak_voltage"]["max"], max(float(r["peak_voltage"]) for r in mine if r["diverged"] == "False"), rtol=1e-12)
-    # different controllers, different results; contact (wall at 0.79 m) in some scenarios only
+    # different controllers, different results; contact (wall at 0.8005 m) in some scenarios only
     assert rows[0]["mse_task"] != rows[5]["mse_task"]
     touched = {float(r["peak_force"]) > 0 for r in rows}
     assert touched == {True, False}
