@@ -16,6 +16,7 @@ from cases import short_tune
 from fatjax.cli.main import UsageError
 from fatjax.config.load import ConfigError, load_config
 from tuning.methods import Box, Cmaes, Lbfgs, Objective, RandomSearch, make_method
+from tuning.race import GRADIENT_METHODS
 from tuning.spec import METHODS, parse_tune
 
 
@@ -295,7 +296,7 @@ def test_each_method_lowers_the_short_rollout_objective(problem, name, tmp_path)
     res = train(problem.config, tmp_path, progress=False, problem=problem, method=name)
     h = res.history
     assert h[-1]["best_val_loss"] < h[0]["val_loss"], name
-    assert h[-1]["rollouts"] > 0 and (h[-1]["grad_evals"] > 0) == (name in ("adam", "lbfgs"))
+    assert h[-1]["rollouts"] > 0 and (h[-1]["grad_evals"] > 0) == (name in GRADIENT_METHODS)
 
 
 @pytest.mark.slow
@@ -344,3 +345,179 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path):
         assert f"| {name} | " in md
     assert saved["cost"]["grad_cost"] > 0
     assert set(saved["goals"]) == {"gradient_reaches_cmaes_in_third", "mse_task_0.3_at_peak_voltage_1.1"}
+
+
+# ----------------------------------------------------------------------------- lbfgsb (scipy's L-BFGS-B, reverse communication)
+def _lbfgsb(spec, obj, box, **opts):
+    from tuning.methods import Lbfgsb
+
+    s = parse_tune(short_cfg(**{"tune.lbfgsb": {"factr": 0.0, "pgtol": 0.0, **opts}}))
+    return Lbfgsb(s, obj, 0, box)
+
+
+def _run(m, th0, rounds):
+    state = m.init(th0)
+    infos = []
+    for k in range(rounds):
+        state, info = m.step(state, k)
+        infos.append(info)
+        if info.done:
+            break
+    return state, infos
+
+
+@pytest.mark.parametrize("inside", [True, False], ids=["minimum-inside", "minimum-outside"])
+def test_lbfgsb_is_scipys_l_bfgs_b_iterate_for_iterate(spec, inside):
+    """Driven one evaluation per step, the method evaluates exactly the points, in the same order, that
+    scipy.optimize.minimize(method="L-BFGS-B") evaluates on the same function in z (bitwise), and ends
+    at the closed-form minimum inside the box or on the bounds the minimum lies beyond."""
+    import jax
+    import scipy.optimize as so
+    from jax.flatten_util import ravel_pytree
+
+    obj, box, x_star, th0 = quadratic(spec, inside=inside)
+    m = _lbfgsb(spec, obj, box, factr=1e7, pgtol=1e-5)  # scipy's defaults, so both stop at the same point
+    asked = []
+
+    def fg(z):
+        asked.append(np.array(z))
+        v, g = jax.value_and_grad(lambda t: obj.loss(t, ()))(box.host_theta(z))
+        return float(v), np.asarray(ravel_pytree(g)[0]) * box.width
+
+    ref = so.minimize(fg, np.clip(box.from_theta(th0), 0, 1), jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * box.dim,
+                      options={"maxcor": 10, "maxls": 20})
+    state = m.init(th0)
+    mine = []
+    for k in range(200):
+        state, info = m.step(state, k)
+        if info.done:
+            break
+        mine.append(state["x"][0].copy())  # the point this step evaluated
+    assert info.done and len(mine) == ref.nfev
+    np.testing.assert_array_equal(np.asarray(mine), np.asarray(asked))
+    np.testing.assert_array_equal(state["x"][0], ref.x)
+    assert int(state["nit"][0]) == ref.nit
+    m2 = _lbfgsb(spec, obj, box)  # factr = pgtol = 0: run to the minimum
+    state, _ = _run(m2, th0, 200)
+    x = box.from_theta(m2.point(state)) * box.width + box.lo
+    if inside:
+        np.testing.assert_allclose(x, x_star, rtol=0, atol=1e-7)
+    else:
+        np.testing.assert_allclose(box.from_theta(m2.point(state)), 1.0, atol=1e-12)  # every z* = 1.7 > 1: the upper bounds
+
+
+def test_lbfgsb_multi_start_equals_separate_runs(spec):
+    """K = 3 starts advanced in lockstep, their points evaluated as one batched call, give each start
+    the same sequence of points as three separate one-start runs from those starts."""
+    from tuning.methods import Lbfgsb, space_filling
+
+    obj, box, _, th0 = quadratic(spec)
+    multi = _lbfgsb(spec, obj, box, starts=3)
+    z0 = np.clip(box.from_theta(th0), 0, 1)
+    starts = np.concatenate([z0[None], space_filling(box.dim, 2, 0)])
+    state = multi.init(th0)
+    np.testing.assert_array_equal(state["x"], starts)  # the config's gains, then the seeded Sobol' points
+    path = []
+    for k in range(12):
+        path.append(state["x"].copy())
+        state, info = multi.step(state, k)
+    assert info.rollouts == info.grad_evals == 3 * obj.n
+    for i in range(3):
+        one = Lbfgsb(multi.spec, obj, 0, box, starts=starts[i])
+        s1 = one.init(th0)
+        for k in range(12):
+            np.testing.assert_allclose(s1["x"][0], path[k][i], rtol=0, atol=1e-13, err_msg=f"start {i} step {k}")
+            s1, _ = one.step(s1, k)
+    f = [float(obj.loss(box.to_theta(jnp.asarray(state["x"][i])), ())) for i in range(3)]
+    assert float(state["best_f"]) <= min(f) + 1e-12
+
+
+def test_lbfgsb_screening_starts_from_the_best_screened_points(spec):
+    from tuning.methods import space_filling
+
+    obj, box, _, th0 = quadratic(spec)
+    m = _lbfgsb(spec, obj, box, starts=2, screen=7)
+    state = m.init(th0)
+    state, info = m.step(state, 0)
+    z0 = np.clip(box.from_theta(th0), 0, 1)
+    Z = np.concatenate([z0[None], space_filling(box.dim, 7, 0)])
+    f = np.array([float(obj.loss(box.to_theta(jnp.asarray(z)), ())) for z in Z])
+    best2 = Z[np.argsort(f)[:2]]
+    # the two runs began at the two best of the 8 screened points (their first evaluation is there)
+    np.testing.assert_allclose(state["x"], best2, rtol=0, atol=0)
+    assert info.rollouts == 8 * obj.n + 2 * obj.n and info.grad_evals == 2 * obj.n
+    assert float(state["best_f"]) == pytest.approx(f.min(), rel=1e-12)
+
+
+def test_lbfgsb_non_finite_evaluations_are_counted_and_skipped(spec):
+    """A NaN loss at a trial point (a start that diverged past divergence_loss's reach) is no crash: it is
+    counted, and the line search backs off from it; the answer stays finite."""
+    from jax.flatten_util import ravel_pytree
+
+    obj, box, _, th0 = quadratic(spec, inside=False)
+
+    def loss(theta, data):
+        z = (ravel_pytree(theta)[0] - jnp.asarray(box.lo)) / jnp.asarray(box.width)
+        return jnp.where(jnp.max(z) > 0.9, jnp.nan, obj.loss(theta, data))
+
+    nan_obj = Objective(loss, (), 1)
+    m = _lbfgsb(spec, nan_obj, box)
+    state, infos = _run(m, th0, 30)
+    assert infos[-1].skipped >= 1
+    assert math.isfinite(float(state["best_f"])) and np.max(state["best_z"]) <= 0.9
+
+
+def test_lbfgsb_state_is_numpy_arrays_and_survives_npz(spec, tmp_path):
+    """The state is a flat dict of numpy arrays (no objects), so it can be written as .npz; a round trip
+    through np.savez mid-run continues bitwise as the uninterrupted run."""
+    obj, box, _, th0 = quadratic(spec)
+
+    def run(cut):
+        m = _lbfgsb(spec, obj, box, starts=2)
+        state = m.init(th0)
+        for k in range(9):
+            if cut and k == 4:
+                blob = m.dump(state)
+                assert all(isinstance(v, np.ndarray) and v.dtype != object for v in blob.values())
+                np.savez(tmp_path / "s.npz", **blob)
+                with np.load(tmp_path / "s.npz") as fh:
+                    m = _lbfgsb(spec, obj, box, starts=2)
+                    state = m.load(dict(fh), th0)
+            state, _ = m.step(state, k)
+        return state
+
+    a, b = run(False), run(True)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_forward_and_reverse_value_and_grad_agree_and_auto_picks_by_size():
+    import jax
+
+    from tuning.methods import _value_and_grad
+    from tuning.objective import FORWARD_MAX_SCALARS, pick_mode
+
+    def f(theta, c):
+        x = jnp.concatenate([jnp.atleast_1d(v) for v in theta.values()])
+        return jnp.sum(jnp.sin(c * x) * jnp.exp(-x**2)) + jnp.prod(1.0 + 0.1 * x)
+
+    theta = {"a": jnp.array([0.3, -1.2]), "b": jnp.array(0.7)}
+    out = {m: jax.jit(_value_and_grad(f, m))(theta, 1.7) for m in ("reverse", "forward", "auto")}
+    for m in ("forward", "auto"):
+        assert float(out[m][0]) == float(out["reverse"][0])
+        for k in theta:
+            np.testing.assert_allclose(out[m][1][k], out["reverse"][1][k], rtol=1e-12, atol=0)
+    assert pick_mode("auto", {"a": jnp.zeros(FORWARD_MAX_SCALARS)}) == "forward"
+    assert pick_mode("auto", {"a": jnp.zeros(FORWARD_MAX_SCALARS + 1)}) == "reverse"
+    assert pick_mode("reverse", {"a": jnp.zeros(1)}) == "reverse"
+
+
+def test_gains_on_a_bound_are_flagged():
+    from tuning.report import bounds_line, on_bounds
+
+    bounds = {"Kp": (300.0, 8000.0), "gamma_xi": (1e-6, 1e-2)}
+    flags = on_bounds({"Kp": np.array([8000.0, 1000.0]), "gamma_xi": np.array(1e-6 * (1 + 1e-12))}, bounds)
+    assert [(f["gain"], f["side"]) for f in flags] == [("Kp[0]", "upper"), ("gamma_xi", "lower")]
+    assert on_bounds({"Kp": np.array([7990.0, 301.0]), "gamma_xi": np.array(1e-4)}, bounds) == []
+    line = bounds_line(flags)
+    assert "Kp[0] (upper 8000)" in line and "gamma_xi (lower 1e-06)" in line and "\n" not in line

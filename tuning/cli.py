@@ -97,6 +97,9 @@ def run_tune(args: argparse.Namespace) -> int:
     result = train(cfg, out, resume=args.resume)
     report = write_outputs(result, out)
     print((out / "report.md").read_text())
+    from tuning.report import bounds_line
+
+    print(bounds_line(report["on_bounds"]))
     print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
     return 0
 
@@ -169,7 +172,7 @@ def run_compare(args: argparse.Namespace) -> int:
 
 
 def compare_markdown(reports: list[dict]) -> str:
-    from tuning.report import REPORT_METRICS, fmt
+    from tuning.report import REPORT_METRICS, bounds_line, fmt
 
     head = "| metric (held-out mean) | " + " | ".join(f"{r['controller']} initial | {r['controller']} tuned" for r in reports) + " |"
     lines = [
@@ -193,13 +196,65 @@ def compare_markdown(reports: list[dict]) -> str:
     lines.append("| diverged | " + " | ".join(cells) + " |")
     lines.append("")
     for r in reports:
-        lines.append(f"- {r['controller']}: mse_task tuned/initial {fmt(r['mse_task_ratio'])}, largest peak-voltage ratio {fmt(r['max_peak_voltage_ratio'])}, {r['wall_time_s']:.0f} s")
+        lines.append(f"- {r['controller']} ({r['method']}): mse_task tuned/initial {fmt(r['mse_task_ratio'])}, largest peak-voltage ratio "
+                     f"{fmt(r['max_peak_voltage_ratio'])}, {r['wall_time_s']:.0f} s; {bounds_line(r.get('on_bounds', []))}")
     return "\n".join(lines) + "\n"
+
+
+def _evaluate_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="fatjax-tune evaluate", description="Run the shipped tuning job from a cold cache; print its wall time and held-out ratio.")
+    p.add_argument("config", nargs="?", default="configs/tune_proposed.toml", help="tune config (default configs/tune_proposed.toml)")
+    p.add_argument("--out", type=Path, required=True, help="directory for the job's outputs and evaluate.json")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE", help="passed to the job")
+    p.set_defaults(func=run_evaluate)
+    return p
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from fatjax.util.io import check_output_dir
+    from tuning.evaluate import evaluate, evaluate_lines
+
+    out = check_output_dir(args.out, "--out", TUNE_FILES + ("evaluate.json",))
+    cfg, spec = _load(args.config, args.overrides)
+    _need_cma([spec.method])
+    try:
+        r = evaluate(cfg, args.config, out, list(args.overrides))
+    except RuntimeError as err:
+        raise UsageError(str(err)) from None
+    print("\n".join(evaluate_lines(r)))
+    return 0
+
+
+def _grad_cost_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="fatjax-tune grad-cost", description="Time a gradient in forward and reverse mode against a forward rollout of the training set.")
+    p.add_argument("config", help="tune config")
+    p.add_argument("--subset", default="", help="comma-separated gains to time as a second, smaller tuning problem (the crossover)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
+    p.set_defaults(func=run_grad_cost)
+    return p
+
+
+def run_grad_cost(args: argparse.Namespace) -> int:
+    cfg, spec = _load(args.config, args.overrides)
+    subset = [g.strip() for g in args.subset.split(",") if g.strip()]
+    for g in subset:
+        if g not in spec.gains:
+            raise UsageError(f"--subset: {g!r} is not among tune.gains ({', '.join(spec.gains)})")
+    from tuning.sensitivity import grad_costs, table
+    from tuning.train import setup
+
+    pb = setup(cfg)
+    rows = [grad_costs(pb)] + ([grad_costs(pb, tuple(subset))] if subset else [])
+    print(table(rows))
+    return 0
 
 
 @entry_point("fatjax-tune")
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_with_subcommands(argv, _tune_parser, {"compare": _compare_parser, "race": _race_parser})
+    return run_with_subcommands(
+        argv, _tune_parser,
+        {"compare": _compare_parser, "race": _race_parser, "evaluate": _evaluate_parser, "grad-cost": _grad_cost_parser},
+    )
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
-from tuning.objective import Theta, project
+from tuning.objective import Theta, pick_mode, project
 from tuning.spec import TuneSpec
 
 
@@ -60,7 +60,7 @@ def skipped_steps(state: Any) -> int:
     return int(state.total_notfinite)
 
 
-__all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Method", "Objective", "RandomSearch", "StepInfo", "make_method"]
+__all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Lbfgsb", "Method", "Objective", "RandomSearch", "StepInfo", "make_method"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +87,8 @@ class StepInfo:
     grad_norm: float  # of the training loss at that iterate; nan for the gradient-free methods
     rollouts: int  # scenario-rollouts simulated in this iteration (forward, or inside a gradient)
     grad_evals: int  # scenario-gradients in this iteration
-    skipped: int = 0  # total non-finite steps skipped so far (adam)
+    skipped: int = 0  # total non-finite steps skipped so far (adam; lbfgsb: non-finite evaluations replaced)
+    done: bool = False  # the method has converged or stopped: further steps would do nothing (lbfgsb)
 
 
 _JIT: dict[Hashable, Callable[..., Any]] = {}
@@ -174,10 +175,14 @@ class Method:
 
 
 def _value_and_grad(f: Callable[..., jax.Array], mode: str) -> Callable[..., tuple[jax.Array, Any]]:
-    if mode == "reverse":
-        return jax.value_and_grad(f)
+    """value_and_grad of f(theta, *args) in theta, reverse or forward (jacfwd); "auto" decides at trace
+    time by the number of scalars in theta (tuning.objective.pick_mode)."""
 
-    def vg(theta: Theta, *args: Any) -> tuple[jax.Array, Any]:
+    def vg(theta: Any, *args: Any) -> tuple[jax.Array, Any]:
+        leaves = theta if isinstance(theta, dict) else {"x": theta}
+        if pick_mode(mode, leaves) == "reverse":
+            return jax.value_and_grad(f)(theta, *args)
+
         def both(th: Theta) -> tuple[jax.Array, jax.Array]:
             v = f(th, *args)
             return v, v
@@ -449,11 +454,207 @@ class RandomSearch(Method):
         return dict(blob)
 
 
+def batched_value_and_grad(obj: Objective, box: Box, mode: str, starts: int) -> Callable[..., tuple[jax.Array, jax.Array]]:
+    """(Z (K, d) in [0, 1], data) -> (losses (K,), d loss / dz (K, d)): K points x every scenario in one call.
+
+    K == 1 reuses the shared full_value_and_grad in log-gains (one compile with adam and the cost
+    probe) and applies the chain rule d/dz = d/dtheta x width on the host."""
+    if starts == 1:
+        vg = full_value_and_grad(obj, mode)
+        width = box.width
+
+        def one(Z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+            with jax.default_device(None):  # as in Lbfgs: the same compiled value_and_grad, whoever calls
+                value, g = vg(box.host_theta(np.asarray(Z)[0]), data)
+            return np.asarray([value], np.float64), (np.asarray(ravel_pytree(g)[0]) * width)[None, :]
+
+        return one
+
+    def loss_z(z: jax.Array, data: Any) -> jax.Array:
+        return obj.loss(box.to_theta(z), data)
+
+    def build() -> Callable[..., Any]:
+        return jax.jit(jax.vmap(_value_and_grad(loss_z, mode), in_axes=(0, None)))
+
+    f = _cached(None if obj.key is None else (obj.key, "vg-z", mode, starts, box.dim, tuple(box.lo), tuple(box.width)), build)
+
+    def many(Z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+        value, g = f(jnp.asarray(np.asarray(Z, np.float64)), data)
+        return np.asarray(value, np.float64), np.asarray(g, np.float64)
+
+    return many
+
+
+def space_filling(dim: int, count: int, seed: int) -> np.ndarray:
+    """`count` points in [0, 1]^dim: a scrambled Sobol' sequence seeded by `seed` (scipy.stats.qmc), so
+    the design is a function of (seed, count) only and a resumed run needs no RNG state."""
+    if count == 0:
+        return np.zeros((0, dim))
+    import warnings
+
+    from scipy.stats import qmc
+
+    with warnings.catch_warnings():  # "balance properties need n = 2^m": a prefix of the sequence is what we want
+        warnings.simplefilter("ignore", UserWarning)
+        return qmc.Sobol(dim, scramble=True, seed=np.random.default_rng([seed, 20])).random(count)
+
+
+# L-BFGS-B's reverse-communication codes (scipy.optimize._lbfgsb_py.status_messages).
+_START, _NEW_X, _FG = 0, 1, 3
+
+
+class Lbfgsb(Method):
+    """scipy's L-BFGS-B (the reference implementation, the routine scipy.optimize.minimize(method=
+    "L-BFGS-B") runs) in box-normalised z in [0, 1]^d, driven one value-and-gradient at a time
+    through its reverse-communication interface `setulb`, so its whole state (iterate, workspace
+    with the curvature pairs, line-search state) is a set of numpy arrays: checkpointed and
+    resumed exactly, not restarted.
+
+    One iteration of this method is one round of value-and-gradient evaluations: each of the
+    `starts` runs advances to its next requested point, and all K points x every training scenario
+    are evaluated in one batched call. With `screen` = M > 0, iteration 0 first evaluates the
+    config's gains and M space-filling points (forward only, one batched call) and starts the K
+    runs from the best K of them; with M = 0 the starts are the config's gains and K - 1 space-
+    filling points. The method's answer is the lowest training loss evaluated so far.
+    """
+
+    name, gradient = "lbfgsb", True
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int, box: Box, starts: np.ndarray | None = None):
+        super().__init__(spec, objective, seed)
+        o = spec.opts("lbfgsb")
+        self.box = box
+        self.m = int(o["memory_size"])
+        self.maxls = int(o["max_linesearch_steps"])
+        self.factr, self.pgtol = float(o["factr"]), float(o["pgtol"])
+        self.fixed_starts = None if starts is None else np.atleast_2d(np.asarray(starts, np.float64))
+        self.K = int(o["starts"]) if starts is None else len(self.fixed_starts)
+        self.screen = int(o["screen"]) if starts is None else 0  # explicit starts: no screening
+        self._vg = batched_value_and_grad(objective, box, spec.mode, self.K)
+        self._losses = _batched_losses(self, box) if self.screen else None
+
+    # ----------------------------------------------------------------- state (numpy arrays and numbers only)
+    def init(self, theta0: Theta) -> Any:
+        n, K, m = self.box.dim, self.K, self.m
+        z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
+        if self.fixed_starts is not None:
+            X = self.fixed_starts.copy()
+        else:
+            X = np.concatenate([z0[None, :], space_filling(n, K - 1, self.seed)]) if not self.screen else np.tile(z0, (K, 1))
+        state = {
+            "x": X, "f": np.zeros(K), "g": np.zeros((K, n)),
+            "wa": np.zeros((K, 2 * m * n + 5 * n + 11 * m * m + 8 * m)), "iwa": np.zeros((K, 3 * n), np.int32),
+            "task": np.zeros((K, 2), np.int32), "ln_task": np.zeros((K, 2), np.int32), "lsave": np.zeros((K, 4), np.int32),
+            "isave": np.zeros((K, 44), np.int32), "dsave": np.zeros((K, 29)),
+            "nit": np.zeros(K, np.int64), "nfev": np.zeros(K, np.int64),
+            "screened": np.asarray(self.screen == 0), "evaluated": np.asarray(False), "skipped": np.asarray(0),
+            "best_z": z0.copy(), "best_f": np.asarray(math.inf),
+        }
+        if self.screen == 0:
+            self._begin(state)
+        return state
+
+    def _setulb(self, state: dict[str, Any], i: int) -> None:
+        """One call of L-BFGS-B's routine on start i (in place on row copies, written back)."""
+        from scipy.optimize import _lbfgsb
+
+        n = self.box.dim
+        row = {k: np.ascontiguousarray(state[k][i]).copy() for k in ("x", "g", "wa", "iwa", "task", "ln_task", "lsave", "isave", "dsave")}
+        f = np.array(state["f"][i], np.float64)
+        lo, hi, nbd = np.zeros(n), np.ones(n), np.full(n, 2, np.int32)  # both bounds on every coordinate
+        _lbfgsb.setulb(self.m, row["x"], lo, hi, nbd, f, row["g"], self.factr, self.pgtol, row["wa"], row["iwa"],
+                       row["task"], row["lsave"], row["isave"], row["dsave"], self.maxls, row["ln_task"])
+        for k, v in row.items():
+            state[k][i] = v
+        state["f"][i] = f
+
+    def _begin(self, state: dict[str, Any]) -> None:
+        """From START each run asks for its first point (its start, projected into the box)."""
+        for i in range(self.K):
+            state["task"][i] = (_START, 0)
+            self._setulb(state, i)
+
+    def _advance(self, state: dict[str, Any], i: int) -> None:
+        """Hand start i its last evaluation; run L-BFGS-B until it asks for the next point or stops."""
+        while True:
+            self._setulb(state, i)
+            if state["task"][i][0] == _NEW_X:  # an iterate accepted: count it and go on to the next request
+                state["nit"][i] += 1
+                continue
+            return
+
+    def active(self, state: dict[str, Any]) -> np.ndarray:
+        """(K,) bool: runs still asking for evaluations (not converged, stopped or in error)."""
+        return np.asarray(state["task"])[:, 0] == _FG
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        state = {key: np.array(v, copy=True) for key, v in state.items()}  # never mutate the caller's state
+        rollouts = 0
+        if not bool(state["screened"]):
+            Z = np.concatenate([state["best_z"][None, :], space_filling(self.box.dim, self.screen, self.seed)])
+            f = _finite(np.asarray(self._losses(jnp.asarray(Z), self.obj.data)))
+            rollouts += len(Z) * self.obj.n
+            j = int(np.argmin(f))
+            state["best_z"], state["best_f"] = Z[j].copy(), np.asarray(float(f[j]))
+            order = np.argsort(f, kind="stable")[: self.K]
+            state["x"] = Z[order].copy()
+            if len(order) < self.K:  # more starts than screened points: repeat the best
+                state["x"] = Z[np.resize(order, self.K)].copy()
+            state["screened"] = np.asarray(True)
+            self._begin(state)
+        elif bool(state["evaluated"]):
+            for i in np.flatnonzero(self.active(state)):
+                self._advance(state, int(i))
+        live = self.active(state)
+        if not live.any():
+            return state, StepInfo(float(state["best_f"]), math.nan, rollouts, 0, int(state["skipped"]), done=True)
+        f, g = self._vg(state["x"], self.obj.data)
+        bad = ~(np.isfinite(f) & np.all(np.isfinite(g), axis=1))
+        if bad.any():
+            # A non-finite value or gradient (a start that diverged in a way the objective's
+            # divergence_loss does not catch): report a loss above everything seen and no slope,
+            # so L-BFGS-B's line search backtracks from that point; counted.
+            worst = np.max(np.abs(f[~bad])) if (~bad).any() else 1.0
+            worst = max(worst, abs(float(state["best_f"])) if math.isfinite(float(state["best_f"])) else 0.0)
+            f, g = f.copy(), g.copy()
+            f[bad], g[bad] = 10.0 * worst + 1.0, 0.0
+            state["skipped"] = np.asarray(int(state["skipped"]) + int((bad & live).sum()))
+        state["f"][live], state["g"][live] = f[live], g[live]
+        state["nfev"][live] += 1
+        state["evaluated"] = np.asarray(True)
+        cand = np.where(live & ~bad, f, np.inf)
+        i = int(np.argmin(cand))
+        if cand[i] < float(state["best_f"]):
+            state["best_z"], state["best_f"] = state["x"][i].copy(), np.asarray(float(cand[i]))
+        gz = state["g"][i] if live[i] else g[0]
+        n = self.K * self.obj.n  # every point in the batch was simulated, live or not
+        return state, StepInfo(float(state["best_f"]), float(np.linalg.norm(gz)), rollouts + n, n, int(state["skipped"]))
+
+    def warmup(self, theta0: Theta) -> None:
+        """Compile the batched value-and-gradient (one evaluation) and the screening call."""
+        state = self.init(theta0)
+        if self._losses is not None:
+            jax.block_until_ready(self._losses(jnp.asarray(np.tile(state["best_z"], (self.screen + 1, 1))), self.obj.data))
+        self._vg(np.tile(state["best_z"], (self.K, 1)), self.obj.data)
+
+    def point(self, state: Any) -> Theta:
+        return self.box.host_theta(state["best_z"])
+
+    def dump(self, state: Any) -> Any:
+        return {k: np.array(v, copy=True) for k, v in state.items()}
+
+    def load(self, blob: Any, theta0: Theta) -> Any:
+        like = self.init(theta0)
+        if set(blob) != set(like):
+            raise ValueError(f"lbfgsb state: expected keys {sorted(like)}, found {sorted(blob)}")
+        return {k: np.asarray(blob[k], dtype=np.asarray(like[k]).dtype).reshape(np.shape(like[k])).copy() for k in like}
+
+
 def make_method(name: str, spec: TuneSpec, objective: Objective, theta_like: Theta, seed: int | None = None) -> Method:
     seed = spec.seed if seed is None else seed
     if name == "adam":
         return Adam(spec, objective, seed)
     box = Box(dict(spec.bounds), theta_like)
-    cls = {"lbfgs": Lbfgs, "cmaes": Cmaes, "random": RandomSearch}[name]
+    cls = {"lbfgs": Lbfgs, "lbfgsb": Lbfgsb, "cmaes": Cmaes, "random": RandomSearch}[name]
     return cls(spec, objective, seed, box)
 

@@ -73,11 +73,30 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
     return batch_loss
 
 
+# mode = "auto": forward mode (one tangent per tuned scalar, no tape) for at most this many tuned
+# scalars, reverse mode above. Measured by `python -m tuning.sensitivity configs/tune_proposed.toml`
+# (docs/tuning.md, "Gradients"), which prints both modes' times against the number of tuned scalars.
+FORWARD_MAX_SCALARS = 8
+
+
+def n_scalars(theta: Mapping[str, Any]) -> int:
+    """Tuned scalars in theta (a 2-vector gain counts 2); static: from the shapes only."""
+    return sum(math.prod(jnp.shape(v)) for v in theta.values())
+
+
+def pick_mode(mode: str, theta: Mapping[str, Any]) -> str:
+    """"forward" or "reverse": tune.mode, with "auto" resolved by the number of tuned scalars."""
+    if mode != "auto":
+        return mode
+    return "forward" if n_scalars(theta) <= FORWARD_MAX_SCALARS else "reverse"
+
+
 def make_value_and_grad(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, Theta]]:
     """(theta, params, scenarios, limits) -> (loss, d loss / d theta), by spec.mode.
 
     reverse: jax.value_and_grad through the checkpointed scan (memory: one state per step);
-    forward: jax.jacfwd, one tangent per tuned scalar (cheap for a few gains, no tape).
+    forward: jax.jacfwd, one tangent per tuned scalar (cheap for a few gains, no tape);
+    auto: forward for at most FORWARD_MAX_SCALARS tuned scalars, else reverse.
     """
     batch_loss = make_batch_loss(static, spec)
 
@@ -85,14 +104,10 @@ def make_value_and_grad(static: Static, spec: TuneSpec) -> Callable[..., tuple[A
         loss = batch_loss(theta, *args)[0]
         return loss, loss
 
-    if spec.mode == "reverse":
-
-        def vg(theta: Theta, *args: Any) -> tuple[Array, Theta]:
+    def vg(theta: Theta, *args: Any) -> tuple[Array, Theta]:
+        if pick_mode(spec.mode, theta) == "reverse":  # static: decided at trace time from theta's shapes
             return jax.value_and_grad(lambda th: batch_loss(th, *args)[0])(theta)
-    else:
-
-        def vg(theta: Theta, *args: Any) -> tuple[Array, Theta]:
-            grad, loss = jax.jacfwd(scalar, has_aux=True)(theta, *args)
-            return loss, grad
+        grad, loss = jax.jacfwd(scalar, has_aux=True)(theta, *args)
+        return loss, grad
 
     return vg

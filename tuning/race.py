@@ -32,13 +32,13 @@ from fatjax.config.load import Config
 from fatjax.runs.simulate import json_safe
 from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
-from tuning.report import fmt, mse_task_ratio, summarize
+from tuning.report import bounds_line, fmt, mse_task_ratio, on_bounds, summarize
 from tuning.spec import METHODS
 from tuning.train import drive, make_evaluator, objective_of, problem_method, setup
 
 RACE_FILES = ("race.csv", "race.json", "race.md", "race.png")
 DEFAULT_BUDGET_S = 20.0
-GRADIENT_METHODS = ("adam", "lbfgs")
+GRADIENT_METHODS = ("adam", "lbfgs", "lbfgsb")
 CSV_FIELDS = ("method", "iteration", "wall_s", "rollouts", "grad_evals", "rollout_equiv", "train_loss", "val_loss", "best_val_loss")
 
 
@@ -120,6 +120,7 @@ def run_race(
             "initial_val_loss": history[0]["val_loss"],
             "final_val_loss": last["best_val_loss"],
             "best_gains": {k: np.asarray(v).tolist() for k, v in gains_of(best_theta).items()},
+            "on_bounds": on_bounds({k: np.asarray(v) for k, v in gains_of(best_theta).items()}, dict(spec.bounds)),
             "mse_task_ratio": mse_task_ratio(s_tuned, s_init),
             "max_peak_voltage_ratio": float(np.max(peak)) if peak.size else math.nan,
             "validation": s_tuned,
@@ -149,24 +150,57 @@ def run_race(
 
 
 def goals(results: dict[str, Any]) -> dict[str, Any]:
-    """The race's two goals (a gradient method reaches CMA-ES's loss in a third of its time; mse_task
-    at most 0.3 of the initial at a peak-voltage ratio of at most 1.1), each met, not met, or not
-    measured (a method it needs did not race)."""
+    """The race's goals, each met, not met, or absent when a method it needs did not race:
+
+    - gradient_beats_cmaes_in_third: the best gradient method (lowest final validation loss) ends
+      below CMA-ES's final validation loss, and reaches CMA-ES's final loss within 1/3 of CMA-ES's
+      wall time inside iterations;
+    - mse_task_0.3_at_peak_voltage_1.1: some method's held-out mean mse_task is at most 0.3x the
+      initial gains' at a largest per-scenario peak-voltage ratio of at most 1.1.
+    """
     out: dict[str, Any] = {}
     grads = [m for m in GRADIENT_METHODS if m in results]
     if "cmaes" in results and grads:
-        c_wall = results["cmaes"]["wall_s"]
-        times = {m: results[m]["reach_cmaes"]["wall_s"] for m in grads if results[m]["reach_cmaes"] is not None}
-        best = min(times, key=times.get) if times else None
-        out["gradient_reaches_cmaes_in_third"] = {
-            "met": bool(best is not None and times[best] <= c_wall / 3.0),
+        c = results["cmaes"]
+        best = min(grads, key=lambda m: results[m]["final_val_loss"])
+        b = results[best]
+        reach = b["reach_cmaes"]
+        below = bool(b["final_val_loss"] < c["final_val_loss"])
+        fast = bool(reach is not None and reach["wall_s"] <= c["wall_s"] / 3.0)
+        out["gradient_beats_cmaes_in_third"] = {
+            "met": below and fast,
             "best_gradient_method": best,
-            "its_time_s": times.get(best) if best else None,
-            "cmaes_wall_s": c_wall,
+            "its_final_val_loss": b["final_val_loss"],
+            "cmaes_final_val_loss": c["final_val_loss"],
+            "below_cmaes": below,
+            "its_time_to_cmaes_final_s": None if reach is None else reach["wall_s"],
+            "cmaes_wall_s": c["wall_s"],
+            "within_third": fast,
         }
     ok = {m: bool(r["mse_task_ratio"] <= 0.3 and r["max_peak_voltage_ratio"] <= 1.1) for m, r in results.items()}
     out["mse_task_0.3_at_peak_voltage_1.1"] = {"met": any(ok.values()), "by": [m for m, v in ok.items() if v]}
     return out
+
+
+def goal_lines(race: dict[str, Any]) -> list[str]:
+    """The goals as printed (race.md and the terminal): each **met** or **NOT met**, with its numbers."""
+    g = race["goals"]
+    lines = []
+    if "gradient_beats_cmaes_in_third" in g:
+        x = g["gradient_beats_cmaes_in_third"]
+        t = x["its_time_to_cmaes_final_s"]
+        reach = f"reached CMA-ES's final loss in {t:.1f} s" if t is not None else "never reached CMA-ES's final loss"
+        lines.append(
+            f"- best gradient method ({x['best_gradient_method']}) ends below CMA-ES's final validation loss "
+            f"({fmt(x['its_final_val_loss'])} vs {fmt(x['cmaes_final_val_loss'])}) and reaches it in ≤ 1/3 of CMA-ES's "
+            f"{x['cmaes_wall_s']:.1f} s ({reach}): **{'met' if x['met'] else 'NOT met'}**."
+        )
+    else:
+        lines.append("- gradient vs CMA-ES: not measured (race cmaes and at least one of " + ", ".join(GRADIENT_METHODS) + ").")
+    x = g["mse_task_0.3_at_peak_voltage_1.1"]
+    lines.append(f"- held-out mean mse_task ≤ 0.3x the paper gains' at largest peak-voltage ratio ≤ 1.1: "
+                 f"**{'met' if x['met'] else 'NOT met'}**" + (f" (by {', '.join(x['by'])})." if x["by"] else "."))
+    return lines
 
 
 def race_csv(race: dict[str, Any]) -> str:
@@ -217,19 +251,8 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
             f"| {fmt(r['max_peak_voltage_ratio'])} | {r['iterations']} | {r['wall_s']:.1f} | {r['rollouts']} | {r['grad_evals']} "
             f"| {r['rollout_equiv']:.0f} | {t_reach} | {c_reach} | {_gains_text(r['best_gains'])} |"
         )
-    lines += ["", "Goals:"]
-    g = race["goals"]
-    if "gradient_reaches_cmaes_in_third" in g:
-        x = g["gradient_reaches_cmaes_in_third"]
-        detail = (f"{x['best_gradient_method']} reached it in {x['its_time_s']:.1f} s" if x["best_gradient_method"]
-                  else "no gradient method reached it")
-        lines.append(f"- best gradient method reaches CMA-ES's final validation loss in ≤ 1/3 of CMA-ES's {x['cmaes_wall_s']:.1f} s: "
-                     f"**{'met' if x['met'] else 'not met'}** ({detail}).")
-    else:
-        lines.append("- gradient vs CMA-ES: not measured (race both cmaes and adam or lbfgs).")
-    x = g["mse_task_0.3_at_peak_voltage_1.1"]
-    lines.append(f"- held-out mean mse_task ≤ 0.3x the paper gains' at largest peak-voltage ratio ≤ 1.1: "
-                 f"**{'met' if x['met'] else 'not met'}**" + (f" (by {', '.join(x['by'])})." if x["by"] else "."))
+    lines += ["", *(f"- {n}: {bounds_line(r.get('on_bounds', []))}." for n, r in race["results"].items())]
+    lines += ["", "Goals:", *goal_lines(race)]
     lines += ["", "Compile time (outside the budget): " + ", ".join(f"{n} {r['compile_s']:.0f} s" for n, r in race["results"].items())
               + f"; the whole race took {race['total_wall_s']:.0f} s."]
     return "\n".join(lines) + "\n"

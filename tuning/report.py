@@ -45,6 +45,31 @@ def mse_task_ratio(s_tuned: dict[str, Any], s_init: dict[str, Any]) -> float:
     return b / a if math.isfinite(a) and a > 0 else math.nan
 
 
+def on_bounds(gains: dict[str, Any], bounds: dict[str, tuple[float, float]], rel: float = 1e-6) -> list[dict[str, Any]]:
+    """Every tuned gain entry that ends on its box bound (within rel of the log-bound width):
+    [{"gain": "Kp[0]", "side": "upper", "bound": 8000.0, "value": ...}]. A gain on a bound means the
+    box, not the controller, decided it."""
+    out = []
+    for k, v in gains.items():
+        lo, hi = bounds[k]
+        tol = rel * (math.log(hi) - math.log(lo))
+        vals = np.atleast_1d(np.asarray(v, float))
+        for i, x in enumerate(vals):
+            name = f"{k}[{i}]" if vals.size > 1 else k
+            for side, b in (("lower", lo), ("upper", hi)):
+                if abs(math.log(x) - math.log(b)) <= tol:
+                    out.append({"gain": name, "side": side, "bound": b, "value": float(x)})
+    return out
+
+
+def bounds_line(flags: list[dict[str, Any]]) -> str:
+    """One line naming the gains on a bound (the terminal's and report.md's)."""
+    if not flags:
+        return "no tuned gain ends on a bound of [tune.bounds]"
+    parts = ", ".join(f"{f['gain']} ({f['side']} {f['bound']:g})" for f in flags)
+    return f"on a bound of [tune.bounds] (the box, not the controller, decided these): {parts}"
+
+
 def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
     pb = result.problem
     evaluate = make_evaluator(pb.static, pb.spec)
@@ -82,7 +107,9 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
         "validation": {"samples": spec.validation_samples, "seed": spec.validation_seed, "initial": s_init, "tuned": s_tuned},
         "mse_task_ratio": mse_task_ratio(s_tuned, s_init),
         "max_peak_voltage_ratio": float(peak_ratio.max()) if peak_ratio.size else math.nan,
+        "on_bounds": on_bounds(best, dict(spec.bounds)),
         "iterations": spec.iterations,
+        "iterations_run": result.history[-1]["step"],
         "skipped_steps": result.skipped,
         "wall_time_s": result.wall_time,
         "budget": spec.budget(),
@@ -113,7 +140,7 @@ def report_markdown(r: dict[str, Any]) -> str:
     lines = [
         f"# Tuning report — {r['controller']} controller ({r.get('method', 'adam')})",
         "",
-        f"Held-out validation set: {v['samples']} scenarios (seed {v['seed']}); {r['iterations']} iterations, "
+        f"Held-out validation set: {v['samples']} scenarios (seed {v['seed']}); {r.get('iterations_run', r['iterations'])} of {r['iterations']} iterations, "
         f"{r['skipped_steps']} skipped (non-finite gradient), {r['wall_time_s']:.0f} s.",
         "",
         "| metric | initial mean | tuned mean | initial p95 | tuned p95 |",
@@ -127,6 +154,8 @@ def report_markdown(r: dict[str, Any]) -> str:
         "",
         f"mean mse_task, tuned / initial: **{fmt(r['mse_task_ratio'])}**; "
         f"largest per-scenario peak-voltage ratio, tuned / initial: **{fmt(r['max_peak_voltage_ratio'])}**.",
+        "",
+        bounds_line(r.get("on_bounds", [])) + ".",
         "",
         "| gain | initial | tuned |",
         "|---|---|---|",

@@ -51,12 +51,16 @@ from fatjax.config.load import Config
 from fatjax.controllers import registry
 from fatjax.util.schema import ConfigError, suggest
 
-METHODS = ("adam", "lbfgs", "cmaes", "random")
+METHODS = ("adam", "lbfgs", "lbfgsb", "cmaes", "random")
 
 # [tune.<method>]: key -> (default, kind, minimum); kind "int" or "float"; "float01" lies in (0, 1].
 METHOD_KEYS: dict[str, dict[str, tuple[Any, str, float]]] = {
     "adam": {},
     "lbfgs": {"memory_size": (10, "int", 1), "max_linesearch_steps": (20, "int", 1)},
+    "lbfgsb": {
+        "memory_size": (10, "int", 1), "max_linesearch_steps": (20, "int", 1), "starts": (1, "int", 1), "screen": (0, "int", 0),
+        "factr": (1e4, "nonneg", 0.0), "pgtol": (1e-10, "nonneg", 0.0),
+    },
     "cmaes": {"population": (0, "int", 2), "sigma0": (0.2, "float01", 0.0)},
     "random": {"population": (0, "int", 1)},
 }
@@ -82,13 +86,13 @@ _DEFAULTS: dict[str, Any] = {
     "effort": "peak",
     "voltage_limit": "initial",
     "voltage_margin": 1.0,
-    "mode": "reverse",
+    "mode": "auto",
     "divergence_loss": 1.0,
     "bounds": {},
     "dist": {},
     **{m: {} for m in METHODS},
 }
-_CHOICES = {"method": METHODS, "schedule": ("constant", "cosine"), "objective": ("mean", "cvar"), "effort": ("peak", "rms"), "mode": ("reverse", "forward")}
+_CHOICES = {"method": METHODS, "schedule": ("constant", "cosine"), "objective": ("mean", "cvar"), "effort": ("peak", "rms"), "mode": ("auto", "reverse", "forward")}
 _POS_INT = ("iterations", "batch", "train_samples", "validation_samples", "validate_every", "checkpoint_every")
 _POS_FLOAT = ("learning_rate", "clip_norm", "divergence_loss")
 _NONNEG_FLOAT = ("weight_current", "weight_effort")
@@ -204,6 +208,12 @@ def method_options(method: str, table: Any) -> dict[str, Any]:
                 raise ConfigError(f"{where}.{key}: expected an integer, got {v!r}")
             if key in table and v < minimum:
                 raise ConfigError(f"{where}.{key}: must be at least {int(minimum)}, got {v!r}")
+        elif kind == "nonneg":
+            if not _num(v):
+                raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
+            if v < 0:
+                raise ConfigError(f"{where}.{key}: must be non-negative, got {v!r}")
+            v = float(v)
         else:
             if not _num(v):
                 raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")

@@ -247,12 +247,12 @@ def drive(
         k += 1
         point = method.point(state)
         val = math.nan
-        if k % validate_every == 0 or k == iterations:
+        if k % validate_every == 0 or k == iterations or info.done:
             val = validate(point)
             if val < best_val:
                 best_val, best_theta = val, point
         history.append(_row(k, info.loss, info.grad_norm, val, best_val, counters, grad_cost, point))
-        if out is not None and checkpoint_every and (k % checkpoint_every == 0 or k == iterations or k == stop_after):
+        if out is not None and checkpoint_every and (k % checkpoint_every == 0 or k == iterations or k == stop_after or info.done):
             payload = {
                 "fingerprint": fingerprint, "method": method.name, "step": k, "best_val": best_val,
                 "best_theta": {n: np.asarray(v) for n, v in best_theta.items()}, "history": history,
@@ -266,6 +266,8 @@ def drive(
             import sys
 
             print(f"{label}: {k} iterations, {counters['wall_s']:.1f} s, best val {best_val:.4g}", file=sys.stderr)
+        if info.done:  # converged or stopped (lbfgsb): further iterations would evaluate nothing
+            break
     return method.point(state), best_theta, history, int(counters["skipped"])
 
 

@@ -1,0 +1,73 @@
+"""`fatjax-tune grad-cost CONFIG`: what a gradient costs in forward and reverse mode, against a forward rollout.
+
+For the config's training set it times (medians of repeats, compilation excluded) one forward
+evaluation of the batch loss, and value-and-gradient in reverse mode and in forward mode, with
+all tuned gains and with the first `--subset` of them, and prints the ratios; from them, where
+forward mode (its cost grows with the tuned scalars, one tangent each) stops being cheaper than
+reverse (about constant) — the crossover that `mode = "auto"` uses (tuning.objective.FORWARD_MAX_SCALARS).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+
+from tuning.objective import initial_theta, make_batch_loss, n_scalars
+from tuning.train import Problem, make_evaluator
+
+
+def _cpu_timed(fn: Any, *args: Any, reps: int = 3) -> tuple[float, float, float]:
+    """(compile + first call wall s, median wall s, median process CPU s) of fn(*args)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    walls, cpus = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn(*args))
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    walls.sort()
+    cpus.sort()
+    return first, walls[len(walls) // 2], cpus[len(cpus) // 2]
+
+
+def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3) -> dict[str, Any]:
+    """Times of forward, reverse value-and-grad and forward value-and-grad on pb's training set,
+    tuning `gains` (default: all of tune.gains; the others stay at the config's values)."""
+    spec = pb.spec if gains is None else dataclasses.replace(pb.spec, gains=tuple(gains))
+    theta = initial_theta(pb.params, spec)
+    loss = make_batch_loss(pb.static, spec)
+    args = (pb.params, pb.train, pb.train_limits)
+    evaluate = make_evaluator(pb.static, pb.spec)
+    full = initial_theta(pb.params, pb.spec)
+    out: dict[str, Any] = {"gains": list(spec.gains), "scalars": n_scalars(theta), "scenarios": pb.spec.train_samples}
+    out["forward"] = _cpu_timed(evaluate, full, *args, reps=reps)
+
+    def rev(th: Any, *a: Any) -> Any:
+        return jax.value_and_grad(lambda t: loss(t, *a)[0])(th)
+
+    def fwd(th: Any, *a: Any) -> Any:
+        g, v = jax.jacfwd(lambda t: (loss(t, *a)[0],) * 2, has_aux=True)(th)
+        return v, g
+
+    out["reverse"] = _cpu_timed(jax.jit(rev), theta, *args, reps=reps)
+    out["jacfwd"] = _cpu_timed(jax.jit(fwd), theta, *args, reps=reps)
+    return out
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| tuned scalars | gains | forward s (CPU s) | reverse v&g s (CPU s) | forward-mode v&g s (CPU s) | reverse / forward | forward-mode / forward | compile s (rev, fwd-mode) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        f, rv, fm = r["forward"], r["reverse"], r["jacfwd"]
+        lines.append(
+            f"| {r['scalars']} | {', '.join(r['gains'])} | {f[1]:.3g} ({f[2]:.3g}) | {rv[1]:.3g} ({rv[2]:.3g}) | {fm[1]:.3g} ({fm[2]:.3g}) "
+            f"| {rv[1] / f[1]:.2f} | {fm[1] / f[1]:.2f} | {rv[0]:.0f}, {fm[0]:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
