@@ -160,7 +160,7 @@ def test_every_method_lowers_a_quadratic_from_the_same_start(spec):
 
 # ----------------------------------------------------------------------------- bad input, before any work
 BAD_CONFIG = [
-    ({"tune.method": "cma"}, "tune.method: 'cma' is not one of adam, lbfgs, cmaes, random; did you mean 'cmaes'"),
+    ({"tune.method": "cma"}, "tune.method: 'cma' is not one of adam, lbfgs, lbfgsb, cmaes, random; did you mean 'cmaes'"),
     ({"tune.cmaes": {"population": 1}}, "tune.cmaes.population: must be at least 2, got 1"),
     ({"tune.lbfgs": {"memory_size": 0}}, "tune.lbfgs.memory_size: must be at least 1, got 0"),
     ({"tune.lbfgs": {"max_linesearch_steps": 0}}, "tune.lbfgs.max_linesearch_steps: must be at least 1"),
@@ -172,6 +172,18 @@ BAD_CONFIG = [
     ({"tune.validation_seed": 2**32}, "tune.validation_seed: must be an integer in [0, 2^32)"),
     ({"tune.bounds": {"Kp": [2000.0, 8000.0]}}, "tune.bounds.Kp: the initial proposed.Kp = [1200.0, 1200.0] lies outside [2000.0, 8000.0]"),
     ({"tune.bounds": {"gamma_xi": [1e-6, 1e-5]}}, "tune.bounds.gamma_xi: the initial proposed.gamma_xi = 0.0001 lies outside"),
+    ({"tune.lbfgsb": {"starts": 0}}, "tune.lbfgsb.starts: must be at least 1, got 0"),
+    ({"tune.lbfgsb": {"screen": -1}}, "tune.lbfgsb.screen: must be at least 0, got -1"),
+    ({"tune.lbfgsb": {"starts": 2.5}}, "tune.lbfgsb.starts: expected an integer, got 2.5"),
+    ({"tune.lbfgsb": {"factr": -1.0}}, "tune.lbfgsb.factr: must be non-negative, got -1.0"),
+    ({"tune.lbfgsb": {"pgtol": "small"}}, "tune.lbfgsb.pgtol: expected a number, got 'small'"),
+    ({"tune.lbfgsb": {"start": 4}}, "tune.lbfgsb.start: unknown key (known: memory_size, max_linesearch_steps, starts, screen, factr, pgtol); did you mean 'starts'"),
+    ({"tune.lbfgsb": {"memory_size": 0}}, "tune.lbfgsb.memory_size: must be at least 1, got 0"),
+    ({"tune.mode": "both"}, "tune.mode: 'both' is not one of auto, reverse, forward"),
+    ({"tune.cvar_alpha": 1.0}, "tune.cvar_alpha: must lie in [0, 1), got 1.0"),
+    ({"tune.weight_effort": -1.0}, "tune.weight_effort: must be non-negative, got -1.0"),
+    ({"tune.learning_rate": 0.0}, "tune.learning_rate: must be positive, got 0.0"),
+    ({"tune.clip_norm": "x"}, "tune.clip_norm: expected a number, got 'x'"),
 ]
 
 
@@ -198,6 +210,10 @@ BAD_CLI = [
     (["C", "--set", "tune.bounds={Kp=[2000.0, 8000.0]}"], "tune.bounds.Kp: the initial proposed.Kp"),
     (["C", "--resume"], "--resume: no checkpoint"),
     (["compare", "C", "C"], "compare: both configs tune the proposed controller"),
+    (["race", "C", "--set", "tune.lbfgsb={starts=0}"], "tune.lbfgsb.starts: must be at least 1"),
+    (["C", "--set", "tune.lbfgsb={screen=-2}"], "tune.lbfgsb.screen: must be at least 0"),
+    (["evaluate", "C", "--set", "tune.lbfgsb={starts=0}"], "tune.lbfgsb.starts: must be at least 1"),
+    (["grad-cost", "C", "--subset", "Kq"], "--subset: 'Kq' is not among tune.gains"),
 ]
 
 

@@ -229,12 +229,16 @@ def _grad_cost_parser() -> argparse.ArgumentParser:
     p = Parser(prog="fatjax-tune grad-cost", description="Time a gradient in forward and reverse mode against a forward rollout of the training set.")
     p.add_argument("config", help="tune config")
     p.add_argument("--subset", default="", help="comma-separated gains to time as a second, smaller tuning problem (the crossover)")
+    p.add_argument("--out", type=Path, default=None, help="also write grad_cost.md and grad_cost.json here")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
     p.set_defaults(func=run_grad_cost)
     return p
 
 
 def run_grad_cost(args: argparse.Namespace) -> int:
+    from fatjax.util.io import atomic_write_text, check_output_dir
+
+    out = check_output_dir(args.out, "--out", ("grad_cost.md", "grad_cost.json")) if args.out is not None else None
     cfg, spec = _load(args.config, args.overrides)
     subset = [g.strip() for g in args.subset.split(",") if g.strip()]
     for g in subset:
@@ -245,7 +249,12 @@ def run_grad_cost(args: argparse.Namespace) -> int:
 
     pb = setup(cfg)
     rows = [grad_costs(pb)] + ([grad_costs(pb, tuple(subset))] if subset else [])
-    print(table(rows))
+    text = table(rows)
+    print(text)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "grad_cost.md", text)
+        atomic_write_text(out / "grad_cost.json", json.dumps(json_safe(rows), indent=1) + "\n")
     return 0
 
 

@@ -76,7 +76,7 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
 # mode = "auto": forward mode (one tangent per tuned scalar, no tape) for at most this many tuned
 # scalars, reverse mode above. Measured by `python -m tuning.sensitivity configs/tune_proposed.toml`
 # (docs/tuning.md, "Gradients"), which prints both modes' times against the number of tuned scalars.
-FORWARD_MAX_SCALARS = 8
+FORWARD_MAX_SCALARS = 2
 
 
 def n_scalars(theta: Mapping[str, Any]) -> int:

@@ -1,9 +1,9 @@
 """The [tune] table: what to tune, within which bounds, on which scenarios, for how long.
 
     [tune]
-    method = "adam"                # adam | lbfgs | cmaes | random (same objective, bounds, penalty)
+    method = "lbfgsb"              # lbfgsb | adam | lbfgs | cmaes | random (same objective, bounds, penalty)
     gains = ["Kp", "Kd", "Kc", "gamma_xi", "gamma_f"]   # names in [proposed] or [standard]
-    iterations = 40                # adam / lbfgs steps, CMA-ES generations, random batches
+    iterations = 40                # adam / lbfgs steps, lbfgsb evaluation rounds, CMA-ES generations, random batches
     learning_rate = 0.08           # adam's keys: learning_rate, schedule, clip_norm, batch
     schedule = "cosine"            # constant | cosine
     clip_norm = 1.0                # clip_by_global_norm on the log-gain gradient
@@ -21,10 +21,17 @@
     effort = "peak"                # peak | rms voltage
     voltage_limit = "initial"      # a number in V, or "initial": the initial gains' value per scenario
     voltage_margin = 1.0           # the limit is voltage_margin x that
-    mode = "reverse"               # reverse | forward (jax.jacfwd)
+    mode = "auto"                  # auto | reverse | forward (jax.jacfwd); auto: forward for <= FORWARD_MAX_SCALARS tuned scalars
     divergence_loss = 1.0          # loss of a diverged scenario (constant: no gradient)
     [tune.bounds]
     Kp = [200.0, 10000.0]          # optional per gain; default the controller's tune_bounds, else [initial / 10, initial x 10]
+    [tune.lbfgsb]                  # scipy's L-BFGS-B in z = box-normalised log-gains, full training set
+    memory_size = 10               # >= 1: curvature pairs kept
+    max_linesearch_steps = 20      # >= 1: evaluations per line search, at most
+    starts = 1                     # >= 1: L-BFGS-B runs in lockstep, their points one batched call
+    screen = 0                     # >= 0: forward-only space-filling points screened first (starts from the best)
+    factr = 1e4                    # >= 0: stop when the loss falls by < factr x eps (absolute when the loss < 1)
+    pgtol = 1e-10                  # >= 0: stop when the projected gradient in z falls below it
     [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
     memory_size = 10               # >= 1: curvature pairs kept
     max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
@@ -49,53 +56,81 @@ from typing import Any
 
 from fatjax.config.load import Config
 from fatjax.controllers import registry
-from fatjax.util.schema import ConfigError, suggest
+from fatjax.util.schema import ConfigError, Field, check_value, is_number, number, suggest
 
 METHODS = ("adam", "lbfgs", "lbfgsb", "cmaes", "random")
 
-# [tune.<method>]: key -> (default, kind, minimum); kind "int" or "float"; "float01" lies in (0, 1].
-METHOD_KEYS: dict[str, dict[str, tuple[Any, str, float]]] = {
+# The [tune] table's keys, declared as the controller tables declare theirs (fatjax.util.schema.Field:
+# check_value checks the kind, finiteness, the choices and "positive" / "nonneg" floats). The
+# ranges check_value does not know are named in Field.check and checked by _check below, with
+# their own messages: "int+" a positive integer, "min:N" an integer >= N, "seed" an integer in
+# [0, 2^32), "frac" a number in (0, 1] (a fraction of the log-bound width), "alpha" in [0, 1).
+# Structured keys (gains, voltage_limit, bounds, dist, the method tables) are checked by hand.
+_INT = "int+"
+TUNE_FIELDS: dict[str, Field] = {
+    "method": Field("str", "lbfgsb", choices=METHODS, doc="the tuner; `fatjax-tune race` runs them all"),
+    "iterations": Field("int", 40, _INT, doc="adam / lbfgs steps, lbfgsb evaluation rounds, CMA-ES generations, random batches"),
+    "learning_rate": number(0.08, "positive", "adam's step size in log-gain units"),
+    "schedule": Field("str", "cosine", choices=("constant", "cosine"), doc="adam's learning-rate schedule"),
+    "clip_norm": number(1.0, "positive", "adam: clip_by_global_norm on the log-gain gradient"),
+    "batch": Field("int", 8, _INT, doc="adam: training scenarios per step"),
+    "train_samples": Field("int", 8, _INT, doc="size of the training set (>= batch)"),
+    "validation_samples": Field("int", 16, _INT, doc="held-out scenarios, sampled with validation_seed"),
+    "validate_every": Field("int", 5, _INT, doc="iterations between validations"),
+    "checkpoint_every": Field("int", 5, _INT, doc="iterations between checkpoints"),
+    "seed": Field("int", 0, "seed", doc="training scenarios and the methods' random streams"),
+    "validation_seed": Field("int", 1, "seed", doc="validation scenarios (must differ from seed)"),
+    "objective": Field("str", "mean", choices=("mean", "cvar"), doc="aggregate of the scenario losses"),
+    "cvar_alpha": Field("float", 0.8, "alpha", doc="CVaR level in [0, 1)"),
+    "weight_current": number(0.0, "nonneg", "x mse_current"),
+    "weight_effort": number(1.0, "nonneg", "x relu(effort / limit - 1)^2"),
+    "effort": Field("str", "peak", choices=("peak", "rms"), doc="peak or RMS voltage"),
+    "voltage_margin": number(1.0, "positive", "the limit is voltage_margin x voltage_limit"),
+    "mode": Field("str", "auto", choices=("auto", "reverse", "forward"), doc="gradient mode; auto by the number of tuned scalars"),
+    "divergence_loss": number(1.0, "positive", "loss of a diverged scenario (constant: no gradient)"),
+}
+_STRUCTURED: dict[str, Any] = {"gains": None, "voltage_limit": "initial", "bounds": {}, "dist": {}}
+
+# [tune.<method>]: key -> Field (defaults; Field.check as above, plus "nonneg" floats).
+METHOD_FIELDS: dict[str, dict[str, Field]] = {
     "adam": {},
-    "lbfgs": {"memory_size": (10, "int", 1), "max_linesearch_steps": (20, "int", 1)},
+    "lbfgs": {"memory_size": Field("int", 10, "min:1"), "max_linesearch_steps": Field("int", 20, "min:1")},
     "lbfgsb": {
-        "memory_size": (10, "int", 1), "max_linesearch_steps": (20, "int", 1), "starts": (1, "int", 1), "screen": (0, "int", 0),
-        "factr": (1e4, "nonneg", 0.0), "pgtol": (1e-10, "nonneg", 0.0),
+        "memory_size": Field("int", 10, "min:1", doc="curvature pairs kept (scipy's maxcor)"),
+        "max_linesearch_steps": Field("int", 20, "min:1", doc="evaluations per line search, at most (scipy's maxls)"),
+        "starts": Field("int", 1, "min:1", doc="L-BFGS-B runs in lockstep, their points one batched call"),
+        "screen": Field("int", 0, "min:0", doc="forward-only space-filling points screened before the runs start"),
+        "factr": number(1e4, "nonneg", "stop when the loss falls by less than factr x machine epsilon (absolute below 1)"),
+        "pgtol": number(1e-10, "nonneg", "stop when the projected gradient in z is below this"),
     },
-    "cmaes": {"population": (0, "int", 2), "sigma0": (0.2, "float01", 0.0)},
-    "random": {"population": (0, "int", 1)},
+    "cmaes": {"population": Field("int", 0, "min:2"), "sigma0": Field("float", 0.2, "frac")},
+    "random": {"population": Field("int", 0, "min:1")},
 }
 
 _DEFAULTS: dict[str, Any] = {
-    "method": "adam",
-    "gains": None,
-    "iterations": 40,
-    "learning_rate": 0.08,
-    "schedule": "cosine",
-    "clip_norm": 1.0,
-    "batch": 8,
-    "train_samples": 8,
-    "validation_samples": 16,
-    "validate_every": 5,
-    "checkpoint_every": 5,
-    "seed": 0,
-    "validation_seed": 1,
-    "objective": "mean",
-    "cvar_alpha": 0.8,
-    "weight_current": 0.0,
-    "weight_effort": 1.0,
-    "effort": "peak",
-    "voltage_limit": "initial",
-    "voltage_margin": 1.0,
-    "mode": "auto",
-    "divergence_loss": 1.0,
-    "bounds": {},
-    "dist": {},
+    **{k: f.default for k, f in TUNE_FIELDS.items()},
+    **_STRUCTURED,
     **{m: {} for m in METHODS},
 }
-_CHOICES = {"method": METHODS, "schedule": ("constant", "cosine"), "objective": ("mean", "cvar"), "effort": ("peak", "rms"), "mode": ("auto", "reverse", "forward")}
-_POS_INT = ("iterations", "batch", "train_samples", "validation_samples", "validate_every", "checkpoint_every")
-_POS_FLOAT = ("learning_rate", "clip_norm", "divergence_loss")
-_NONNEG_FLOAT = ("weight_current", "weight_effort")
+
+
+def _check(key: str, f: Field, value: Any, given: bool = True) -> Any:
+    """check_value, then the tune-specific range named in f.check (defaults are not range-checked:
+    population 0 means "pycma's default")."""
+    if f.check == _INT:
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ConfigError(f"{key}: must be a positive integer, got {value!r}")
+        return value
+    if f.check == "seed":
+        return check_seed(value, key)
+    value = check_value(key, f, value, 0)
+    if f.check.startswith("min:") and given and value < int(f.check[4:]):
+        raise ConfigError(f"{key}: must be at least {int(f.check[4:])}, got {value!r}")
+    if f.check == "frac" and not 0.0 < value <= 1.0:
+        raise ConfigError(f"{key}: must lie in (0, 1] (a fraction of the log-bound width), got {value!r}")
+    if f.check == "alpha" and not 0.0 <= value < 1.0:
+        raise ConfigError(f"{key}: must lie in [0, 1), got {value!r}")
+    return value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,7 +175,7 @@ class TuneSpec:
 
 
 def _num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
+    return is_number(x) and math.isfinite(float(x))
 
 
 def validate_tune_table(table: Mapping[str, Any]) -> None:
@@ -149,33 +184,12 @@ def validate_tune_table(table: Mapping[str, Any]) -> None:
     for key in table:
         if key not in _DEFAULTS:
             raise ConfigError(f"tune.{key}: unknown key{suggest(key, _DEFAULTS)}")
-    for key in _POS_INT:
+    for key, f in TUNE_FIELDS.items():
         if key in table:
-            v = table[key]
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                raise ConfigError(f"tune.{key}: must be a positive integer, got {v!r}")
-    for key in _POS_FLOAT + _NONNEG_FLOAT + ("cvar_alpha", "voltage_margin"):
-        if key in table and not _num(table[key]):
-            raise ConfigError(f"tune.{key}: expected a number, got {table[key]!r}")
-    for key in _POS_FLOAT:
-        if key in table and table[key] <= 0:
-            raise ConfigError(f"tune.{key}: must be positive, got {table[key]!r}")
-    for key in _NONNEG_FLOAT:
-        if key in table and table[key] < 0:
-            raise ConfigError(f"tune.{key}: must be non-negative, got {table[key]!r}")
-    if "cvar_alpha" in table and not 0.0 <= table["cvar_alpha"] < 1.0:
-        raise ConfigError(f"tune.cvar_alpha: must lie in [0, 1), got {table['cvar_alpha']!r}")
-    if "voltage_margin" in table and table["voltage_margin"] <= 0:
-        raise ConfigError(f"tune.voltage_margin: must be positive, got {table['voltage_margin']!r}")
-    for key, options in _CHOICES.items():
-        if key in table and table[key] not in options:
-            raise ConfigError(f"tune.{key}: {table[key]!r} is not one of {', '.join(options)}{suggest(table[key], options)}")
+            _check(f"tune.{key}", f, table[key])
     vl = table.get("voltage_limit", "initial")
     if not (vl == "initial" or (_num(vl) and vl > 0)):
         raise ConfigError(f"tune.voltage_limit: expected a positive number of volts or \"initial\", got {vl!r}")
-    for key in ("seed", "validation_seed"):
-        if key in table:
-            check_seed(table[key], f"tune.{key}")
     for method in METHODS:
         if method in table:
             method_options(method, table[method])
@@ -195,33 +209,12 @@ def method_options(method: str, table: Any) -> dict[str, Any]:
     where = f"tune.{method}"
     if not isinstance(table, Mapping):
         raise ConfigError(f"{where}: expected a table of {method} options, got {table!r}")
-    keys = METHOD_KEYS[method]
+    fields = METHOD_FIELDS[method]
     for key in table:
-        if key not in keys:
-            known = ", ".join(keys) or "none"
-            raise ConfigError(f"{where}.{key}: unknown key (known: {known}){suggest(key, keys)}")
-    out: dict[str, Any] = {}
-    for key, (default, kind, minimum) in keys.items():
-        v = table.get(key, default)
-        if kind == "int":
-            if not isinstance(v, int) or isinstance(v, bool):
-                raise ConfigError(f"{where}.{key}: expected an integer, got {v!r}")
-            if key in table and v < minimum:
-                raise ConfigError(f"{where}.{key}: must be at least {int(minimum)}, got {v!r}")
-        elif kind == "nonneg":
-            if not _num(v):
-                raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
-            if v < 0:
-                raise ConfigError(f"{where}.{key}: must be non-negative, got {v!r}")
-            v = float(v)
-        else:
-            if not _num(v):
-                raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
-            if not 0.0 < v <= 1.0:
-                raise ConfigError(f"{where}.{key}: must lie in (0, 1] (a fraction of the log-bound width), got {v!r}")
-            v = float(v)
-        out[key] = v
-    return out
+        if key not in fields:
+            known = ", ".join(fields) or "none"
+            raise ConfigError(f"{where}.{key}: unknown key (known: {known}){suggest(key, fields)}")
+    return {key: _check(f"{where}.{key}", f, table.get(key, f.default), given=key in table) for key, f in fields.items()}
 
 
 def parse_tune(cfg: Config) -> TuneSpec:
