@@ -177,7 +177,7 @@ BAD_CONFIG = [
     ({"tune.lbfgsb": {"starts": 2.5}}, "tune.lbfgsb.starts: expected an integer, got 2.5"),
     ({"tune.lbfgsb": {"factr": -1.0}}, "tune.lbfgsb.factr: must be non-negative, got -1.0"),
     ({"tune.lbfgsb": {"pgtol": "small"}}, "tune.lbfgsb.pgtol: expected a number, got 'small'"),
-    ({"tune.lbfgsb": {"start": 4}}, "tune.lbfgsb.start: unknown key (known: memory_size, max_linesearch_steps, starts, screen, factr, pgtol); did you mean 'starts'"),
+    ({"tune.lbfgsb": {"start": 4}}, "tune.lbfgsb.start: unknown key (known: memory_size, max_linesearch_steps, starts, screen, factr, pgtol, initial_step); did you mean 'starts'"),
     ({"tune.lbfgsb": {"memory_size": 0}}, "tune.lbfgsb.memory_size: must be at least 1, got 0"),
     ({"tune.mode": "both"}, "tune.mode: 'both' is not one of auto, reverse, forward"),
     ({"tune.cvar_alpha": 1.0}, "tune.cvar_alpha: must lie in [0, 1), got 1.0"),

@@ -527,6 +527,9 @@ class Lbfgsb(Method):
         self.m = int(o["memory_size"])
         self.maxls = int(o["max_linesearch_steps"])
         self.factr, self.pgtol = float(o["factr"]), float(o["pgtol"])
+        # L-BFGS-B's first trial step has unit length along -g; it runs in y = z / h, so that first step
+        # moves h of the box (h = initial_step), not the whole box. Its later steps are quasi-Newton.
+        self.h = float(o["initial_step"])
         self.fixed_starts = None if starts is None else np.atleast_2d(np.asarray(starts, np.float64))
         self.K = int(o["starts"]) if starts is None else len(self.fixed_starts)
         self.screen = int(o["screen"]) if starts is None else 0  # explicit starts: no screening
@@ -542,7 +545,7 @@ class Lbfgsb(Method):
         else:
             X = np.concatenate([z0[None, :], space_filling(n, K - 1, self.seed)]) if not self.screen else np.tile(z0, (K, 1))
         state = {
-            "x": X, "f": np.zeros(K), "g": np.zeros((K, n)),
+            "x": X / self.h, "f": np.zeros(K), "g": np.zeros((K, n)),
             "wa": np.zeros((K, 2 * m * n + 5 * n + 11 * m * m + 8 * m)), "iwa": np.zeros((K, 3 * n), np.int32),
             "task": np.zeros((K, 2), np.int32), "ln_task": np.zeros((K, 2), np.int32), "lsave": np.zeros((K, 4), np.int32),
             "isave": np.zeros((K, 44), np.int32), "dsave": np.zeros((K, 29)),
@@ -561,7 +564,7 @@ class Lbfgsb(Method):
         n = self.box.dim
         row = {k: np.ascontiguousarray(state[k][i]).copy() for k in ("x", "g", "wa", "iwa", "task", "ln_task", "lsave", "isave", "dsave")}
         f = np.array(state["f"][i], np.float64)
-        lo, hi, nbd = np.zeros(n), np.ones(n), np.full(n, 2, np.int32)  # both bounds on every coordinate
+        lo, hi, nbd = np.zeros(n), np.full(n, 1.0 / self.h), np.full(n, 2, np.int32)  # y = z / h in [0, 1 / h]
         _lbfgsb.setulb(self.m, row["x"], lo, hi, nbd, f, row["g"], self.factr, self.pgtol, row["wa"], row["iwa"],
                        row["task"], row["lsave"], row["isave"], row["dsave"], self.maxls, row["ln_task"])
         for k, v in row.items():
@@ -597,9 +600,7 @@ class Lbfgsb(Method):
             j = int(np.argmin(f))
             state["best_z"], state["best_f"] = Z[j].copy(), np.asarray(float(f[j]))
             order = np.argsort(f, kind="stable")[: self.K]
-            state["x"] = Z[order].copy()
-            if len(order) < self.K:  # more starts than screened points: repeat the best
-                state["x"] = Z[np.resize(order, self.K)].copy()
+            state["x"] = Z[np.resize(order, self.K)] / self.h  # more starts than screened points: repeat the best
             state["screened"] = np.asarray(True)
             self._begin(state)
         elif bool(state["evaluated"]):
@@ -608,7 +609,9 @@ class Lbfgsb(Method):
         live = self.active(state)
         if not live.any():
             return state, StepInfo(float(state["best_f"]), math.nan, rollouts, 0, int(state["skipped"]), done=True)
-        f, g = self._vg(state["x"], self.obj.data)
+        Zx = state["x"] * self.h
+        f, g = self._vg(Zx, self.obj.data)
+        g = g * self.h  # d loss / dy
         bad = ~(np.isfinite(f) & np.all(np.isfinite(g), axis=1))
         if bad.any():
             # A non-finite value or gradient (a start that diverged in a way the objective's
@@ -625,7 +628,7 @@ class Lbfgsb(Method):
         cand = np.where(live & ~bad, f, np.inf)
         i = int(np.argmin(cand))
         if cand[i] < float(state["best_f"]):
-            state["best_z"], state["best_f"] = state["x"][i].copy(), np.asarray(float(cand[i]))
+            state["best_z"], state["best_f"] = Zx[i].copy(), np.asarray(float(cand[i]))
         gz = state["g"][i] if live[i] else g[0]
         n = self.K * self.obj.n  # every point in the batch was simulated, live or not
         return state, StepInfo(float(state["best_f"]), float(np.linalg.norm(gz)), rollouts + n, n, int(state["skipped"]))

@@ -31,7 +31,8 @@
     starts = 1                     # >= 1: L-BFGS-B runs in lockstep, their points one batched call
     screen = 0                     # >= 0: forward-only space-filling points screened first (starts from the best)
     factr = 1e4                    # >= 0: stop when the loss falls by < factr x eps (absolute when the loss < 1)
-    pgtol = 1e-10                  # >= 0: stop when the projected gradient in z falls below it
+    pgtol = 1e-10                  # >= 0: stop when the projected gradient in y = z / initial_step falls below it
+    initial_step = 1.0             # in (0, 1]: the first trial step's length, a fraction of the box
     [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
     memory_size = 10               # >= 1: curvature pairs kept
     max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
@@ -101,7 +102,8 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
         "starts": Field("int", 1, "min:1", doc="L-BFGS-B runs in lockstep, their points one batched call"),
         "screen": Field("int", 0, "min:0", doc="forward-only space-filling points screened before the runs start"),
         "factr": number(1e4, "nonneg", "stop when the loss falls by less than factr x machine epsilon (absolute below 1)"),
-        "pgtol": number(1e-10, "nonneg", "stop when the projected gradient in z is below this"),
+        "pgtol": number(1e-10, "nonneg", "stop when the projected gradient (in y = z / initial_step) is below this"),
+        "initial_step": Field("float", 1.0, "frac", doc="length of the first trial step, as a fraction of the box (L-BFGS-B runs in z / initial_step)"),
     },
     "cmaes": {"population": Field("int", 0, "min:2"), "sigma0": Field("float", 0.2, "frac")},
     "random": {"population": Field("int", 0, "min:1")},
