@@ -38,7 +38,7 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     loss, fwd = jax.jit(make_value_and_grad(pb.static, fwd_spec))(theta, *args)
     np.testing.assert_allclose(float(loss), float(loss_fn(theta, *args)[0]), rtol=1e-13)
     for k in theta:
-        np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-8, err_msg=k)  # two exact modes, rounding apart
+        np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-9, err_msg=k)  # two exact modes, rounding apart
 
 
 @pytest.mark.slow
@@ -116,3 +116,31 @@ def test_cli_bad_tune_config_exits_2(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
     assert "tune.iterations: must be a positive integer" in proc.stderr
+
+
+def test_held_out_scenarios_are_in_no_config():
+    """`fatjax-tune evaluate` judges on scenarios that no shipped tune config samples: it varies the payload
+    window, which none does, and its mass and stiffness ranges reach beyond every config's."""
+    import glob
+
+    from tuning.evaluate import HELD_OUT
+
+    for path in sorted(glob.glob("configs/tune_*.toml")):
+        dist = load_config(path)["tune"]["dist"]
+        assert "payload.t_on" not in dist and "payload.t_off" not in dist, path
+        for key in ("payload.mass", "wall.stiffness"):
+            d = dist[key]
+            assert HELD_OUT[key]["high"] > d["high"] or HELD_OUT[key]["low"] < d["low"], (path, key)
+
+
+@pytest.mark.slow
+def test_held_out_ratio_of_the_config_gains_is_one():
+    """The held-out judgement is a ratio against the config's gains: those gains score exactly 1 and a
+    gain change moves it."""
+    from tuning.evaluate import held_out
+
+    cfg = short_tune()
+    same = held_out(cfg, {"Kp": [1200.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
+    assert same["mse_task_ratio"] == 1.0 and same["max_peak_voltage_ratio"] == 1.0
+    other = held_out(cfg, {"Kp": [2400.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
+    assert other["mse_task_ratio"] != 1.0

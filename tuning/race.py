@@ -189,11 +189,12 @@ def goal_lines(race: dict[str, Any]) -> list[str]:
     if "gradient_beats_cmaes_in_third" in g:
         x = g["gradient_beats_cmaes_in_third"]
         t = x["its_time_to_cmaes_final_s"]
-        reach = f"reached CMA-ES's final loss in {t:.1f} s" if t is not None else "never reached CMA-ES's final loss"
+        reach = f"{t:.1f} s" if t is not None else "never"
         lines.append(
-            f"- best gradient method ({x['best_gradient_method']}) ends below CMA-ES's final validation loss "
-            f"({fmt(x['its_final_val_loss'])} vs {fmt(x['cmaes_final_val_loss'])}) and reaches it in ≤ 1/3 of CMA-ES's "
-            f"{x['cmaes_wall_s']:.1f} s ({reach}): **{'met' if x['met'] else 'NOT met'}**."
+            f"- best gradient method ({x['best_gradient_method']}) ends below CMA-ES's final validation loss and reaches it in "
+            f"≤ 1/3 of CMA-ES's time: **{'met' if x['met'] else 'NOT met'}** (final {fmt(x['its_final_val_loss'])} vs CMA-ES "
+            f"{fmt(x['cmaes_final_val_loss'])}: {'below' if x['below_cmaes'] else 'not below'}; reached CMA-ES's final loss: {reach}, "
+            f"against 1/3 of {x['cmaes_wall_s']:.1f} s = {x['cmaes_wall_s'] / 3:.1f} s)."
         )
     else:
         lines.append("- gradient vs CMA-ES: not measured (race cmaes and at least one of " + ", ".join(GRADIENT_METHODS) + ").")
