@@ -382,25 +382,26 @@ def _run(m, th0, rounds):
     return state, infos
 
 
-@pytest.mark.parametrize("inside", [True, False], ids=["minimum-inside", "minimum-outside"])
-def test_lbfgsb_is_scipys_l_bfgs_b_iterate_for_iterate(spec, inside):
+@pytest.mark.parametrize("inside, h", [(True, 1.0), (False, 1.0), (True, 0.25)], ids=["minimum-inside", "minimum-outside", "initial-step-0.25"])
+def test_lbfgsb_is_scipys_l_bfgs_b_iterate_for_iterate(spec, inside, h):
     """Driven one evaluation per step, the method evaluates exactly the points, in the same order, that
-    scipy.optimize.minimize(method="L-BFGS-B") evaluates on the same function in z (bitwise), and ends
+    scipy.optimize.minimize(method="L-BFGS-B") evaluates on the same function in y = z / initial_step (bitwise), and ends
     at the closed-form minimum inside the box or on the bounds the minimum lies beyond."""
     import jax
     import scipy.optimize as so
     from jax.flatten_util import ravel_pytree
 
     obj, box, x_star, th0 = quadratic(spec, inside=inside)
-    m = _lbfgsb(spec, obj, box, factr=1e7, pgtol=1e-5)  # scipy's defaults, so both stop at the same point
+    m = _lbfgsb(spec, obj, box, factr=1e7, pgtol=1e-5, initial_step=h)  # scipy's defaults, so both stop at the same point
     asked = []
+    vg = jax.jit(jax.value_and_grad(lambda t: obj.loss(t, ())))
 
-    def fg(z):
-        asked.append(np.array(z))
-        v, g = jax.value_and_grad(lambda t: obj.loss(t, ()))(box.host_theta(z))
-        return float(v), np.asarray(ravel_pytree(g)[0]) * box.width
+    def fg(y):
+        asked.append(np.array(y))
+        v, g = vg(box.host_theta(y * h))
+        return float(v), np.asarray(ravel_pytree(g)[0]) * box.width * h
 
-    ref = so.minimize(fg, np.clip(box.from_theta(th0), 0, 1), jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * box.dim,
+    ref = so.minimize(fg, np.clip(box.from_theta(th0), 0, 1) / h, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0 / h)] * box.dim,
                       options={"maxcor": 10, "maxls": 20})
     state = m.init(th0)
     mine = []
@@ -413,11 +414,11 @@ def test_lbfgsb_is_scipys_l_bfgs_b_iterate_for_iterate(spec, inside):
     np.testing.assert_array_equal(np.asarray(mine), np.asarray(asked))
     np.testing.assert_array_equal(state["x"][0], ref.x)
     assert int(state["nit"][0]) == ref.nit
-    m2 = _lbfgsb(spec, obj, box)  # factr = pgtol = 0: run to the minimum
+    m2 = _lbfgsb(spec, obj, box, initial_step=h)  # factr = pgtol = 0: run to the minimum
     state, _ = _run(m2, th0, 200)
     x = box.from_theta(m2.point(state)) * box.width + box.lo
     if inside:
-        np.testing.assert_allclose(x, x_star, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(x, x_star, rtol=0, atol=1e-6)  # log-gain units; the run stops on rounding
     else:
         np.testing.assert_allclose(box.from_theta(m2.point(state)), 1.0, atol=1e-12)  # every z* = 1.7 > 1: the upper bounds
 
