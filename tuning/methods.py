@@ -1,4 +1,4 @@
-"""The four tuners behind one interface: `adam`, `lbfgs`, `cmaes`, `random`.
+"""The five tuners behind one interface: `lbfgsb`, `adam`, `lbfgs`, `cmaes`, `random`.
 
 All four minimise the same training objective (tuning.objective: mse_task + penalties,
 the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
@@ -8,6 +8,9 @@ the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
 - lbfgs: optax.lbfgs with its zoom line search on the full training set (a deterministic
   objective). It works in unconstrained coordinates u with log-gain = lo + (hi - lo) sigmoid(u),
   so the line search never evaluates a gain outside the box. Gradients in tune.mode, as adam's.
+- lbfgsb: scipy's L-BFGS-B in z (box-normalised log-gains), driven one value-and-gradient at a
+  time through its reverse-communication routine, so its state is numpy arrays (exact resume);
+  K starts in lockstep, their points one batched call; optional forward-only screening.
 - cmaes: pycma's CMAEvolutionStrategy in box-normalised coordinates z in [0, 1]^d
   (z = (log-gain - lo) / (hi - lo), pycma's BoundTransform keeps candidates inside);
   each generation's candidates x training scenarios are one vmapped call.
@@ -83,7 +86,7 @@ class Objective:
 
 @dataclasses.dataclass
 class StepInfo:
-    loss: float  # training loss: at the iterate before the step (adam, lbfgs), best so far (cmaes, random)
+    loss: float  # training loss: at the iterate before the step (adam, lbfgs), best so far (lbfgsb, cmaes, random)
     grad_norm: float  # of the training loss at that iterate; nan for the gradient-free methods
     rollouts: int  # scenario-rollouts simulated in this iteration (forward, or inside a gradient)
     grad_evals: int  # scenario-gradients in this iteration
