@@ -562,6 +562,9 @@ class Lbfgsb(Method):
 
     def _setulb(self, state: dict[str, Any], i: int) -> None:
         """One call of L-BFGS-B's routine on start i (in place on row copies, written back)."""
+        # scipy's private reverse-communication routine (the one scipy.optimize.minimize calls in a loop);
+        # its signature is scipy's business, so test_lbfgsb_is_scipys_l_bfgs_b_iterate_for_iterate
+        # checks, point for point, that driving it here is minimize(method="L-BFGS-B").
         from scipy.optimize import _lbfgsb
 
         n = self.box.dim
