@@ -360,7 +360,8 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path):
         assert again == pytest.approx(r["final_val_loss"], rel=1e-9, abs=0), name
         assert f"| {name} | " in md
     assert saved["cost"]["grad_cost"] > 0
-    assert set(saved["goals"]) == {"gradient_reaches_cmaes_in_third", "mse_task_0.3_at_peak_voltage_1.1"}
+    assert set(saved["goals"]) == {"gradient_beats_cmaes_in_third", "mse_task_0.3_at_peak_voltage_1.1"}
+    assert ("**met**" in md) or ("**NOT met**" in md)
 
 
 # ----------------------------------------------------------------------------- lbfgsb (scipy's L-BFGS-B, reverse communication)

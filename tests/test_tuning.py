@@ -37,8 +37,11 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.mode": "forward", "simulation.integrator": "euler"}))
     loss, fwd = jax.jit(make_value_and_grad(pb.static, fwd_spec))(theta, *args)
     np.testing.assert_allclose(float(loss), float(loss_fn(theta, *args)[0]), rtol=1e-13)
+    # Two exact modes, rounding apart: 1e-9 relative per entry, with an absolute floor of 1e-12 of the
+    # largest entry for components that cancel to ~1e-6 of it (rounding there is relative to the large terms).
+    scale = max(float(np.max(np.abs(np.asarray(v)))) for v in rev.values())
     for k in theta:
-        np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-9, err_msg=k)  # two exact modes, rounding apart
+        np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-9, atol=1e-12 * scale, err_msg=k)
 
 
 @pytest.mark.slow
