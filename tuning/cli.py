@@ -230,6 +230,7 @@ def _grad_cost_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="tune config")
     p.add_argument("--subset", default="", help="comma-separated gains to time as a second, smaller tuning problem (the crossover)")
     p.add_argument("--out", type=Path, default=None, help="also write grad_cost.md and grad_cost.json here")
+    p.add_argument("--starts", type=_int_arg, default=0, help="also time lbfgsb's batched call at this many starts against one")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
     p.set_defaults(func=run_grad_cost)
     return p
@@ -240,6 +241,8 @@ def run_grad_cost(args: argparse.Namespace) -> int:
 
     out = check_output_dir(args.out, "--out", ("grad_cost.md", "grad_cost.json")) if args.out is not None else None
     cfg, spec = _load(args.config, args.overrides)
+    if args.starts < 0:
+        raise UsageError(f"--starts: must be a non-negative integer, got {args.starts}")
     subset = [g.strip() for g in args.subset.split(",") if g.strip()]
     for g in subset:
         if g not in spec.gains:
@@ -250,6 +253,10 @@ def run_grad_cost(args: argparse.Namespace) -> int:
     pb = setup(cfg)
     rows = [grad_costs(pb)] + ([grad_costs(pb, tuple(subset))] if subset else [])
     text = table(rows)
+    if args.starts > 1:
+        from tuning.sensitivity import multi_start_costs, multi_start_line
+
+        text += "\n" + multi_start_line(multi_start_costs(pb, args.starts)) + "\n"
     print(text)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

@@ -71,3 +71,27 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"| {rv[1] / f[1]:.2f} | {fm[1] / f[1]:.2f} | {rv[0]:.0f}, {fm[0]:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def multi_start_costs(pb: Problem, starts: int, reps: int = 3) -> dict[str, Any]:
+    """lbfgsb's batched value-and-gradient (reverse mode) at 1 and at `starts` points x the training set:
+    (first-call s, median wall s, median CPU s) each, so that K can be chosen by what a batch costs here."""
+    import numpy as np
+
+    from tuning.methods import Box, batched_value_and_grad
+    from tuning.train import objective_of
+
+    obj = objective_of(pb)
+    theta0 = initial_theta(pb.params, pb.spec)
+    box = Box(dict(pb.spec.bounds), theta0)
+    z0 = np.clip(box.from_theta(theta0), 0.0, 1.0)
+    out: dict[str, Any] = {}
+    for k in (1, starts):
+        out[k] = _cpu_timed(batched_value_and_grad(obj, box, "reverse", k), np.tile(z0, (k, 1)), obj.data, reps=reps)
+    return out
+
+
+def multi_start_line(costs: dict[int, Any]) -> str:
+    (k1, one), (k, many) = sorted(costs.items())
+    return (f"lbfgsb batched value-and-gradient: {k1} start {one[1]:.3g} s wall ({one[2]:.3g} s CPU); {k} starts {many[1]:.3g} s wall "
+            f"({many[2]:.3g} s CPU): {many[1] / one[1]:.2f}x the wall time of one start for {k}x the points")
