@@ -1,0 +1,97 @@
+"""`fatjax-tune grad-cost CONFIG`: what a gradient costs in forward and reverse mode, against a forward rollout.
+
+For the config's training set it times (medians of repeats, compilation excluded) one forward
+evaluation of the batch loss, and value-and-gradient in reverse mode and in forward mode, with
+all tuned gains and with the first `--subset` of them, and prints the ratios; from them, where
+forward mode (its cost grows with the tuned scalars, one tangent each) stops being cheaper than
+reverse (about constant) — the crossover that `mode = "auto"` uses (tuning.objective.FORWARD_MAX_SCALARS).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+
+from tuning.objective import initial_theta, make_batch_loss, n_scalars
+from tuning.train import Problem, make_evaluator
+
+
+def _cpu_timed(fn: Any, *args: Any, reps: int = 3) -> tuple[float, float, float]:
+    """(compile + first call wall s, median wall s, median process CPU s) of fn(*args)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    walls, cpus = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn(*args))
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    walls.sort()
+    cpus.sort()
+    return first, walls[len(walls) // 2], cpus[len(cpus) // 2]
+
+
+def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3) -> dict[str, Any]:
+    """Times of forward, reverse value-and-grad and forward value-and-grad on pb's training set,
+    tuning `gains` (default: all of tune.gains; the others stay at the config's values)."""
+    spec = pb.spec if gains is None else dataclasses.replace(pb.spec, gains=tuple(gains))
+    theta = initial_theta(pb.params, spec)
+    loss = make_batch_loss(pb.static, spec)
+    args = (pb.params, pb.train, pb.train_limits)
+    evaluate = make_evaluator(pb.static, pb.spec)
+    full = initial_theta(pb.params, pb.spec)
+    out: dict[str, Any] = {"gains": list(spec.gains), "scalars": n_scalars(theta), "scenarios": pb.spec.train_samples}
+    out["forward"] = _cpu_timed(evaluate, full, *args, reps=reps)
+
+    def rev(th: Any, *a: Any) -> Any:
+        return jax.value_and_grad(lambda t: loss(t, *a)[0])(th)
+
+    def fwd(th: Any, *a: Any) -> Any:
+        g, v = jax.jacfwd(lambda t: (loss(t, *a)[0],) * 2, has_aux=True)(th)
+        return v, g
+
+    out["reverse"] = _cpu_timed(jax.jit(rev), theta, *args, reps=reps)
+    out["jacfwd"] = _cpu_timed(jax.jit(fwd), theta, *args, reps=reps)
+    return out
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| tuned scalars | gains | forward s (CPU s) | reverse v&g s (CPU s) | forward-mode v&g s (CPU s) | reverse / forward | forward-mode / forward | compile s (rev, fwd-mode) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        f, rv, fm = r["forward"], r["reverse"], r["jacfwd"]
+        lines.append(
+            f"| {r['scalars']} | {', '.join(r['gains'])} | {f[1]:.3g} ({f[2]:.3g}) | {rv[1]:.3g} ({rv[2]:.3g}) | {fm[1]:.3g} ({fm[2]:.3g}) "
+            f"| {rv[1] / f[1]:.2f} | {fm[1] / f[1]:.2f} | {rv[0]:.0f}, {fm[0]:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def multi_start_costs(pb: Problem, starts: int, reps: int = 3) -> dict[str, Any]:
+    """lbfgsb's batched value-and-gradient (reverse mode) at 1 and at `starts` points x the training set:
+    (first-call s, median wall s, median CPU s) each, so that K can be chosen by what a batch costs here."""
+    import numpy as np
+
+    from tuning.methods import Box, batched_value_and_grad
+    from tuning.train import objective_of
+
+    obj = objective_of(pb)
+    theta0 = initial_theta(pb.params, pb.spec)
+    box = Box(dict(pb.spec.bounds), theta0)
+    z0 = np.clip(box.from_theta(theta0), 0.0, 1.0)
+    out: dict[str, Any] = {}
+    for k in (1, starts):
+        out[k] = _cpu_timed(batched_value_and_grad(obj, box, "reverse", k), np.tile(z0, (k, 1)), obj.data, reps=reps)
+    return out
+
+
+def multi_start_line(costs: dict[int, Any]) -> str:
+    (k1, one), (k, many) = sorted(costs.items())
+    return (f"lbfgsb batched value-and-gradient: {k1} start {one[1]:.3g} s wall ({one[2]:.3g} s CPU); {k} starts {many[1]:.3g} s wall "
+            f"({many[2]:.3g} s CPU): {many[1] / one[1]:.2f}x the wall time of one start for {k}x the points")
