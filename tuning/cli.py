@@ -112,8 +112,7 @@ def run_tune(args: argparse.Namespace) -> int:
         print(f"wrote best_gains.toml, history.csv, loss_curve.png, report.md, report.json to {out}/ ({report['wall_time_s']:.0f} s)")
     why = all_steps_skipped(result)
     if why:  # the outputs are written (they show it), but the run did nothing: say so in the status
-        sys.stderr.write(f"fatjax-tune: error: {why}
-")
+        sys.stderr.write(f"fatjax-tune: error: {why}\n")
         return 1
     return 0
 
@@ -162,7 +161,7 @@ def run_race_cmd(args: argparse.Namespace) -> int:
 def run_compare(args: argparse.Namespace) -> int:
     from fatjax.util.io import atomic_write_text, check_output_dir
     from fatjax.util.rundir import run_dir
-    from tuning.report import bounds_line, write_outputs
+    from tuning.report import write_outputs
     from tuning.train import train
 
     if len(args.configs) != 2:
