@@ -650,7 +650,7 @@ def test_tune_whose_every_step_was_skipped_exits_non_zero_with_the_reason(tmp_pa
 
     def write(result, out):
         (out / "report.md").write_text("report\n")
-        return {"wall_time_s": 0.0}
+        return {"wall_time_s": 0.0, "on_bounds": []}
 
     monkeypatch.setattr(tuning.report, "write_outputs", write)
     from tuning.cli import main
