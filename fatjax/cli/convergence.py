@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-METRICS = ("mse_task", "mse_current")
+METRICS = ("mse_task", "mse_current", "peak_voltage")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -67,8 +67,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.config}: controller {base['controller']['kind']}; reference: {CONVERGED_GRID}", file=sys.stderr)
     fstatic, ref = metrics(fine)
     jax.clear_caches()
-    print(f"converged run ({fstatic.n_steps} steps): mse_task {ref['mse_task']:.10g}, mse_current {ref['mse_current']:.10g}")
-    print(f"{'grid':<22} {'steps':>7}  {'mse_task error':>14}  {'mse_current error':>17}")
+    print(f"converged run ({fstatic.n_steps} steps): mse_task {ref['mse_task']:.10g}, mse_current {ref['mse_current']:.10g}, "
+          f"peak_voltage {ref['peak_voltage']:.10g}")
+    print(f"{'grid':<22} {'steps':>7}  {'mse_task error':>14}  {'mse_current error':>17}  {'peak_voltage error':>18}")
     for label, cfg in configs:
         if isinstance(cfg, str):
             print(f"{label:<22} {'-':>7}  not run: {cfg}")
@@ -78,5 +79,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"{label:<22} {static.n_steps:>7}  DIVERGED")
             continue
         errs = [abs(m[k] / ref[k] - 1.0) for k in METRICS]
-        print(f"{label:<22} {static.n_steps:>7}  {errs[0]:>14.1e}  {errs[1]:>17.1e}")
+        print(f"{label:<22} {static.n_steps:>7}  {errs[0]:>14.1e}  {errs[1]:>17.1e}  {errs[2]:>18.1e}")
     return 0

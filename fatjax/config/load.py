@@ -44,7 +44,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
                         f"the controller (its dt_max_share), at most {DT_MAX_CAP:g} s"),
         "dt_min": number(1e-6, "positive", "s, graded grid: the first step after t = 0 and after each payload switch"),
         "growth": number(1.05, "positive", "graded grid: ratio of consecutive steps while they grow, 1 < growth <= 2"),
-        "integrator": Field("str", "rk4", choices=("rk4", "euler"), doc="fixed-step method"),
+        "integrator": Field("str", "rk4", choices=("rk4", "etd4", "lawson4", "euler"),
+                            doc="fixed-step method: rk4; etd4 / lawson4 integrate the current loop's decay (R + Kc)/L exactly "
+                                "(exponential RK4, docs/performance.md), so Kc sets no step limit; euler for comparisons"),
         "save_every": Field("int", 1, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "
                             "non-uniform as the steps; a remainder of steps at the end is not recorded)"),
         "divergence_threshold": number(1e6, "positive", "|q|, |q'| or |I| beyond this counts as divergence"),

@@ -137,13 +137,23 @@ def current_loop_modes(cfg: Any, kc: list[float], rate: float = 0.0, z_sq: float
     L e' + (Kc + R) e = -f~, made second order by an f adaptation at `rate` (1/s per unit
     regressor norm) with |Z|^2 = z_sq: s^2 + a s + b, a = (Kc + R)/L, b = rate z_sq / L
     (rate 0: no adaptation, the mode is a). kc: (n,) V/A; cfg: a validated Config.
+
+    An exponential integrator (simulation.integrator etd4 or lawson4) integrates the decay a
+    exactly; what stays explicit is the adaptation's coupling, of magnitude sqrt(b) (the
+    oscillation when a^2 < 4 b, the geometric mean of the two real modes otherwise): that is
+    the mode reported (0 without adaptation). The estimate is conservative for etd4 on this
+    two-state model at every Kc; Lawson's limit sits near 2.785 / sqrt(b) whatever Kc.
     """
     m = cfg["motor"]
+    exponential = cfg["simulation"]["integrator"] in ("etd4", "lawson4")
     out = []
     for i in range(cfg.n_links):
         a = (kc[i] + m["resistance"][i]) / m["inductance"][i]
         b = rate * z_sq / m["inductance"][i]
         disc = a * a - 4 * b
-        lam = (a + math.sqrt(disc)) / 2 if disc > 0 else math.sqrt(b)
+        if exponential:
+            lam = math.sqrt(b)
+        else:
+            lam = (a + math.sqrt(disc)) / 2 if disc > 0 else math.sqrt(b)
         out.append((lam, f"current loop of joint {i + 1}"))
     return out

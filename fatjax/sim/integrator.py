@@ -1,35 +1,174 @@
-"""Fixed-step explicit integrators over a flat state vector.
+"""Fixed-step Runge-Kutta integrators over a flat state vector, from one table of tableaus.
 
 f(y, stage_input) -> (y', aux). `stage_inputs` = (input at t, at t + dt/2, at t + dt),
 precomputed time-only signals; aux is returned from the first stage (at t).
+
+Exponential schemes ("etd4", "lawson4") split off a stiff linear decay y_i' = -rate_i y_i + N_i(y)
+on some entries (the armature currents: rate = (R + Kc)/L) and integrate it exactly; the other
+entries take the classic RK4 coefficients, which both schemes reduce to at rate 0. Every
+formulation of the rollout reads its coefficients from TABLEAUS and `exp_coefficients`, so
+there is one definition of each scheme.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
+import jax.numpy as jnp
 from jax import Array
 
 VectorField = Callable[[Array, Any], tuple[Array, Any]]
 
 
+class Tableau(NamedTuple):
+    """An explicit Runge-Kutta method on the stage grid (t, t + dt/2, t + dt).
+
+    a[s]: stage s's increments as multiples of dt on k_0..k_{s-1}; the step is
+    y + (dt / b_div) * sum_j b[j] k_j; node[s]: stage s's time, 0: t, 1: t + dt/2, 2: t + dt;
+    exponential: None (classic), "lawson" (integrating factor: RK4 on e^(rate t) y) or
+    "krogstad" (exponential time differencing, Krogstad's ETDRK4-B); both reduce to this
+    tableau's (a, b) at rate 0.
+    """
+
+    a: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    b_div: float
+    node: tuple[int, ...]
+    exponential: str | None = None
+
+
+_RK4 = dict(a=((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), b=(1.0, 2.0, 2.0, 1.0), b_div=6.0, node=(0, 1, 1, 2))
+TABLEAUS: dict[str, Tableau] = {
+    "rk4": Tableau(**_RK4),
+    "euler": Tableau(a=((),), b=(1.0,), b_div=1.0, node=(0,)),
+    "etd4": Tableau(**_RK4, exponential="krogstad"),
+    "lawson4": Tableau(**_RK4, exponential="lawson"),
+}
+# Real-axis stability bound |lambda dt| of each method on the modes it integrates explicitly
+# (the exponential schemes are RK4 on everything but the exactly integrated decay).
+STABILITY_LIMIT = {"rk4": 2.785, "euler": 2.0, "etd4": 2.785, "lawson4": 2.785}
+EXPONENTIAL = tuple(k for k, t in TABLEAUS.items() if t.exponential)
+
+_SERIES_TERMS = 18  # |z| < 1: the phi series to z^17 / 20!, below 1e-18
+
+
+def phi(z: Array) -> tuple[Array, Array, Array, Array]:
+    """(e^z, phi_1, phi_2, phi_3) of z (any shape), phi_k(z) = sum_m z^m / (m + k)!.
+
+    Series for |z| < 1 (the closed forms cancel there: phi_3 = (phi_2 - 1/2) / z), closed
+    forms beyond; double where, so values and derivatives are finite at z = 0.
+    """
+    small = jnp.abs(z) < 1.0
+    zs = jnp.where(small, z, 0.0)
+    zb = jnp.where(small, -1.0, z)
+    ser = []
+    for k in (1, 2, 3):
+        acc = jnp.zeros_like(zs) + 1.0 / math.factorial(_SERIES_TERMS - 1 + k)
+        for m in range(_SERIES_TERMS - 2, -1, -1):  # Horner
+            acc = acc * zs + 1.0 / math.factorial(m + k)
+        ser.append(acc)
+    p1 = jnp.expm1(zb) / zb
+    p2 = (p1 - 1.0) / zb
+    p3 = (p2 - 0.5) / zb
+    big = (p1, p2, p3)
+    return (jnp.exp(z), *(jnp.where(small, s, b) for s, b in zip(ser, big, strict=True)))
+
+
+class ExpCoefficients(NamedTuple):
+    """Y_s = e_stage[s] y + dt sum_j a[s][j] N_j;  y+ = e_step y + dt sum_j b[j] N_j (each z's shape;
+    None: a structural zero)."""
+
+    e_stage: tuple[Array, ...]
+    a: tuple[tuple[Array | None, ...], ...]
+    b: tuple[Array, ...]
+    e_step: Array
+
+
+def exp_coefficients(tab: Tableau, z: Array) -> ExpCoefficients:
+    """The coefficients of an exponential scheme at z = -rate dt (any shape)."""
+    c = [0.5 * nd for nd in tab.node]
+    if tab.exponential == "lawson":
+        e1, e2 = jnp.exp(z), jnp.exp(0.5 * z)
+        ex = {0.0: jnp.ones_like(z), 0.5: e2, 1.0: e1}
+        a = tuple(tuple(None if cf == 0.0 else cf * ex[c[s] - c[j]] for j, cf in enumerate(row)) for s, row in enumerate(tab.a))
+        b = tuple((bj / tab.b_div) * ex[1.0 - c[j]] for j, bj in enumerate(tab.b))
+        return ExpCoefficients(tuple(ex[cs] for cs in c), a, b, e1)
+    if tab.exponential == "krogstad":
+        e1, p1, p2, p3 = phi(z)
+        e2, q1, q2, _ = phi(0.5 * z)
+        a = ((), (0.5 * q1,), (0.5 * q1 - q2, q2), (p1 - 2.0 * p2, None, 2.0 * p2))
+        b_mid = 2.0 * p2 - 4.0 * p3
+        b = (p1 - 3.0 * p2 + 4.0 * p3, b_mid, b_mid, 4.0 * p3 - p2)
+        return ExpCoefficients((jnp.ones_like(z), e2, e2, e1), a, b, e1)
+    raise ValueError(f"not an exponential tableau: {tab}")
+
+
+def rk_step(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any,
+            stiff: tuple[slice, Array] | None = None) -> tuple[Array, Any]:
+    """One step of `tab` on y (m,); aux from the first stage.
+
+    stiff = (entries, rate): for an exponential tableau, y[entries]' = -rate y[entries] + N
+    with rate (1/s, the entries' shape) integrated exactly; None or a classic tableau: plain RK.
+    The classic combinations round as the textbook RK4 (y + (dt/6)(k1 + 2 k2 + 2 k3 + k4)).
+    """
+    ks: list[Array] = []
+    ys: list[Array] = []
+    aux = None
+    coef = None
+    if tab.exponential and stiff is not None:
+        sl, rate = stiff
+        coef = exp_coefficients(tab, -rate * dt)
+        y_lin = y[sl]
+    for s, node in enumerate(tab.node):
+        y_s = y
+        for cf, k in zip(tab.a[s], ks, strict=False):
+            if cf != 0.0:
+                y_s = y_s + (cf * dt) * k
+        if coef is not None:
+            lin = coef.e_stage[s] * y_lin
+            for j, cf in enumerate(coef.a[s]):
+                if cf is not None:
+                    lin = lin + dt * cf * (ks[j][sl] + rate * ys[j][sl])
+            y_s = y_s.at[sl].set(lin)
+        k, a = f(y_s, stage_inputs[node])
+        if s == 0:
+            aux = a
+        ks.append(k)
+        ys.append(y_s)
+    acc = None
+    for bj, k in zip(tab.b, ks, strict=True):
+        term = k if bj == 1.0 else bj * k
+        acc = term if acc is None else acc + term
+    y_new = y + (dt / tab.b_div) * acc
+    if coef is not None:
+        lin = coef.e_step * y_lin
+        for j, bj in enumerate(coef.b):
+            lin = lin + dt * bj * (ks[j][sl] + rate * ys[j][sl])
+        y_new = y_new.at[sl].set(lin)
+    return y_new, aux
+
+
 def rk4(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: float) -> tuple[Array, Any]:
     """Classic fourth-order Runge-Kutta step; stable for |lambda dt| < 2.78 on the real axis."""
-    u0, uh, u1 = stage_inputs
-    k1, aux = f(y, u0)
-    k2, _ = f(y + (0.5 * dt) * k1, uh)
-    k3, _ = f(y + (0.5 * dt) * k2, uh)
-    k4, _ = f(y + dt * k3, u1)
-    return y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), aux
+    return rk_step(TABLEAUS["rk4"], f, y, stage_inputs, dt)
 
 
 def euler(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: float) -> tuple[Array, Any]:
     """Forward Euler (first order), for convergence comparisons only."""
-    k1, aux = f(y, stage_inputs[0])
-    return y + dt * k1, aux
+    return rk_step(TABLEAUS["euler"], f, y, stage_inputs, dt)
 
 
-INTEGRATORS: dict[str, Callable[..., tuple[Array, Any]]] = {"rk4": rk4, "euler": euler}
-# Real-axis stability bound |lambda dt| of each method.
-STABILITY_LIMIT = {"rk4": 2.785, "euler": 2.0}
+def integrator(name: str) -> Callable[..., tuple[Array, Any]]:
+    """step(f, y, stage_inputs, dt, stiff=None) of the tableau `name`."""
+    tab = TABLEAUS[name]
+
+    def step(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any, stiff: tuple[slice, Array] | None = None) -> tuple[Array, Any]:
+        return rk_step(tab, f, y, stage_inputs, dt, stiff)
+
+    step.__name__ = name
+    return step
+
+
+INTEGRATORS: dict[str, Callable[..., tuple[Array, Any]]] = {name: integrator(name) for name in TABLEAUS}

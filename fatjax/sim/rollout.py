@@ -29,7 +29,7 @@ from fatjax.physics.basis import fourier_basis
 from fatjax.physics.plant import PlantParams
 from fatjax.physics.trajectory import Desired, TrajectoryParams, desired, task_start
 from fatjax.sim.grid import TimeGrid
-from fatjax.sim.integrator import INTEGRATORS
+from fatjax.sim.integrator import INTEGRATORS, TABLEAUS, exp_coefficients
 from fatjax.sim.metrics import (
     INTEGRALS,
     Metrics,
@@ -243,6 +243,15 @@ def closed_loop(params: Params, static: Static) -> tuple[Array, Callable[[Array,
     return y0, field, unravel
 
 
+def current_decay(params: Params) -> Array:
+    """(R + Kc) / L, (n,) 1/s: the decay rate of the armature currents under the controller's
+    current loop (every registered controller's voltage carries -Kc I; a controller without a
+    Kc gain leaves the motor's own R / L). The exponential schemes integrate it exactly."""
+    m = params.plant.motor
+    kc = getattr(params.controller.gains, "Kc", 0.0)
+    return (m.resistance + kc) / m.inductance
+
+
 def _rollout_reference(params: Params, static: Static) -> RolloutResult:
     """The straightforward rollout: one flat state (plant, controller, integrals) through the
     generic integrator and the controller's step. Kept as the reference of the fast path
@@ -253,6 +262,8 @@ def _rollout_reference(params: Params, static: Static) -> RolloutResult:
     grid, n_steps, n = static.grid, static.n_steps, static.n_links
     pp = params.plant
     dtype = pp.arm.link_lengths.dtype
+    # The armature currents (entries 2n..3n of the flat state) for an exponential scheme.
+    stiff = (slice(2 * n, 3 * n), current_decay(params)) if TABLEAUS[static.integrator].exponential else None
 
     # Time-only signals at every stage time (t_k, t_k + h_k/2, t_k + h_k), computed once
     # and fed to the scan as inputs.
@@ -281,7 +292,7 @@ def _rollout_reference(params: Params, static: Static) -> RolloutResult:
         # Double where: once diverged, step from the (finite) initial state so that
         # neither values nor gradients of the discarded branch can be NaN.
         y_in = jnp.where(diverged, y0, y)
-        y_new, aux = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), h)
+        y_new, aux = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), h, stiff)
         plant_part = y_new[:n_plant]
         bad = ~jnp.all(jnp.isfinite(y_new)) | (jnp.max(jnp.abs(plant_part)) > static.divergence_threshold)
         y_next = jnp.where(diverged | bad, y, y_new)
@@ -303,26 +314,6 @@ def _rollout_reference(params: Params, static: Static) -> RolloutResult:
     integrals = unravel(y_end)[2]
     return RolloutResult(finalize(integrals, peaks, static.duration, n), traj, y_end)
 
-
-
-class _Tableau(NamedTuple):
-    """An explicit Runge-Kutta method on the stage grid of the scan inputs.
-
-    a[s]: stage s's increments as multiples of dt on k_0..k_{s-1}; the step is
-    y + (dt / b_div) * sum_j b[j] k_j (written so that rk4 rounds like fatjax.sim.integrator.rk4);
-    node[s]: stage s's time, 0: t, 1: t + dt/2, 2: t + dt.
-    """
-
-    a: tuple[tuple[float, ...], ...]
-    b: tuple[float, ...]
-    b_div: float
-    node: tuple[int, ...]
-
-
-_TABLEAUS = {
-    "rk4": _Tableau(a=((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), b=(1.0, 2.0, 2.0, 1.0), b_div=6.0, node=(0, 1, 1, 2)),
-    "euler": _Tableau(a=((),), b=(1.0,), b_div=1.0, node=(0,)),
-}
 
 
 def _linear_form(static: Static) -> LinearForm:
@@ -413,7 +404,7 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
     Divergence: as in the reference, except that non-finite weights are detected through
     proj (a non-finite Wt_new makes Wt_new Z non-finite; the converse needs |Wt Z| > 1e308).
     """
-    tab = _TABLEAUS[static.integrator]
+    tab = TABLEAUS[static.integrator]
     form = _linear_form(static)
     grid, n_steps, n = static.grid, static.n_steps, static.n_links
     pp, cp = params.plant, params.controller
@@ -448,6 +439,8 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
     # a few kernels per stage (fatjax.util.lanes). Other n: plain arrays (same code).
     lanes = n == 2
     decay = Lanes(_scalars(form.decay(cp)))  # (R,) 1/s
+    rate_i = current_decay(params)  # (n,) 1/s
+    rate_l = _scalars(rate_i)
 
     def tree_of(scalars: list[Array]) -> Any:
         out, i = [], 0
@@ -496,6 +489,13 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
         wt_in = tuple(jnp.where(diverged, w0, w) for w0, w in zip(wt0, wt, strict=True))
         proj_in = jnp.where(diverged, 0.0, proj)
         decay_v = as_array(decay)
+        # The currents' exactly integrated decay (exponential schemes): scalars 2n..3n of the small state.
+        cur = range(2 * n, 3 * n)
+        ec = None
+        if tab.exponential:
+            ec = exp_coefficients(tab, -rate_i * dt)
+            y_cur = [_scalars(low_in)[i] for i in cur]
+        cur_n: list[list[Array]] = []  # per stage: N_i = I_i' + rate_i I_i, the non-stiff remainder
 
         # Between stages everything travels as vectors of at most 8 (the small state in
         # chunks, alpha / C / est / drive as (R,) arrays): XLA:CPU then keeps each stage's
@@ -517,7 +517,17 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
             est = proj_in[:, node] if alpha is None else alpha * proj_in[:, node]
             for x, cx in c_s.items():
                 est = est + cx * gram[x, node]
-            kl, drive, ex, stage_aux = field(_scalars(low_s), Lanes(_scalars(est)), refs[node], on, s == 0)
+            low_sc = _scalars(low_s)
+            if ec is not None:
+                for i, idx in enumerate(cur):
+                    v = ec.e_stage[s][i] * y_cur[i]
+                    for j, cf in enumerate(ec.a[s]):
+                        if cf is not None:
+                            v = v + dt * cf[i] * cur_n[j][i]
+                    low_sc[idx] = v
+            kl, drive, ex, stage_aux = field(low_sc, Lanes(_scalars(est)), refs[node], on, s == 0)
+            if ec is not None:
+                cur_n.append([kl[idx] + rate_l[i] * low_sc[idx] for i, idx in enumerate(cur)])
             if s == 0:
                 aux, extras = stage_aux, stack8(ex)
             k_low.append(rechunk(kl))
@@ -533,6 +543,14 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
             term = kl if b == 1.0 else tuple(b * v for v in kl)
             acc = term if acc is None else tuple(u + v for u, v in zip(acc, term, strict=True))
         low_new = tuple(a + h * v for a, v in zip(low_in, acc, strict=True))
+        if ec is not None:
+            low_sc = _scalars(low_new)
+            for i, idx in enumerate(cur):
+                v = ec.e_step[i] * y_cur[i]
+                for j, bj in enumerate(ec.b):
+                    v = v + dt * bj[i] * cur_n[j][i]
+                low_sc[idx] = v
+            low_new = _chunks(low_sc)
         alpha_new = 1.0 + h * _combine(list(zip(tab.b, k_alpha, strict=True)))
         c_new = {}
         for x in range(3):
@@ -608,7 +626,7 @@ _rollout_fast_primal.defjvp(_rollout_fast_jvp, symbolic_zeros=True)
 def _rollout(params: Params, static: Static) -> RolloutResult:
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
-    if static.integrator in _TABLEAUS and controller_spec(static.controller).linear_form is not None:
+    if static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
         return _rollout_fast_primal(params, static)
     return _rollout_reference(params, static)
 
