@@ -98,3 +98,18 @@ def test_steal_fraction():
     end = [200, 0, 100, 1500, 0, 0, 0, 150, 0, 0]  # +100 user, +50 system, +700 idle, +100 steal
     assert abs(steal_fraction(start, end) - 100 / 950) < 1e-12
     assert steal_fraction(None, end) is None and steal_fraction(start, start) is None
+
+
+def test_batch_per_scenario_step_and_tuning_grid_targets():
+    res = _fake(batch_ours=0.0004)  # 0.4 ms a rollout of 1000 steps: 0.4 us a scenario-step
+    r = res["ratios"]
+    assert abs(r["batch_us_per_scenario_step"] - 0.4) < 1e-9 and r["met"]["batch_us_per_scenario_step"]
+    assert not _fake(batch_ours=0.0006)["ratios"]["met"]["batch_us_per_scenario_step"]
+    assert r["met"]["tuning_grid"] is None  # not measured: not claimed
+    row = {"config": "t.toml", "controller": "proposed", "gains": "paper gains", "steps": 10, "integrator": "etd4",
+           "errors": {"mse_task": 2e-5, "mse_current": 3e-2, "peak_voltage": 0.0}}
+    res["tuning_grid"] = [row, {**row, "gains": "Kc = 1000", "errors": {**row["errors"], "mse_task": 2e-4}}]
+    res["ratios"] = ratios(res)
+    assert res["ratios"]["tuning_grid_worst"] == 2e-4 and not res["ratios"]["met"]["tuning_grid"]
+    text = report(res)
+    assert "per scenario-step" in text and "tuning configs' grid" in text and "NOT met" in text

@@ -216,6 +216,16 @@ def _scan_steps(step: Callable, sample: Callable, carry0: Any, xs: Any, n_steps:
     return carry, traj
 
 
+def _sample(pp: PlantParams, r0: Reference, aux: tuple, on: Array) -> Sample:
+    """The recorded instant of a step start from the first stage's aux = (plant state, measurement,
+    control output, h'') and the step's payload flag (both formulations record through this)."""
+    x, meas, out, hdd = aux
+    return Sample(
+        r0.t, x.q, x.qd, x.current, meas.h, meas.hd, meas.force, r0.desired.pos, out.target, out.reference,
+        out.current_ref, out.voltage, out.xi_hat, plant_mod.lumped_uncertainty(pp, x, hdd), out.f_hat, on & (pp.payload.mass > 0),
+    )
+
+
 def closed_loop(params: Params, static: Static) -> tuple[Array, Callable[[Array, Reference, Array], tuple[Array, tuple]], Callable]:
     """The closed-loop vector field on one flat state y = (plant, controller, integrals).
 
@@ -301,12 +311,7 @@ def _rollout_reference(params: Params, static: Static) -> RolloutResult:
         return (y_next, peaks), (aux, on)
 
     def sample(xs: tuple, aux: tuple, on: Array) -> Sample:
-        x, meas, out, hdd = aux
-        r0 = unpack(xs[0][0])
-        return Sample(
-            r0.t, x.q, x.qd, x.current, meas.h, meas.hd, meas.force, r0.desired.pos, out.target, out.reference,
-            out.current_ref, out.voltage, out.xi_hat, plant_mod.lumped_uncertainty(pp, x, hdd), out.f_hat, on & (pp.payload.mass > 0),
-        )
+        return _sample(pp, unpack(xs[0][0]), aux, on)
 
     xs_all = (stages, t_k, h_k)
     carry0 = (y0, initial_peaks(dtype))
@@ -400,6 +405,10 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
       the weights are carried in row blocks of at most 64 numbers, and the small state in
       vectors of at most 8, and no per-step input array is scanned over;
     - a concatenate of more than 8 operands is not fused, so vectors are built in 8s.
+
+    An exponential tableau (etd4, lawson4) replaces the currents' (scalars 2n..3n of the small
+    state) stage and step combinations by its exact-decay ones (fatjax.sim.integrator.exp_coefficients),
+    as the reference formulation does on the flat state; the weights keep the classic coefficients.
 
     Divergence: as in the reference, except that non-finite weights are detected through
     proj (a non-finite Wt_new makes Wt_new Z non-finite; the converse needs |Wt Z| > 1e308).
@@ -579,11 +588,7 @@ def _rollout_fast(params: Params, static: Static) -> RolloutResult:
         return (k + 1, low_next, wt_next, proj_next, peaks), (as_arrays(aux), on, refs[0])
 
     def sample(_: None, aux: tuple, on: Array, r0: Reference) -> Sample:
-        x, meas, out, hdd = aux
-        return Sample(
-            r0.t, x.q, x.qd, x.current, meas.h, meas.hd, meas.force, r0.desired.pos, out.target, out.reference,
-            out.current_ref, out.voltage, out.xi_hat, plant_mod.lumped_uncertainty(pp, x, hdd), out.f_hat, on & (pp.payload.mass > 0),
-        )
+        return _sample(pp, r0, aux, on)
 
     carry0 = (jnp.asarray(0), low0, wt0, proj0, initial_peaks(dtype))
     (_, low_end, wt_end, _, peaks), traj = _scan_steps(step, sample, carry0, None, n_steps, static.save_every)

@@ -47,7 +47,12 @@ TARGETS = {
     "tune_job_s": 20.0,  # the shipped tuning job, wall incl. compilation
     "tune_grad_compile_s": 10.0,  # its gradient's compilation
     "accuracy": 1e-4,  # relative error of mse_task and mse_current at the defaults
+    "batch_us_per_scenario_step": 0.5,  # B = 1024: wall time per scenario and step, microseconds
 }
+# The tuning configs (graded grid, etd4), checked at their defaults and at a large current gain;
+# their objective reads mse_task and the peak voltage, so those are the metrics judged.
+TUNE_CONFIGS = ("tune_proposed.toml", "tune_standard.toml", "tune_nominal.toml")
+TUNE_KC = 1000.0
 CASE = "circle_payload.toml"
 METRICS = ("mse_task", "mse_current")
 # Every shipped 2-link scenario under every registered controller; the 3-link circle under its
@@ -188,6 +193,27 @@ def shipped_accuracy() -> list[dict[str, Any]]:
     return rows
 
 
+def tuning_accuracy() -> list[dict[str, Any]]:
+    """Each tuning config at its defaults and at Kc = TUNE_KC against its own fine-grid run
+    (mse_task, mse_current, peak_voltage)."""
+    from fatjax.config.load import build
+    from fatjax.sim.rollout import rollout
+
+    def of(m: Any) -> dict[str, float]:
+        return {k: float(getattr(m, k)) for k in ("mse_task", "mse_current", "peak_voltage")}
+
+    rows = []
+    for name in TUNE_CONFIGS:
+        kind = _load(name)["controller"]["kind"]
+        for over, label in (({}, "paper gains"), ({f"{kind}.Kc": [TUNE_KC] * 2}, f"Kc = {TUNE_KC:g}")):
+            params, static = build(_load(name, over), save_every=0)
+            default = of(rollout(params, static).metrics)
+            fine = of(rollout(*build(_load(name, {**over, **CONVERGED_GRID}), save_every=0)).metrics)
+            rows.append({"config": name, "controller": kind, "gains": label, "steps": static.n_steps,
+                         "integrator": static.integrator, "errors": rel_errors(default, fine)})
+    return rows
+
+
 def fatjax_points(ref: dict[str, float], repeats: int) -> list[dict[str, Any]]:
     """One rollout (save_every 0) of fatjax on its default grid and on other grids."""
     from fatjax.sim.rollout import rollout, rollout_reference
@@ -200,6 +226,9 @@ def fatjax_points(ref: dict[str, float], repeats: int) -> list[dict[str, Any]]:
         ("fatjax uniform dt 1e-4", {"simulation.dt": 1e-4}),
         ("fatjax uniform dt 2e-4", {"simulation.dt": 2e-4}),
         ("fatjax uniform dt 5e-4", {"simulation.dt": 5e-4}),
+        # The exponential schemes on the default grid (docs/performance.md: why rk4 stays the default).
+        ("fatjax etd4 graded", {"simulation.integrator": "etd4"}),
+        ("fatjax lawson4 graded", {"simulation.integrator": "lawson4"}),
     ]
     rows = []
     for label, over in settings:
@@ -378,6 +407,8 @@ def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | Non
     if not quick:
         say("accuracy of every shipped config at its defaults ...")
         res["shipped"] = shipped_accuracy()
+    say("accuracy of the tuning configs' grid ...")
+    res["tuning_grid"] = tuning_accuracy()
     say("fatjax on several grids ...")
     points = fatjax_points(ref, r)
     say("diffrax Tsit5 ...")
@@ -430,6 +461,11 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
     b = res["batch"]
     out["batch_vs_diffrax"] = b["diffrax_best"]["per_rollout_s"] / b["fatjax"]["per_rollout_s"]
     out["batch_vs_diffrax_cpu"] = b["diffrax_best"]["per_rollout_cpu_s"] / b["fatjax"]["per_rollout_cpu_s"]
+    out["batch_us_per_scenario_step"] = 1e6 * b["fatjax"]["per_rollout_s"] / ours["steps"]
+    out["batch_scenario_steps_per_s"] = ours["steps"] / b["fatjax"]["per_rollout_s"]
+    tg = res.get("tuning_grid") or []
+    out["tuning_grid_worst"] = max((max(r["errors"]["mse_task"], r["errors"]["peak_voltage"]) for r in tg), default=None)
+    out["tuning_grid_worst_current"] = max((r["errors"]["mse_current"] for r in tg), default=None)
     g = res["gradient"]
     out["grad_vs_diffrax"] = g["diffrax_grad"]["wall_s"] / g["fatjax_grad"]["wall_s"]
     out["grad_vs_diffrax_cpu"] = g["diffrax_grad"]["cpu_s"] / g["fatjax_grad"]["cpu_s"]
@@ -445,6 +481,9 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
         "single_vs_diffrax": equal and out["single_vs_diffrax"] >= TARGETS["single_vs_diffrax"],
         "single_vs_scipy": equal and out["single_vs_scipy"] >= TARGETS["single_vs_scipy"],
         "batch_vs_diffrax": equal and out["batch_vs_diffrax"] >= TARGETS["batch_vs_diffrax"],
+        "batch_us_per_scenario_step": out["batch_us_per_scenario_step"] <= TARGETS["batch_us_per_scenario_step"],
+        "tuning_grid": None if out["tuning_grid_worst"] is None else out["tuning_grid_worst"] <= TARGETS["accuracy"],
+        "tuning_grid_current": None if out["tuning_grid_worst_current"] is None else out["tuning_grid_worst_current"] <= TARGETS["accuracy"],
         "grad_vs_diffrax": out["grad_vs_diffrax"] >= TARGETS["grad_vs_diffrax"],
         "grad_over_forward": out["grad_over_forward"] <= TARGETS["grad_over_forward"],
         "tune_job_s": None if out["tune_job_s"] is None else out["tune_job_s"] <= TARGETS["tune_job_s"],
@@ -491,6 +530,14 @@ def report(res: dict[str, Any]) -> str:
             ok = max(e.values()) <= TARGETS["accuracy"]
             lines.append(f"  {row['config']:<20} {row['controller']:<9} {row['steps']:>6} steps  mse_task {e['mse_task']:.1e}  "
                          f"mse_current {e['mse_current']:.1e}  {_mark(ok)}")
+    if res.get("tuning_grid"):
+        lines += ["", "the tuning configs' grid (graded, etd4, no dt set), against their own fine-grid run; "
+                  "the objective's metrics (mse_task, peak voltage) judged, target 1e-4"]
+        for row in res["tuning_grid"]:
+            e = row["errors"]
+            ok = max(e["mse_task"], e["peak_voltage"]) <= TARGETS["accuracy"]
+            lines.append(f"  {row['config']:<19} {row['gains']:<12} {row['integrator']:<5} {row['steps']:>6} steps  mse_task {e['mse_task']:.1e}  "
+                         f"peak_voltage {e['peak_voltage']:.1e}  {_mark(ok)}   (mse_current {e['mse_current']:.1e})")
     lines += ["", "work-precision: one rollout (relative errors of mse_task and mse_current)"]
     for p in res["points"]:
         n = f"{p['steps']:>6} steps" if "steps" in p else f"{p['nfev']:>6} f-evals"
@@ -525,11 +572,16 @@ def report(res: dict[str, Any]) -> str:
               f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  (cpu {rt['single_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['single_vs_diffrax'])}",
               f"  one rollout vs scipy RK45      {rt['single_vs_scipy']:9.1f}x  (cpu {rt['single_vs_scipy_cpu']:.1f}x)  target >= 500x: {_mark(met['single_vs_scipy'])}",
               f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
+              f"  batch, per scenario-step       {rt['batch_us_per_scenario_step']:9.2f} us ({rt['batch_scenario_steps_per_s']:.3g} scenario-steps/s, "
+              f"B = {b['fatjax']['batch']})  target <= 0.5 us: {_mark(met['batch_us_per_scenario_step'])}",
               f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}",
               f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"]
     if rt.get("fast_over_straightforward") is not None:
         lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  (cpu {rt['fast_over_straightforward_cpu']:.2f}x)  "
                      "kept while >= 2x (it must pay for itself)")
+    if met.get("tuning_grid") is not None:
+        lines.append(f"  tuning configs' grid, objective {rt['tuning_grid_worst']:8.1e}    target <= 1e-4: {_mark(met['tuning_grid'])}"
+                     f"   (mse_current {rt['tuning_grid_worst_current']:.1e}: {_mark(met['tuning_grid_current'])})")
     if rt["tune_job_s"] is not None:
         lines.append(f"  tuning job, cold              {rt['tune_job_s']:9.1f} s   (warm {rt['tune_job_warm_s']:.1f} s)  target <= 20 s: {_mark(met['tune_job_s'])}")
     if rt["tune_grad_compile_s"] is not None:
