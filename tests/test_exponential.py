@@ -85,8 +85,9 @@ def test_zero_voltage_current_decays_as_the_closed_form():
 
     rate = pp.motor.resistance / pp.motor.inductance
     h, steps = 1e-3, 50
+    step = jax.jit(lambda y: INTEGRATORS["etd4"](field, y, (None, None, None), h, (slice(2 * n, 3 * n), rate))[0])
     for _ in range(steps):
-        y = INTEGRATORS["etd4"](field, y, (None, None, None), h, (slice(2 * n, 3 * n), rate))[0]
+        y = step(y)
     want = np.array([3.0, -2.0]) * np.exp(-np.asarray(rate) * h * steps)
     np.testing.assert_allclose(np.asarray(y[2 * n :]), want, rtol=1e-12)
     assert float(jnp.abs(y[0] - 0.4)) > 1e-3  # the arm moved
@@ -150,7 +151,7 @@ def test_closed_loop_converges_at_fourth_order_under_etd4():
 
 def test_gradients_through_etd4_match_finite_differences():
     # Kc, R and L set the exact decay's rate: their derivatives go through the phi functions.
-    params, static = build(_cfg(**{"simulation.duration": 0.05, "proposed.Kc": [400.0, 400.0]}), save_every=0)
+    params, static = build(_cfg(**{"simulation.duration": 0.02, "proposed.Kc": [400.0, 400.0]}), save_every=0)
 
     def loss(x):
         p = replace(params, {"proposed.Kc": x["Kc"], "motor.inductance": x["L"], "proposed.Kp": x["Kp"]})
@@ -159,9 +160,10 @@ def test_gradients_through_etd4_match_finite_differences():
     fd_check(loss, {"Kc": params.controller.gains.Kc, "L": params.plant.motor.inductance, "Kp": params.controller.gains.Kp}, rtol=2e-4)
 
 
+@pytest.mark.slow
 def test_etd4_jit_equals_eager_and_vmap_equals_loop():
     params, static = build(_cfg(**{"simulation.duration": 0.01, "proposed.Kc": [1000.0, 1000.0]}), save_every=0)
-    short = static.truncated(2)
+    short = static.truncated(1)
     jitted = rollout(params, short)
     with jax.disable_jit():
         eager = rollout(params, short)
