@@ -234,7 +234,8 @@ def fatjax_points(ref: dict[str, float], repeats: int) -> list[dict[str, Any]]:
     for label, over in settings:
         params, static = _problem(over)
         t = timed(lambda p=params, s=static: rollout(p, s).metrics, repeats)
-        rows.append({"method": label, "family": "fatjax graded" if "graded" in label else "fatjax uniform", "steps": static.n_steps,
+        family = next((f"fatjax {k}" for k in ("etd4", "lawson4") if k in label), "fatjax graded" if "graded" in label else "fatjax uniform")
+        rows.append({"method": label, "family": family, "steps": static.n_steps,
                      "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "errors": rel_errors(_metrics_of(t["value"]), ref)})
     # The second formulation must pay for itself: the straightforward one on the default grid.
     params, static = _problem()
@@ -407,8 +408,8 @@ def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | Non
     if not quick:
         say("accuracy of every shipped config at its defaults ...")
         res["shipped"] = shipped_accuracy()
-    say("accuracy of the tuning configs' grid ...")
-    res["tuning_grid"] = tuning_accuracy()
+        say("accuracy of the tuning configs' grid ...")
+        res["tuning_grid"] = tuning_accuracy()
     say("fatjax on several grids ...")
     points = fatjax_points(ref, r)
     say("diffrax Tsit5 ...")
