@@ -17,9 +17,10 @@ from fatjax.sim.rollout import rollout, rollout_reference
 def _scalar_run(name, a, forcing, h, n, y0=1.0):
     """y' = -a y + forcing(t), the decay a integrated exactly; time rides as a second entry."""
     f = lambda y, _: (jnp.stack([-a * y[0] + forcing(y[1]), jnp.ones_like(y[1])]), None)  # noqa: E731
+    step = jax.jit(lambda y: INTEGRATORS[name](f, y, (None, None, None), h, (slice(0, 1), jnp.array([a])))[0])
     y = jnp.array([y0, 0.0])
     for _ in range(n):
-        y = INTEGRATORS[name](f, y, (None, None, None), h, (slice(0, 1), jnp.array([a])))[0]
+        y = step(y)
     return float(y[0])
 
 
