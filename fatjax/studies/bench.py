@@ -132,7 +132,7 @@ def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any
 
 
 def _configs_dir() -> Path:
-    return Path(__file__).resolve().parent.parent / "configs"
+    return Path(__file__).resolve().parents[2] / "configs"  # fatjax/studies/bench.py -> the repository root
 
 
 def _load(name: str, over: dict[str, Any] | None = None):
