@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-METRICS = ("mse_task", "mse_current")
+METRICS = ("mse_task", "mse_current", "peak_voltage")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -73,8 +73,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.config}: controller {base['controller']['kind']}; reference: {CONVERGED_GRID}", file=sys.stderr)
     fstatic, ref = metrics(fine)
     jax.clear_caches()
-    print(f"converged run ({fstatic.n_steps} steps): mse_task {ref['mse_task']:.10g}, mse_current {ref['mse_current']:.10g}")
-    print(f"{'grid':<22} {'steps':>7}  {'mse_task error':>14}  {'mse_current error':>17}")
+    print(f"converged run ({fstatic.n_steps} steps): mse_task {ref['mse_task']:.10g}, mse_current {ref['mse_current']:.10g}, "
+          f"peak_voltage {ref['peak_voltage']:.10g}")
+    print(f"{'grid':<22} {'steps':>7}  {'mse_task error':>14}  {'mse_current error':>17}  {'peak_voltage error':>18}")
     for label, cfg in configs:
         if isinstance(cfg, str):
             print(f"{label:<22} {'-':>7}  not run: {cfg}")
@@ -86,5 +87,5 @@ def run(args: argparse.Namespace) -> int:
         # A zero reference (no current error, a trajectory the plant follows exactly): the absolute error instead.
         errs = [abs(m[k] / ref[k] - 1.0) if ref[k] != 0 else abs(m[k]) for k in METRICS]
         note = "  (absolute: the reference is 0)" if any(ref[k] == 0 for k in METRICS) else ""
-        print(f"{label:<22} {static.n_steps:>7}  {errs[0]:>14.1e}  {errs[1]:>17.1e}{note}")
+        print(f"{label:<22} {static.n_steps:>7}  {errs[0]:>14.1e}  {errs[1]:>17.1e}  {errs[2]:>18.1e}{note}")
     return 0
