@@ -198,7 +198,7 @@ def test_bad_method_config(over, message):
 
 BAD_CLI = [
     (["race", "C", "--methods", "adam,cma"], "--methods: unknown method 'cma'"),
-    (["race", "C", "--methods", "adam,adam"], "--methods: 'adam,adam' names a method twice"),
+    (["race", "C", "--methods", "adam,adam"], "--methods: names 'adam' twice"),
     (["race", "C", "--methods", ""], "--methods: expected a comma-separated list"),
     (["race", "C", "--budget-s", "0"], "--budget-s: must be a positive number, got 0.0"),
     (["race", "C", "--budget-s", "nan"], "--budget-s: must be a positive number"),

@@ -118,17 +118,13 @@ def run_tune(args: argparse.Namespace) -> int:
 
 
 def parse_methods(text: str) -> list[str]:
-    from fatjax.util.schema import suggest
+    from fatjax.util.schema import check_names, suggest
 
     names = [m.strip() for m in text.split(",")]
     if not text.strip() or any(not m for m in names):
         raise UsageError(f"--methods: expected a comma-separated list of {', '.join(METHODS)}, got {text!r}")
-    for m in names:
-        if m not in METHODS:
-            raise UsageError(f"--methods: unknown method {m!r} (known: {', '.join(METHODS)}){suggest(m, METHODS)}")
-    if len(set(names)) != len(names):
-        raise UsageError(f"--methods: {text!r} names a method twice")
-    return names
+    return check_names("--methods", names, METHODS, what="method", error=UsageError,
+                       explain=lambda m, known: f"unknown method {m!r} (known: {', '.join(known)}){suggest(m, known)}")
 
 
 def run_race_cmd(args: argparse.Namespace) -> int:

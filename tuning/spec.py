@@ -57,7 +57,7 @@ from typing import Any
 
 from fatjax.config.load import Config
 from fatjax.controllers import registry
-from fatjax.util.schema import ConfigError, Field, check_value, is_number, number, suggest
+from fatjax.util.schema import ConfigError, Field, check_names, check_value, is_number, number, suggest
 
 METHODS = ("adam", "lbfgs", "lbfgsb", "cmaes", "random")
 
@@ -230,13 +230,8 @@ def parse_tune(cfg: Config) -> TuneSpec:
     spec = registry.get(kind)
     allowed = spec.tunable
     gains = t["gains"] if t["gains"] is not None else list(spec.default_tuned)
-    if not isinstance(gains, list) or not gains or not all(isinstance(g, str) for g in gains):
-        raise ConfigError(f"tune.gains: expected a non-empty array of gain names, got {gains!r}")
-    for g in gains:
-        if g not in allowed:
-            raise ConfigError(f"tune.gains: {g!r} is not a tunable gain of the {kind} controller ({', '.join(allowed)}){suggest(g, allowed)}")
-    if len(set(gains)) != len(gains):
-        raise ConfigError(f"tune.gains: duplicate names in {gains!r}")
+    gains = check_names("tune.gains", gains, allowed, what="gain name", explain=lambda g, known: (
+        f"{g!r} is not a tunable gain of the {kind} controller ({', '.join(known)}){suggest(g, known)}"))
     bounds_raw = t["bounds"]
     if not isinstance(bounds_raw, Mapping):
         raise ConfigError(f"tune.bounds: expected a table of [low, high] pairs, got {bounds_raw!r}")
