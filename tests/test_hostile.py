@@ -683,7 +683,7 @@ def test_convergence_with_a_zero_reference_reports_absolute_errors(monkeypatch, 
     import fatjax.sim.rollout
 
     def fake(params, static):
-        return types.SimpleNamespace(metrics=types.SimpleNamespace(mse_task=1e-3 * (1 + 1e-4 * static.n_steps % 3), mse_current=0.0, diverged=False))
+        return types.SimpleNamespace(metrics=types.SimpleNamespace(mse_task=1e-3 * (1 + 1e-4 * static.n_steps % 3), mse_current=0.0, peak_voltage=100.0, diverged=False))
 
     monkeypatch.setattr(fatjax.sim.rollout, "rollout", fake)
     from fatjax.cli.main import main
