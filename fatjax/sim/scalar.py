@@ -1,0 +1,74 @@
+"""Helpers for the fast formulation's scalar code (fatjax.sim.fast), each shaped by how XLA:CPU
+compiles a loop body: vectors of at most 8 (a concatenate of more operands is not fused), 0-d
+entries, an optimization barrier between the law and the plant, a flag computed once."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from fatjax.util.lanes import Lanes
+
+
+def combine(terms: list[tuple[float, Array]]) -> Array | None:
+    """sum of coef * x over the terms with coef != 0, left to right; None if there are none."""
+    acc = None
+    for coef, x in terms:
+        if coef == 0.0 or x is None:
+            continue
+        term = x if coef == 1.0 else coef * x
+        acc = term if acc is None else acc + term
+    return acc
+
+
+def chunks(entries: list[Array], size: int = 8) -> tuple[Array, ...]:
+    """0-d arrays stacked into vectors of at most `size` (XLA:CPU leaves a concatenate of more
+    than 8 operands unfused, each operand a kernel of its own, and flattens nested ones)."""
+    return tuple(jnp.stack(entries[i : i + size]) for i in range(0, len(entries), size))
+
+
+def scalars(tree: Any) -> list[Array]:
+    """The 0-d entries of every leaf of `tree` (Lanes count as their lanes), in ravel_pytree order."""
+    out: list[Array] = []
+    for leaf in jax.tree_util.tree_leaves(tree):
+        leaf = jnp.ravel(leaf)
+        out.extend(leaf[i] for i in range(leaf.shape[0]))
+    return out
+
+
+def barrier(tree: Any) -> Any:
+    """The tree's values through one optimization barrier, in stacks of at most 8."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree, is_leaf=lambda a: isinstance(a, Lanes))
+    entries = scalars(leaves)
+    stacked = jax.lax.optimization_barrier(chunks(entries))
+    flat = scalars(stacked)
+    out, i = [], 0
+    for leaf in leaves:
+        size = len(scalars(leaf))
+        part = flat[i : i + size]
+        i += size
+        out.append(Lanes(part) if isinstance(leaf, Lanes) else jnp.stack(part).reshape(jnp.shape(leaf)) if jnp.ndim(leaf) else part[0])
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def once(flag: Array, dtype: Any) -> Array:
+    """`flag` (one bool per scenario), routed through a reduction so that it is computed once.
+
+    XLA's fusion duplicates cheap elementwise producers into each consumer, element by
+    element; it does not duplicate a reduction. Under vmap the step's final selects
+    (every state entry and weight: where(keep, old, new)) otherwise recomputed the whole
+    finiteness test per entry, a quarter of a B = 1024 step (measured with perf);
+    with one scenario it costs nothing.
+    """
+    return jnp.max(jnp.stack([flag.astype(dtype), jnp.zeros((), dtype)])) > 0.5
+
+
+def all_finite(xs: list[Array]) -> Array:
+    """True (0-d) when every 0-d array of xs is finite, as a chain of ands (no stack)."""
+    acc = jnp.isfinite(xs[0])
+    for x in xs[1:]:
+        acc = acc & jnp.isfinite(x)
+    return acc
