@@ -1,6 +1,7 @@
 """Small cases shared by several test modules (imported like fdcheck)."""
 
 import jax.numpy as jnp
+import numpy as np
 
 from fatjax.config.load import load_config
 from fatjax.physics import arm
@@ -33,3 +34,21 @@ def passive_arm():
         return jnp.concatenate([qd, arm.small_solve(arm.mass_matrix(p, q), -arm.bias_forces(p, q, qd))]), None
 
     return f
+
+
+def assert_close_to_scale(a, b, rtol, name):
+    """|a - b| <= rtol * max |b| entrywise (a tolerance relative to b's largest entry)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * max(float(np.max(np.abs(b))), 1e-300), err_msg=name)
+
+
+def assert_rollouts_agree(fast, ref, rtol=1e-12):
+    """Two RolloutResults of one scenario agree: every finite metric to rtol, every other metric
+    exactly, the final state to rtol of its largest entry."""
+    for name in fast.metrics._fields:
+        a, b = float(getattr(fast.metrics, name)), float(getattr(ref.metrics, name))
+        if np.isfinite(b):
+            np.testing.assert_allclose(a, b, rtol=rtol, atol=0, err_msg=name)
+        else:
+            assert a == b, name
+    assert_close_to_scale(fast.final_state, ref.final_state, rtol, "final_state")

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import assert_rollouts_agree
 from fdcheck import fd_check
 
 from fatjax import build, load_config, replace
@@ -106,14 +107,7 @@ def _cfg(**over):
 def test_fast_formulation_equals_straightforward_under_etd4(over):
     params, static = build(_cfg(**over), save_every=0)
     fast, ref = rollout(params, static), rollout_reference(params, static)
-    for name in fast.metrics._fields:
-        a, b = float(getattr(fast.metrics, name)), float(getattr(ref.metrics, name))
-        if np.isfinite(b):
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=name)
-        else:
-            assert a == b, name
-    scale = float(np.max(np.abs(np.asarray(ref.final_state))))
-    np.testing.assert_allclose(np.asarray(fast.final_state), np.asarray(ref.final_state), rtol=0, atol=1e-12 * scale)
+    assert_rollouts_agree(fast, ref, 1e-12)
     assert not bool(fast.metrics.diverged)
 
 

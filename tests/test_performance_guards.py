@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import assert_close_to_scale, assert_rollouts_agree
 
 from fatjax import build, load_config, replace
 from fatjax.sim.rollout import rollout, rollout_reference
@@ -31,12 +32,6 @@ CASES = {
 }
 
 
-def _scale_close(fast, ref, rtol, name):
-    fast, ref = np.asarray(fast, float), np.asarray(ref, float)
-    scale = max(float(np.max(np.abs(ref))), 1e-300)
-    np.testing.assert_allclose(fast, ref, rtol=0, atol=rtol * scale, err_msg=name)
-
-
 @pytest.mark.parametrize("case", [c if c == "proposed-exact" else pytest.param(c, marks=pytest.mark.slow) for c in CASES])
 def test_optimised_rollout_equals_straightforward(case):
     over = {"simulation.duration": 0.3, **CASES[case]}
@@ -44,16 +39,10 @@ def test_optimised_rollout_equals_straightforward(case):
     if case == "proposed-weights-overflow":
         params = replace(params, {"proposed.gamma_f": 1e-300})
     fast, ref = rollout(params, static), rollout_reference(params, static)
-    for name in fast.metrics._fields:
-        a, b = float(getattr(fast.metrics, name)), float(getattr(ref.metrics, name))
-        if np.isfinite(b):
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=name)
-        else:
-            assert a == b, name
-    _scale_close(fast.final_state, ref.final_state, 1e-12, "final_state")
+    assert_rollouts_agree(fast, ref, 1e-12)
     if static.save_every:
         for name in fast.trajectory._fields:
-            _scale_close(getattr(fast.trajectory, name), getattr(ref.trajectory, name), 1e-12, name)
+            assert_close_to_scale(getattr(fast.trajectory, name), getattr(ref.trajectory, name), 1e-12, name)
     if case == "proposed-weights-overflow":
         assert bool(fast.metrics.diverged) and 0.0 <= float(fast.metrics.divergence_time) < 0.01
         assert np.all(np.isfinite(np.asarray(fast.final_state)))
