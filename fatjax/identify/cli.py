@@ -88,12 +88,18 @@ def _nonneg_float(text: str) -> float:
     return v
 
 
+def _noise_option(kind: Any, default: float, note: str = "") -> tuple[str, dict[str, Any]]:
+    """--noise, as calibrate and independent both take it: the 1-sigma of the noise added to the
+    record (fatjax.identify.cli._rms_noise), a fraction of each channel's RMS."""
+    return ("--noise", {"type": kind, "default": default, "help": f"noise 1-sigma as a fraction of each channel's RMS (default {default:g}{note})"})
+
+
 def _calibrate_parser() -> argparse.ArgumentParser:
     return _parser(
         f"{PROG} calibrate", "Synthetic validation: refit a fatjax record under many noise seeds; "
         "print the recovery errors and the coverage of the 2-sigma intervals.", run_calibrate,
         ("--seeds", {"type": _pos_int, "default": 50, "help": "noise seeds (default 50)"}),
-        ("--noise", {"type": _pos_float, "default": 0.01, "help": "noise 1-sigma as a fraction of each channel's RMS (default 0.01; > 0)"}),
+        _noise_option(_pos_float, 0.01, "; > 0"),
         ("--offset", {"type": _nonneg_float, "default": 0.3, "help": "initial guesses this fraction off the truth, alternating +/- (default 0.3)"}),
     )
 
@@ -103,7 +109,7 @@ def _independent_parser() -> argparse.ArgumentParser:
         f"{PROG} independent", "Independent validation: fit a record made by the numpy reference "
         "plant and scipy's solve_ivp back to the constants it used (the config's, after --set).", run_independent,
         ("--rate", {"type": float, "default": 5000.0, "help": "sample rate of the record, Hz (default 5000)"}),
-        ("--noise", {"type": _nonneg_float, "default": 0.0, "help": "noise 1-sigma as a fraction of each channel's RMS (default 0)"}),
+        _noise_option(_nonneg_float, 0.0),
         ("--seed", {"type": int, "default": 0}),
     )
 
