@@ -40,7 +40,7 @@ def no_work(monkeypatch):
     def boom(*a, **k):
         raise WorkStarted("work started before the input was refused")
 
-    for module, name in (("runs.simulate", "rollout"), ("runs.batch", "batched_metrics"), ("studies.sweep", "sample"),
+    for module, name in (("runs.simulate", "rollout"), ("runs.batch", "batched_metrics"), ("studies.sweep.run", "sample"),
                          ("studies.reproduce", "rollout"), ("studies.scaling", "run_scaling"), ("studies.bench", "run")):
         monkeypatch.setattr(importlib.import_module(f"fatjax.{module}"), name, boom)
     monkeypatch.setattr(importlib.import_module("tuning.train"), "setup", boom)

@@ -59,7 +59,8 @@ def _init_distributed(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fatjax.studies.sweep import check_sweep_memory, chunk_size, output_names, sweep_spec
+    from fatjax.runs.batch import chunk_size
+    from fatjax.studies.sweep import check_sweep_memory, output_names, sweep_spec
     from fatjax.util.io import check_output_dir
     from fatjax.util.rundir import run_dir
 
