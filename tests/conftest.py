@@ -1,12 +1,50 @@
-"""Tests run in float64 (the physics checks need it)."""
+"""Tests run in float64 (the physics checks need it), with one JAX compilation cache per run.
 
-import jax
+The cache: most of the suite's time is XLA compiling the same rollouts again, in the other xdist
+worker, in a later test that builds an equal closure, and in every command-line subprocess (a fresh
+interpreter). One folder per `pytest` run, created by the first process (the xdist controller, or
+the only process under -p no:xdist) before JAX is imported, reached by the workers and by the
+subprocesses through the environment they inherit, and removed when that process ends: every run
+starts from an empty cache, as on a fresh clone, and the user's ~/.cache/fatjax is not touched.
+FATJAX_TEST_JAX_CACHE=<folder> reuses a folder across runs (kept); FATJAX_TEST_JAX_CACHE=off runs
+without a cache (the timings in docs/testing.md say what it saves).
+"""
+
+import os
+import shutil
+import tempfile
+
+_OWNED = None  # the folder this process made (and removes at the end), if it made one
+if "FATJAX_TEST_JAX_CACHE" not in os.environ:
+    _OWNED = tempfile.mkdtemp(prefix="fatjax-test-jax-cache-")
+    os.environ["FATJAX_TEST_JAX_CACHE"] = _OWNED
+_CACHE = os.environ["FATJAX_TEST_JAX_CACHE"]
+if _CACHE.strip().lower() in ("", "0", "off", "none"):
+    _CACHE = None
+    os.environ["FATJAX_CACHE_DIR"] = "off"  # the command-line subprocesses too
+else:
+    # fatjax.util.cache.enable_persistent_cache, what every command line calls, reads this one.
+    os.environ["FATJAX_CACHE_DIR"] = _CACHE
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+if _CACHE is not None:
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    # JAX caches only programs that took over 1 s to compile by default; the suite's many
+    # sub-second compiles add up too (the threshold was measured: docs/testing.md).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import pytest  # noqa: E402
 
 from fatjax.config.load import load_config  # noqa: E402
+
+
+def pytest_unconfigure(config):
+    """The process that made the run's cache folder removes it (workers never made one)."""
+    if _OWNED is not None:
+        shutil.rmtree(_OWNED, ignore_errors=True)
 
 
 @pytest.fixture
