@@ -99,6 +99,7 @@ def _cfg(**over):
     return load_config("configs/circle.toml", {**base, **over})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("over", [
     {"proposed.Kc": [1000.0, 700.0], "payload.mass": 2.0, "payload.t_on": 0.05, "payload.t_off": 0.12},
     pytest.param({"controller.kind": "standard", "standard.Kc": [1000.0, 1000.0], "simulation.duration": 0.35}, marks=pytest.mark.slow),
@@ -117,6 +118,7 @@ def test_fast_formulation_equals_straightforward_under_etd4(over):
     assert not bool(fast.metrics.diverged)
 
 
+@pytest.mark.slow
 def test_large_kc_runs_beyond_the_rk4_limit_with_etd4():
     # Kc = 1000: (R + Kc)/L = 40,040 1/s, RK4 stable only below 7e-5 s; etd4 on 4e-4 s steps stays
     # bounded and its mse_task is that of a fine RK4 run to 1e-4 (the uniform grid does not resolve
@@ -152,6 +154,7 @@ def test_closed_loop_converges_at_fourth_order_under_etd4():
     assert np.all(orders > 3.2) and np.all(orders[-1] > 3.5), (errs, orders)
 
 
+@pytest.mark.slow
 def test_gradients_through_etd4_match_finite_differences():
     # Kc, R and L set the exact decay's rate: their derivatives go through the phi functions.
     params, static = build(_cfg(**{"simulation.duration": 0.02, "proposed.Kc": [400.0, 400.0]}), save_every=0)

@@ -56,6 +56,7 @@ def _integrate_on(g: TimeGrid) -> jax.Array:
     return jax.lax.scan(lambda y, hk: (rk4(f, y, (None, None, None), hk)[0], None), y0, h)[0]
 
 
+@pytest.mark.slow
 def test_rk4_is_fourth_order_on_a_graded_grid():
     # Halving every step of the schedule (dt_min, dt_max halved, growth square-rooted, so the
     # steps double in number) must cut the error 16-fold.

@@ -562,6 +562,7 @@ def test_implausible_scenario_in_a_batch_is_flagged_not_run(scen, reason):
     assert any(r.startswith(reason) for r in reasons) and sum(reasons.values()) == 1, reasons
 
 
+@pytest.mark.slow
 def test_sweep_flags_and_counts_an_implausible_scenario_without_simulating_it(monkeypatch):
     """simulate_batch leaves an implausible scenario out of the simulation (NaN metrics, infeasible True)."""
     import fatjax.runs.batch as batch

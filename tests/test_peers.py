@@ -22,9 +22,9 @@ def case():
     return params, static, {"mse_task": float(fine.mse_task), "mse_current": float(fine.mse_current)}
 
 
-def test_vector_field_is_the_rollouts(case):
-    # One forward-Euler step of the rollout is y0 + h0 f(0, y0), with f the peers' field.
-    params, _, _ = case
+def test_vector_field_is_the_rollouts():
+    # One forward-Euler step of the rollout is y0 + h0 f(0, y0), with f the peers' field (no need
+    # of the module's converged run: this test stays in the fast tier).
     params, static = build(load_config("configs/circle.toml", {**OVER, "simulation.integrator": "euler", "simulation.dt_max": 1e-5}), save_every=0)
     y0, f, _ = ode(params, static)
     h0 = float(static.grid.steps(0))
@@ -32,6 +32,7 @@ def test_vector_field_is_the_rollouts(case):
     np.testing.assert_allclose((y1 - np.asarray(y0)) / h0, np.asarray(f(0.0, y0)), rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_diffrax_agrees_with_the_converged_rollout(case):
     params, static, ref = case
     m, steps = jax.jit(lambda p: diffrax_solve(p, static, 1e-10, 1e-12, "dopri8"))(params)

@@ -37,7 +37,9 @@ def _scale_close(fast, ref, rtol, name):
     np.testing.assert_allclose(fast, ref, rtol=0, atol=rtol * scale, err_msg=name)
 
 
-@pytest.mark.parametrize("case", [c if c == "proposed-exact" else pytest.param(c, marks=pytest.mark.slow) for c in CASES])
+# Full run only: each case compiles both formulations (the fast tier keeps the trace-count guard).
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(CASES))
 def test_optimised_rollout_equals_straightforward(case):
     over = {"simulation.duration": 0.3, **CASES[case]}
     params, static = build(load_config("configs/circle.toml", over), save_every=20 if case == "standard-recorded" else 0)
@@ -96,6 +98,7 @@ def test_vmapped_batch_traces_once(short_cfg):
     assert not np.allclose(np.asarray(first), np.asarray(second))
 
 
+@pytest.mark.slow
 def test_gradient_traces_once(short_cfg):
     # Lowering only (tracing is what a recompile needs); compiling reverse mode twice would be slow.
     params, static = build(short_cfg(**{"simulation.duration": 0.002}), save_every=0)

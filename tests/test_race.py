@@ -56,6 +56,7 @@ def quadratic(spec, inside=True):
     return Objective(loss, (), 1), box, np.linalg.solve(a, b), th0
 
 
+@pytest.mark.slow
 def test_lbfgs_agrees_with_the_closed_form_minimum_of_a_quadratic(spec):
     obj, box, x_star, th0 = quadratic(spec)
     m = Lbfgs(spec, obj, 0, box)
@@ -112,7 +113,8 @@ def test_cmaes_and_random_are_deterministic_by_seed_and_ignore_numpys_global_rng
         assert not np.array_equal(a, c)
 
 
-@pytest.mark.parametrize("name", METHODS)
+# lbfgs (optax's line search compiles for seconds) in the full run only.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "lbfgs" else n for n in METHODS])
 def test_state_survives_a_checkpoint_exactly(spec, name):
     """Two iterations, dump + the checkpoint's encode/decode (arrays and JSON, no pickle) + load into a
     fresh method object (numpy's global RNG disturbed in between), two more: bitwise the same point
@@ -147,6 +149,7 @@ def test_random_search_is_uniform_in_log_space_within_the_bounds(spec):
     np.testing.assert_allclose(z.std(axis=0), math.sqrt(1 / 12), atol=0.03)
 
 
+@pytest.mark.slow
 def test_every_method_lowers_a_quadratic_from_the_same_start(spec):
     obj, box, x_star, th0 = quadratic(spec)
     f = obj.loss

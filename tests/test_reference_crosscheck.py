@@ -31,8 +31,9 @@ CASES = {
 }
 
 
-# One case in the fast tier; the others are marked slow (full run only).
-@pytest.mark.parametrize("case", [c if c == "proposed-filtered" else pytest.param(c, marks=pytest.mark.slow) for c in CASES])
+# Full run only: 5000 steps of the numpy reference in Python and a rollout compile per case.
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(CASES))
 def test_matches_independent_numpy_reference(case):
     # Matched settings: the numpy reference steps a uniform grid.
     over = {"simulation.duration": 0.5, "simulation.dt": 1e-4, **CASES[case]}

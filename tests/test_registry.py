@@ -16,7 +16,8 @@ from fatjax.runs.batch import batchable
 from fatjax.util.schema import ConfigError
 
 
-@pytest.mark.parametrize("name", registry.names())
+# One controller in the fast tier (each case compiles its own rollout); all of them in the full run.
+@pytest.mark.parametrize("name", [n if n == "proposed" else pytest.param(n, marks=pytest.mark.slow) for n in registry.names()])
 def test_every_registered_controller_is_complete(name):
     spec = registry.get(name)
     assert spec.name == name and spec.summary

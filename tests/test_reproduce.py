@@ -213,6 +213,7 @@ def test_cli_rejects_bad_input(argv, message, tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("fatjax: error: ") and message in err[0]
 
 
+@pytest.mark.slow
 def test_output_names_are_the_files_reproduce_writes(tmp_path):
     """The names reproduce checks before running (output_names) are exactly the figures make_figures
     writes plus the two reports, so a directory in the way is found before any case runs."""
