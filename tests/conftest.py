@@ -40,6 +40,25 @@ import pytest  # noqa: E402
 
 from fatjax.config.load import load_config  # noqa: E402
 
+# The files that cost the most in the full run (docs/testing.md), dearest first. xdist's loadfile
+# hands whole files to the two workers in collection order (with --no-loadscope-reorder, set in
+# pyproject.toml; its default puts the files with the most tests first, which left few-test heavy
+# files such as test_convergence.py for last, alone on one worker). Dearest first is the classic
+# longest-job-first balance: the cheap files fill the gaps at the end. A stale list only costs
+# balance, never a test.
+HEAVY_FIRST = (
+    "test_race.py", "test_exponential.py", "test_sweep.py", "test_reproduce.py", "test_registry.py",
+    "test_rollout.py", "test_performance_guards.py", "test_hostile.py", "test_reference_crosscheck.py",
+    "test_convergence.py", "test_tuning.py", "test_batch.py", "test_grid.py", "test_nlink.py",
+    "test_peers.py", "test_identify.py", "test_gradients.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Dearest files first (HEAVY_FIRST), the rest in their usual order; a file's tests stay together, in order."""
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable sort
+
 
 def pytest_unconfigure(config):
     """The process that made the run's cache folder removes it (workers never made one)."""
