@@ -1,13 +1,14 @@
 """Tests run in float64 (the physics checks need it), with one JAX compilation cache per run.
 
-The cache: most of the suite's time is XLA compiling the same rollouts again, in the other xdist
-worker, in a later test that builds an equal closure, and in every command-line subprocess (a fresh
-interpreter). One folder per `pytest` run, created by the first process (the xdist controller, or
+The cache: most of the suite's CPU time is XLA compiling, and some programs come back: in the
+other xdist worker, in a later test that builds an equal closure, in command-line subprocesses (fresh
+interpreters). It saves little (docs/testing.md), but it also keeps the suite off the user's cache
+and so measures what a fresh clone costs. One folder per `pytest` run, created by the first process (the xdist controller, or
 the only process under -p no:xdist) before JAX is imported, reached by the workers and by the
 subprocesses through the environment they inherit, and removed when that process ends: every run
-starts from an empty cache, as on a fresh clone, and the user's ~/.cache/fatjax is not touched.
+starts from an empty cache, and ~/.cache/fatjax (what the command lines use) is not touched.
 FATJAX_TEST_JAX_CACHE=<folder> reuses a folder across runs (kept); FATJAX_TEST_JAX_CACHE=off runs
-without a cache (the timings in docs/testing.md say what it saves).
+without one (docs/testing.md says what it was measured to save).
 """
 
 import os
@@ -31,8 +32,8 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 if _CACHE is not None:
     jax.config.update("jax_compilation_cache_dir", _CACHE)
-    # JAX caches only programs that took over 1 s to compile by default; the suite's many
-    # sub-second compiles add up too (the threshold was measured: docs/testing.md).
+    # JAX caches only programs that took over 1 s to compile by default; here every one, since the
+    # eager-vs-jit tests compile hundreds of sub-second single ops that the other worker needs too.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
