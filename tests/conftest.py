@@ -1,14 +1,15 @@
-"""Tests run in float64 (the physics checks need it), with one JAX compilation cache per run.
+"""Tests run in float64 (the physics checks need it); the command lines they start share one
+compilation cache per run.
 
-The cache: most of the suite's CPU time is XLA compiling, and some programs come back: in the
-other xdist worker, in a later test that builds an equal closure, in command-line subprocesses (fresh
-interpreters). It saves little (docs/testing.md), but it also keeps the suite off the user's cache
-and so measures what a fresh clone costs. One folder per `pytest` run, created by the first process (the xdist controller, or
-the only process under -p no:xdist) before JAX is imported, reached by the workers and by the
-subprocesses through the environment they inherit, and removed when that process ends: every run
-starts from an empty cache, and ~/.cache/fatjax (what the command lines use) is not touched.
-FATJAX_TEST_JAX_CACHE=<folder> reuses a folder across runs (kept); FATJAX_TEST_JAX_CACHE=off runs
-without one (docs/testing.md says what it was measured to save).
+Every command line (fatjax.util.cache.enable_persistent_cache) caches its compiled programs in
+$FATJAX_CACHE_DIR, by default ~/.cache/fatjax: the subprocess tests ran warm on a machine that had
+run the commands, and filled the user's cache. Here one folder per `pytest` run, made by the first
+process (the xdist controller, or the only process under -p no:xdist), reached by the workers and
+their subprocesses through the environment they inherit, removed when that process ends: every run
+starts empty, as on a fresh clone. FATJAX_TEST_JAX_CACHE=<folder> keeps and reuses a folder;
+FATJAX_TEST_JAX_CACHE=off runs the commands without a cache. The test processes themselves do not
+switch JAX's persistent cache on: measured, it saved nothing (docs/testing.md), their compiles
+being nearly all distinct programs.
 """
 
 import os
@@ -20,22 +21,12 @@ if "FATJAX_TEST_JAX_CACHE" not in os.environ:
     _OWNED = tempfile.mkdtemp(prefix="fatjax-test-jax-cache-")
     os.environ["FATJAX_TEST_JAX_CACHE"] = _OWNED
 _CACHE = os.environ["FATJAX_TEST_JAX_CACHE"]
-if _CACHE.strip().lower() in ("", "0", "off", "none"):
-    _CACHE = None
-    os.environ["FATJAX_CACHE_DIR"] = "off"  # the command-line subprocesses too
-else:
-    # fatjax.util.cache.enable_persistent_cache, what every command line calls, reads this one.
-    os.environ["FATJAX_CACHE_DIR"] = _CACHE
+# The command lines' setting (fatjax.util.cache reads "off" as no cache).
+os.environ["FATJAX_CACHE_DIR"] = "off" if _CACHE.strip().lower() in ("", "0", "off", "none") else _CACHE
 
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-if _CACHE is not None:
-    jax.config.update("jax_compilation_cache_dir", _CACHE)
-    # JAX caches only programs that took over 1 s to compile by default; here every one, since the
-    # eager-vs-jit tests compile hundreds of sub-second single ops that the other worker needs too.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import pytest  # noqa: E402
 

@@ -19,18 +19,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """`fatjax bench`, with JAX's compilation cache off for its duration only (see _run)."""
-    import jax
-
-    # main(argv) is also called in-process (the tests): the switch must not outlive the command.
-    enabled = jax.config.jax_enable_compilation_cache
-    try:
-        return _run(args)
-    finally:
-        jax.config.update("jax_enable_compilation_cache", enabled)
-
-
-def _run(args: argparse.Namespace) -> int:
     import jax
 
     from fatjax.cli.main import UsageError
