@@ -1,12 +1,61 @@
-"""Tests run in float64 (the physics checks need it)."""
+"""Tests run in float64 (the physics checks need it); the command lines they start share one
+compilation cache per run.
 
-import jax
+Every command line (fatjax.util.cache.enable_persistent_cache) caches its compiled programs in
+$FATJAX_CACHE_DIR, by default ~/.cache/fatjax: the subprocess tests ran warm on a machine that had
+run the commands, and filled the user's cache. Here one folder per `pytest` run, made by the first
+process (the xdist controller, or the only process under -p no:xdist), reached by the workers and
+their subprocesses through the environment they inherit, removed when that process ends: every run
+starts empty, as on a fresh clone. FATJAX_TEST_JAX_CACHE=<folder> keeps and reuses a folder;
+FATJAX_TEST_JAX_CACHE=off runs the commands without a cache. The test processes themselves do not
+switch JAX's persistent cache on: measured, it saved nothing (docs/testing.md), their compiles
+being nearly all distinct programs.
+"""
+
+import os
+import shutil
+import tempfile
+
+_OWNED = None  # the folder this process made (and removes at the end), if it made one
+if "FATJAX_TEST_JAX_CACHE" not in os.environ:
+    _OWNED = tempfile.mkdtemp(prefix="fatjax-test-jax-cache-")
+    os.environ["FATJAX_TEST_JAX_CACHE"] = _OWNED
+_CACHE = os.environ["FATJAX_TEST_JAX_CACHE"]
+# The command lines' setting (fatjax.util.cache reads "off" as no cache).
+os.environ["FATJAX_CACHE_DIR"] = "off" if _CACHE.strip().lower() in ("", "0", "off", "none") else _CACHE
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
 import pytest  # noqa: E402
 
 from fatjax.config.load import load_config  # noqa: E402
+
+# The files that cost the most in the full run (docs/testing.md), dearest first. xdist's loadfile
+# hands whole files to the two workers in collection order (with --no-loadscope-reorder, set in
+# pyproject.toml; its default puts the files with the most tests first, which left few-test heavy
+# files such as test_convergence.py for last, alone on one worker). Dearest first is the classic
+# longest-job-first balance: the cheap files fill the gaps at the end. A stale list only costs
+# balance, never a test.
+HEAVY_FIRST = (
+    "test_race.py", "test_exponential.py", "test_sweep.py", "test_reproduce.py", "test_registry.py",
+    "test_rollout.py", "test_performance_guards.py", "test_hostile.py", "test_reference_crosscheck.py",
+    "test_convergence.py", "test_tuning.py", "test_batch.py", "test_grid.py", "test_nlink.py",
+    "test_peers.py", "test_identify.py", "test_gradients.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Dearest files first (HEAVY_FIRST), the rest in their usual order; a file's tests stay together, in order."""
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable sort
+
+
+def pytest_unconfigure(config):
+    """The process that made the run's cache folder removes it (workers never made one)."""
+    if _OWNED is not None:
+        shutil.rmtree(_OWNED, ignore_errors=True)
 
 
 @pytest.fixture
