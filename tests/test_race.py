@@ -468,6 +468,29 @@ def test_lbfgsb_screening_starts_from_the_best_screened_points(spec):
     assert float(state["best_f"]) == pytest.approx(f.min(), rel=1e-12)
 
 
+def test_lbfgsb_screening_through_the_objectives_compiled_value_equals_the_batched_call(spec):
+    """With Objective.value (the run's compiled forward, one point per call) the screening picks the same
+    starts and best point as with its own batched call, and the runs then take the same points."""
+    import dataclasses
+
+    obj, box, _, th0 = quadratic(spec)
+    calls = []
+
+    def value(theta, data):
+        calls.append(1)
+        return obj.loss(theta, data)
+
+    runs = []
+    for o in (obj, dataclasses.replace(obj, value=value)):
+        m = _lbfgsb(spec, o, box, starts=2, screen=7)
+        assert (m._losses is None) == (o.value is not None)
+        runs.append(_run(m, th0, 6)[0])
+    assert len(calls) == 8  # the config's gains and the 7 screened points, forward only
+    np.testing.assert_allclose(runs[1]["x"], runs[0]["x"], rtol=0, atol=1e-12)
+    assert float(runs[1]["best_f"]) == pytest.approx(float(runs[0]["best_f"]), rel=1e-12)
+    assert float(runs[1]["best_f"]) < float(obj.loss(th0, ()))
+
+
 def test_lbfgsb_non_finite_evaluations_are_counted_and_skipped(spec):
     """A NaN loss at a trial point (a start that diverged past divergence_loss's reach) is no crash: it is
     counted, and the line search backs off from it; the answer stays finite."""

@@ -74,7 +74,10 @@ class Objective:
     (so compiled functions are reused); n: scenarios in data; subset(data, idx): the data
     of scenarios idx (adam's minibatches; None: always the full set); key: hashable, what
     loss depends on besides its arguments, so compiled functions are cached per key
-    (None: never cached, as for a test's closed-form objective).
+    (None: never cached, as for a test's closed-form objective); value(theta, data) -> scalar:
+    optional, the same loss as a function already compiled for data's shape (tuning.train's
+    evaluator), so that forward-only evaluations one point at a time (lbfgsb's screening) add no
+    compilation to a run (None: lbfgsb screens by one batched call of its own).
     """
 
     loss: Callable[[Theta, Any], jax.Array]
@@ -82,6 +85,7 @@ class Objective:
     n: int
     subset: Callable[[Any, jax.Array], Any] | None = None
     key: Hashable | None = None
+    value: Callable[[Theta, Any], Any] | None = None
 
 
 @dataclasses.dataclass
@@ -552,7 +556,9 @@ class Lbfgsb(Method):
         self.K = int(o["starts"]) if starts is None else len(self.fixed_starts)
         self.screen = int(o["screen"]) if starts is None else 0  # explicit starts: no screening
         self._vg = batched_value_and_grad(objective, box, spec.mode, self.K)
-        self._losses = _batched_losses(self, box) if self.screen else None
+        # Screening: through the objective's compiled forward (one point x the training set per call;
+        # no compilation of its own) when it has one, else one batched (points x scenarios) call.
+        self._losses = _batched_losses(self, box) if self.screen and objective.value is None else None
 
     # ----------------------------------------------------------------- state (numpy arrays and numbers only)
     def init(self, theta0: Theta) -> Any:
@@ -616,7 +622,7 @@ class Lbfgsb(Method):
         rollouts = 0
         if not bool(state["screened"]):
             Z = np.concatenate([state["best_z"][None, :], space_filling(self.box.dim, self.screen, self.seed)])
-            f = _finite(np.asarray(self._losses(jnp.asarray(Z), self.obj.data)))
+            f = _finite(self.screen_losses(Z))
             rollouts += len(Z) * self.obj.n
             j = int(np.argmin(f))
             state["best_z"], state["best_f"] = Z[j].copy(), np.asarray(float(f[j]))
@@ -653,6 +659,14 @@ class Lbfgsb(Method):
         gz = state["g"][i] if live[i] else g[0]
         n = self.K * self.obj.n  # every point in the batch was simulated, live or not
         return state, StepInfo(float(state["best_f"]), float(np.linalg.norm(gz)), rollouts + n, n, int(state["skipped"]))
+
+    def screen_losses(self, Z: np.ndarray) -> np.ndarray:
+        """(P,) training losses of the points Z (P, d): forward only, by the objective's compiled value
+        one point at a time when it has one (the same numbers as the batched call, to rounding)."""
+        if self._losses is not None:
+            return np.asarray(self._losses(jnp.asarray(Z), self.obj.data), np.float64)
+        value = self.obj.value
+        return np.asarray([float(value(self.box.host_theta(z), self.obj.data)) for z in Z], np.float64)
 
     def warmup(self, theta0: Theta) -> None:
         """Compile the batched value-and-gradient (one evaluation) and the screening call."""

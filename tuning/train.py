@@ -91,7 +91,13 @@ def objective_of(pb: Problem) -> Objective:
         params, scenarios, limits = data
         return params, {k: v[idx] for k, v in scenarios.items()}, limits[idx]
 
-    return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset, key=loss_key(pb.static, pb.spec))
+    evaluate = make_evaluator(pb.static, pb.spec)  # compiled by setup for the training set's shape
+
+    def value(theta: Theta, data: Any) -> jax.Array:
+        return evaluate(theta, *data)[0]
+
+    return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset,
+                     key=loss_key(pb.static, pb.spec), value=value)
 
 
 def problem_method(pb: Problem, name: str | None = None) -> Method:
