@@ -147,3 +147,17 @@ def test_held_out_ratio_of_the_config_gains_is_one():
     assert same["mse_task_ratio"] == 1.0 and same["max_peak_voltage_ratio"] == 1.0
     other = held_out(cfg, {"Kp": [2400.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
     assert other["mse_task_ratio"] != 1.0
+
+
+def test_report_timing_splits_the_run_into_setup_first_iteration_and_the_rest():
+    """report.json's timing: the first iteration (it compiles the gradient) apart from the others, and the
+    parts sum to the run's wall time; timing_line prints each."""
+    from tuning.report import timing, timing_line
+    from tuning.train import TuneResult
+
+    history = [{"wall_s": 0.0}, {"wall_s": 7.5}, {"wall_s": 9.0}, {"wall_s": 10.0}]
+    t = timing(TuneResult(None, {}, {}, history, 0, 20.0, "lbfgsb", setup_s=6.0))
+    assert t["first_iteration_s"] == 7.5 and t["other_iterations_s"] == 2.5 and t["other_s"] == pytest.approx(4.0)
+    assert t["setup_s"] + t["first_iteration_s"] + t["other_iterations_s"] + t["other_s"] == pytest.approx(t["total_s"])
+    line = timing_line(t)
+    assert "setup 6 s" in line and "first iteration 8 s" in line and "20 s" in line

@@ -95,10 +95,14 @@ def evaluate_lines(r: dict[str, Any]) -> list[str]:
     def verdict(ok: bool) -> str:
         return "met" if ok else "NOT met"
 
+    from tuning.report import timing_line
+
     t = TARGETS
+    job = r.get("job_timing")
     return [
         f"shipped job: {r['command']}: {r['wall_s']:.1f} s wall from a cold cache, compilation included "
         f"(target ≤ {t['wall_s']:g} s: {verdict(r['wall_s'] <= t['wall_s'])})",
+        *([f"  of which, inside the job: {timing_line(job)}; imports and outputs {r['wall_s'] - job['total_s']:.0f} s"] if job else []),
         f"held-out ({r['held_out']['samples']} scenarios in no config, seed {r['held_out']['seed']}): mean mse_task tuned / config gains "
         f"{r['held_out']['mse_task_ratio']:.4g} (target ≤ {t['mse_task_ratio']:g}: {verdict(r['held_out']['mse_task_ratio'] <= t['mse_task_ratio'])}); "
         f"largest peak-voltage ratio {r['held_out']['max_peak_voltage_ratio']:.4g} (target ≤ {t['max_peak_voltage_ratio']:g}: "
@@ -116,10 +120,12 @@ def evaluate(config: Config, config_path: str, out: Path, overrides: list[str]) 
     wall = run_shipped_job(config_path, out, overrides)
     table = tomllib.loads((out / "best_gains.toml").read_text())
     kind = config["controller"]["kind"]
+    report = json.loads((out / "report.json").read_text())
     r = {
         "command": "fatjax-tune " + " ".join([config_path, "--out", str(out), *(f"--set {o}" for o in overrides)]),
         "wall_s": wall,
-        "method": json.loads((out / "report.json").read_text())["method"],
+        "method": report["method"],
+        "job_timing": report.get("timing"),
         "held_out": held_out(config, table[kind]),
         "targets": TARGETS,
     }

@@ -112,6 +112,7 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
         "iterations_run": result.history[-1]["step"],
         "skipped_steps": result.skipped,
         "wall_time_s": result.wall_time,
+        "timing": timing(result),
         "budget": spec.budget(),
     }
     atomic_write_text(out / "report.json", json.dumps(json_safe(report), indent=2) + "\n")
@@ -129,6 +130,25 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     ax.legend()
     save_figure(fig, out / "loss_curve.png")
     return report
+
+
+def timing(result: TuneResult) -> dict[str, float]:
+    """Where the run's seconds went: setup (sampling, the initial gains on the training and validation
+    sets, their forward compilation), the first iteration (it compiles the method's gradient), the
+    other iterations, and the rest (validation, checkpoints) up to the end of the loop."""
+    h = result.history
+    first = h[1]["wall_s"] - h[0]["wall_s"] if len(h) > 1 else 0.0
+    rest_it = h[-1]["wall_s"] - h[0]["wall_s"] - first
+    return {
+        "setup_s": result.setup_s, "first_iteration_s": first, "other_iterations_s": rest_it,
+        "other_s": result.wall_time - result.setup_s - first - rest_it, "total_s": result.wall_time,
+    }
+
+
+def timing_line(t: dict[str, float]) -> str:
+    return (f"time: {t['total_s']:.0f} s = setup {t['setup_s']:.0f} s (initial gains on both sets, forward compile) + first iteration "
+            f"{t['first_iteration_s']:.0f} s (gradient compile) + other iterations {t['other_iterations_s']:.0f} s + validation and "
+            f"checkpoints {t['other_s']:.0f} s")
 
 
 def fmt(v: Any) -> str:
@@ -156,6 +176,7 @@ def report_markdown(r: dict[str, Any]) -> str:
         f"largest per-scenario peak-voltage ratio, tuned / initial: **{fmt(r['max_peak_voltage_ratio'])}**.",
         "",
         bounds_line(r.get("on_bounds", [])) + ".",
+        *(["", timing_line(r["timing"]) + "."] if "timing" in r else []),
         "",
         "| gain | initial | tuned |",
         "|---|---|---|",

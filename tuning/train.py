@@ -171,6 +171,7 @@ class TuneResult:
     skipped: int
     wall_time: float
     method: str = "adam"
+    setup_s: float = math.nan  # sampling + the initial gains on both sets (their forward compilation included)
 
 
 def _point_key(theta: Theta) -> bytes:
@@ -289,7 +290,9 @@ def train(
     t_start = time.perf_counter()
     payload = check_resume(config, out) if resume else None  # before any compilation
     out.mkdir(parents=True, exist_ok=True)
+    t_setup = time.perf_counter()
     pb = problem or setup(config)
+    setup_s = time.perf_counter() - t_setup
     spec = pb.spec
     m = problem_method(pb, method)
     if payload is not None and payload["method"] != m.name:
@@ -301,7 +304,7 @@ def train(
         out=out, fingerprint=config_fingerprint(config), resume=payload, stop_after=stop_after, progress=progress,
         label=f"tuning ({m.name})",
     )
-    return TuneResult(pb, theta, best_theta, history, skipped, time.perf_counter() - t_start, m.name)
+    return TuneResult(pb, theta, best_theta, history, skipped, time.perf_counter() - t_start, m.name, setup_s)
 
 
 def _row(step: int, loss: float, gnorm: float, val: float, best: float, counters: dict[str, Any], grad_cost: float, theta: Theta) -> dict[str, Any]:
