@@ -161,3 +161,27 @@ def test_report_timing_splits_the_run_into_setup_first_iteration_and_the_rest():
     assert t["setup_s"] + t["first_iteration_s"] + t["other_iterations_s"] + t["other_s"] == pytest.approx(t["total_s"])
     line = timing_line(t)
     assert "setup 6 s" in line and "first iteration 8 s" in line and "20 s" in line
+
+
+def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, monkeypatch):
+    """evaluate() with the job and the held-out judgement stubbed: evaluate.json is written (it once failed
+    on a stale import after the job had run), with the job's own timing from report.json, and the printed
+    lines give met / NOT met and the time split."""
+    import json
+
+    import tuning.evaluate as ev
+
+    out = tmp_path / "job"
+    out.mkdir()
+    (out / "best_gains.toml").write_text("[proposed]\nKp = [1200.0, 1200.0]\n")
+    timing = {"setup_s": 5.0, "first_iteration_s": 4.0, "other_iterations_s": 3.0, "other_s": 1.0, "total_s": 13.0}
+    (out / "report.json").write_text(json.dumps({"method": "lbfgsb", "timing": timing}))
+    monkeypatch.setattr(ev, "run_shipped_job", lambda *a: 25.0)
+    fake = {"samples": 16, "seed": 2019, "mse_task_ratio": 0.05, "max_peak_voltage_ratio": 1.2, "diverged_tuned": 0, "diverged_initial": 0}
+    monkeypatch.setattr(ev, "held_out", lambda cfg, gains: dict(fake, gains=gains))
+    r = ev.evaluate({"controller": {"kind": "proposed"}}, "C.toml", out, [])
+    saved = json.loads((out / "evaluate.json").read_text())
+    assert saved["job_timing"] == timing and saved["held_out"]["gains"] == {"Kp": [1200.0, 1200.0]} and saved["wall_s"] == 25.0
+    text = "\n".join(ev.evaluate_lines(r))
+    assert "25.0 s wall" in text and "(target ≤ 20 s: NOT met)" in text and "(target ≤ 0.1: met)" in text
+    assert "(target ≤ 1.1: NOT met)" in text and "setup 5 s" in text and "imports and outputs 12 s" in text

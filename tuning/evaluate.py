@@ -115,7 +115,7 @@ def evaluate(config: Config, config_path: str, out: Path, overrides: list[str]) 
     """Run the shipped job into `out`, judge its gains on HELD_OUT; returns (and writes) evaluate.json's dict."""
     import tomllib
 
-    from fatjax.util.io import atomic_write_text
+    from fatjax.util.io import atomic_write_text, json_safe
 
     wall = run_shipped_job(config_path, out, overrides)
     table = tomllib.loads((out / "best_gains.toml").read_text())
@@ -129,7 +129,5 @@ def evaluate(config: Config, config_path: str, out: Path, overrides: list[str]) 
         "held_out": held_out(config, table[kind]),
         "targets": TARGETS,
     }
-    from fatjax.runs.simulate import json_safe
-
     atomic_write_text(out / "evaluate.json", json.dumps(json_safe(r), indent=2) + "\n")
     return r
