@@ -24,6 +24,12 @@ _CACHE = os.environ["FATJAX_TEST_JAX_CACHE"]
 # The command lines' setting (fatjax.util.cache reads "off" as no cache).
 os.environ["FATJAX_CACHE_DIR"] = "off" if _CACHE.strip().lower() in ("", "0", "off", "none") else _CACHE
 
+# The command lines' XLA:CPU code generation (fatjax.util.xla), so that the suite checks the code
+# they run and the in-process main(argv) calls match their subprocesses; before JAX's first computation.
+from fatjax.util.xla import use_cpu_defaults  # noqa: E402
+
+use_cpu_defaults()
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -38,18 +44,33 @@ from fatjax.config.load import load_config  # noqa: E402
 # files such as test_convergence.py for last, alone on one worker). Dearest first is the classic
 # longest-job-first balance: the cheap files fill the gaps at the end. A stale list only costs
 # balance, never a test.
-HEAVY_FIRST = (
-    "test_race.py", "test_exponential.py", "test_sweep.py", "test_reproduce.py", "test_registry.py",
-    "test_rollout.py", "test_performance_guards.py", "test_hostile.py", "test_reference_crosscheck.py",
-    "test_convergence.py", "test_tuning.py", "test_batch.py", "test_grid.py", "test_nlink.py",
-    "test_peers.py", "test_identify.py", "test_gradients.py",
+HEAVY_FIRST = (  # CPU seconds per file in a full run (tests/cpu_times.py), 2026-12-17
+    "test_exponential.py", "test_race.py", "test_sweep.py", "test_grid.py", "test_tuning.py",
+    "test_nlink.py", "test_batch.py", "test_reproduce.py", "test_registry.py", "test_hostile.py", "test_rollout.py",
+    "test_unchanged.py", "test_identify.py", "test_convergence.py", "test_performance_guards.py",
+    "test_peers.py", "test_gradients.py", "test_standard.py", "test_reference_crosscheck.py",
+    "test_simulate.py",
 )
 
 
+def pytest_addoption(parser):
+    parser.addoption("--exhaustive", action="store_true", help="also run the tests marked exhaustive (docs/testing.md)")
+
+
 def pytest_collection_modifyitems(session, config, items):
-    """Dearest files first (HEAVY_FIRST), the rest in their usual order; a file's tests stay together, in order."""
+    """Dearest files first (HEAVY_FIRST), the rest in their usual order; a file's tests stay together, in order.
+
+    Tests marked `exhaustive` repeat, on a second integrator, controller or method, a property that
+    the full run checks elsewhere; they keep the full run inside its 10 minutes and run with
+    --exhaustive (or FATJAX_EXHAUSTIVE=1), reported as skipped otherwise, never silently dropped."""
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable sort
+    if config.getoption("--exhaustive") or os.environ.get("FATJAX_EXHAUSTIVE", "") not in ("", "0"):
+        return
+    skip = pytest.mark.skip(reason="exhaustive: run with --exhaustive (docs/testing.md)")
+    for item in items:
+        if "exhaustive" in item.keywords:
+            item.add_marker(skip)
 
 
 def pytest_unconfigure(config):

@@ -103,7 +103,10 @@ def _cfg(**over):
 @pytest.mark.slow
 @pytest.mark.parametrize("over", [
     {"proposed.Kc": [1000.0, 700.0], "payload.mass": 2.0, "payload.t_on": 0.05, "payload.t_off": 0.12},
-    pytest.param({"controller.kind": "standard", "standard.Kc": [1000.0, 1000.0], "simulation.duration": 0.35}, marks=pytest.mark.slow),
+    # the standard law under etd4: exhaustive (its fast path equals the straightforward one under rk4 in
+    # tests/test_performance_guards.py, and etd4's stages here are the controller-independent part)
+    pytest.param({"controller.kind": "standard", "standard.Kc": [1000.0, 1000.0], "simulation.duration": 0.35},
+                 marks=[pytest.mark.slow, pytest.mark.exhaustive]),
 ])
 def test_fast_formulation_equals_straightforward_under_etd4(over):
     params, static = build(_cfg(**over), save_every=0)
@@ -160,7 +163,9 @@ def test_gradients_through_etd4_match_finite_differences():
     fd_check(loss, {"Kc": params.controller.gains.Kc, "L": params.plant.motor.inductance, "Kp": params.controller.gains.Kp}, rtol=2e-4)
 
 
+# rk4's rollout is checked jit against eager and vmap against a loop in tests/test_rollout.py.
 @pytest.mark.slow
+@pytest.mark.exhaustive
 def test_etd4_jit_equals_eager_and_vmap_equals_loop():
     params, static = build(_cfg(**{"simulation.duration": 0.01, "proposed.Kc": [1000.0, 1000.0]}), save_every=0)
     short = static.truncated(1)

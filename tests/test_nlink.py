@@ -205,7 +205,9 @@ def test_three_link_config_errors(over, message):
 
 
 # ----------------------------------------------------------------------------- closed loop
-@pytest.mark.parametrize("kind", ["proposed", "standard"])
+# the standard controller on three links: exhaustive (--exhaustive); the full run compiles and costs its n = 3 law in
+# test_controller_flops_grow_with_n_and_standard_costs_more and tracks with it on two links throughout
+@pytest.mark.parametrize("kind", ["proposed", pytest.param("standard", marks=pytest.mark.exhaustive)])
 @pytest.mark.slow
 def test_both_controllers_track_the_three_link_circle(kind):
     """1 s of the 3-link circle with the wall contact (0.27 to 0.73 s): no divergence, small errors."""

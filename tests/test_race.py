@@ -308,8 +308,10 @@ def problem():
     return setup(short_cfg())
 
 
+# cmaes and random: exhaustive (both lower a quadratic in the fast tier and run on this objective in
+# test_resume_is_exact_for_each_method and test_race_outputs_are_written_and_consistent).
 @pytest.mark.slow
-@pytest.mark.parametrize("name", METHODS)
+@pytest.mark.parametrize("name", [pytest.param(m, marks=pytest.mark.exhaustive) if m in ("cmaes", "random") else m for m in METHODS])
 def test_each_method_lowers_the_short_rollout_objective(problem, name, tmp_path):
     from tuning.train import train
 

@@ -83,7 +83,9 @@ def run_entry(prog: str, body: Callable[[Sequence[str] | None], int], argv: Sequ
     try:
         if _hard_exit:  # a real command line (not a test calling main(argv)): reuse compiled programs
             from fatjax.util.cache import enable_persistent_cache
+            from fatjax.util.xla import use_cpu_defaults
 
+            use_cpu_defaults()  # before the first computation creates the CPU backend
             enable_persistent_cache()
         return body(argv)
     except KeyboardInterrupt:
