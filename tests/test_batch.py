@@ -142,7 +142,10 @@ def test_two_forced_host_devices_equal_one(tmp_path):
         np.savez(out, **res)
         """
     )
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    # The device count added to this process's flags (the suite's code generation, tests/conftest.py), so that
+    # both sides run the same XLA:CPU emitters: the loop and fusion emitters differ in the last bit.
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
     out = tmp_path / "two.npz"
     scen = json.dumps({k: v.tolist() for k, v in SCEN10.items()})
     proc = subprocess.run(
@@ -154,9 +157,10 @@ def test_two_forced_host_devices_equal_one(tmp_path):
     assert two["diverged"].dtype == bool
     one = simulate_batch(_cfg(), SCEN10, chunk=8)  # compiled already (chunks of 8)
     # 2 devices x 8 lanes against 1 device x 8 lanes: the same per-scenario code, but XLA's
-    # partitioned program may finish a derived metric (rms_voltage) in another order: 1 ulp.
+    # partitioned program may finish a derived metric in another order: 1 ulp (rms_voltage under
+    # XLA's fusion emitters; mse_task too under the loop emitters the suite runs, tests/conftest.py).
     _assert_same(two, one, 1e-14)
-    np.testing.assert_array_equal(two["mse_task"], one["mse_task"])
+    np.testing.assert_array_max_ulp(two["mse_task"], one["mse_task"], maxulp=1)
 
 
 def test_plant_keys_leave_the_controller_model_alone():
