@@ -7,9 +7,12 @@ from fatjax.config.load import load_config
 from fatjax.physics import arm
 from fatjax.physics.arm import ArmParams
 
-# A short tuning job: 0.05 s horizon, 4 iterations on 2 + 2 scenarios.
+# A short tuning job: 0.05 s horizon, 4 iterations on 2 + 2 scenarios. Forward Euler: these tests
+# check the tuner (methods, counters, checkpoints, resume, outputs), not the integrator, and a
+# one-stage step compiles in about a quarter of etd4's time (the integrators have their own tests).
 TUNE_SHORT = {
     "simulation.duration": 0.05,
+    "simulation.integrator": "euler",
     "tune.iterations": 4,
     "tune.batch": 2,
     "tune.train_samples": 2,

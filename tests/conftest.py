@@ -16,13 +16,15 @@ import os
 import shutil
 import tempfile
 
+from fatjax.util.env import is_off
+
 _OWNED = None  # the folder this process made (and removes at the end), if it made one
 if "FATJAX_TEST_JAX_CACHE" not in os.environ:
     _OWNED = tempfile.mkdtemp(prefix="fatjax-test-jax-cache-")
     os.environ["FATJAX_TEST_JAX_CACHE"] = _OWNED
 _CACHE = os.environ["FATJAX_TEST_JAX_CACHE"]
 # The command lines' setting (fatjax.util.cache reads "off" as no cache).
-os.environ["FATJAX_CACHE_DIR"] = "off" if _CACHE.strip().lower() in ("", "0", "off", "none") else _CACHE
+os.environ["FATJAX_CACHE_DIR"] = "off" if is_off(_CACHE) else _CACHE
 
 # The command lines' XLA:CPU code generation (fatjax.util.xla), so that the suite checks the code
 # they run and the in-process main(argv) calls match their subprocesses; before JAX's first computation.
@@ -65,7 +67,7 @@ def pytest_collection_modifyitems(session, config, items):
     --exhaustive (or FATJAX_EXHAUSTIVE=1), reported as skipped otherwise, never silently dropped."""
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable sort
-    if config.getoption("--exhaustive") or os.environ.get("FATJAX_EXHAUSTIVE", "") not in ("", "0"):
+    if config.getoption("--exhaustive") or not is_off(os.environ.get("FATJAX_EXHAUSTIVE", "")):
         return
     skip = pytest.mark.skip(reason="exhaustive: run with --exhaustive (docs/testing.md)")
     for item in items:

@@ -236,7 +236,8 @@ def test_infeasible_scenarios_are_flagged_not_clipped():
         "payload.t_off": [1.5, 1.5, 1.5, -0.0, 1.5],
         "robot.link_lengths": [[0.75, 0.75], [0.75, 0.75], [0.56, 0.56], [0.75, 0.75], [0.75, 0.75]],  # reach 1.12 m: the start (1.097 m) yes, h_d (from 1.13 m) no
     }
-    cfg = load_config(ROOT / "configs/circle.toml", {**OVERRIDES, "payload.t_on": 0.01})
+    # Forward Euler: the flagging is under test, not the integrator (a quarter of the compile).
+    cfg = load_config(ROOT / "configs/circle.toml", {**OVERRIDES, "payload.t_on": 0.01, "simulation.integrator": "euler"})
     bad, reasons = infeasible_scenarios(cfg, {k: np.asarray(v, float) for k, v in scen.items()}, 5)
     assert bad.tolist() == [False, True, True, True, True], reasons
     assert reasons == {"trajectory.start out of the arm's reach": 1, "h_d out of the arm's reach": 1, "payload.t_off before payload.t_on": 1,

@@ -117,17 +117,19 @@ def test_a_new_controller_is_one_file_and_one_registry_line(tmp_path, monkeypatc
 @pytest.mark.slow
 def test_nominal_runs_through_simulate_sweep_and_tune(tmp_path, capsys):
     """The commands on the nominal baseline, cheaply: simulate without figures, a sweep of 8,
-    the tuner with random search (its gradient is checked in tests/test_nominal.py)."""
+    the tuner with random search (its gradient is checked in tests/test_nominal.py); forward Euler
+    on a 0.05 s horizon (the commands are under test, not the integrator: a quarter of the compile)."""
     from tuning.cli import main as tune_main
 
-    assert fatjax_main(["simulate", "configs/circle.toml", "--set", "controller.kind=nominal", "--set", "simulation.duration=0.05"]) == 0
+    euler = ["--set", 'simulation.integrator="euler"']
+    assert fatjax_main(["simulate", "configs/circle.toml", "--set", "controller.kind=nominal", "--set", "simulation.duration=0.05", *euler]) == 0
     assert "mse_task" in capsys.readouterr().out
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(f'include = "{(config.Path.cwd() / "configs/sweep.toml").as_posix()}"\n[simulation]\nduration = 0.05\n'
-                     '[sweep]\nsamples = 8\nchunk = 8\ncontrollers = ["nominal"]\n')
+                     'integrator = "euler"\n[sweep]\nsamples = 8\nchunk = 8\ncontrollers = ["nominal"]\n')
     assert fatjax_main(["sweep", str(sweep), "--out", str(tmp_path / "sw"), "--no-plots"]) == 0
     assert "nominal: 8 scenarios" in capsys.readouterr().out
-    rc = tune_main(["configs/tune_nominal.toml", "--out", str(tmp_path / "tune"), "--set", "simulation.duration=0.05",
+    rc = tune_main(["configs/tune_nominal.toml", "--out", str(tmp_path / "tune"), "--set", "simulation.duration=0.05", *euler,
                     "--set", 'tune.method="random"', "--set", "tune.iterations=2", "--set", "tune.batch=2",
                     "--set", "tune.train_samples=2", "--set", "tune.validation_samples=2", "--set", "tune.validate_every=1",
                     "--set", "tune.checkpoint_every=1", "--set", "tune.random={population=2}"])

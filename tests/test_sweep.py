@@ -20,9 +20,12 @@ def _write(tmp_path, body, name="s.toml"):
     return path
 
 
+# Forward Euler in the sweep tests: the sweep (sampling, chunks, devices, outputs) is under test, not
+# the integrator, and a one-stage step compiles in about a quarter of the time.
 SWEEP = """
 [simulation]
 duration = 0.02
+integrator = "euler"
 [sweep]
 samples = 5
 seed = 3
@@ -275,7 +278,7 @@ def test_chunk_size_changes_results_only_in_the_last_bits():
     the sampled values are the same to the bit."""
     from fatjax.studies.sweep import run_sweep
 
-    cfg = load_config(ROOT / "configs/sweep.toml", {"simulation.duration": 0.05, "sweep.controllers": ["standard"]})
+    cfg = load_config(ROOT / "configs/sweep.toml", {"simulation.duration": 0.05, "simulation.integrator": "euler", "sweep.controllers": ["standard"]})
     a = run_sweep(cfg, sweep_spec(cfg, samples=16, chunk=8), show_progress=False)
     b = run_sweep(cfg, sweep_spec(cfg, samples=16, chunk=16), show_progress=False)
     assert a.chunk == 8 and b.chunk == 16
@@ -300,7 +303,8 @@ def test_two_process_distributed_sweep_equals_one_process(tmp_path):
     path = _write(tmp_path, "[sweep]\nsamples = 16\nchunk = 16\ncontrollers = [\"proposed\"]\n"
                   "[sweep.dist.\"payload.mass\"]\nkind = \"uniform\"\nlow = 0.0\nhigh = 4.0\n"
                   "[sweep.dist.\"wall.stiffness\"]\nkind = \"uniform\"\nlow = 1000.0\nhigh = 20000.0\n")
-    common = [sys.executable, "-m", "fatjax", "sweep", str(path), "--no-plots", "--set", "simulation.duration=0.02"]
+    common = [sys.executable, "-m", "fatjax", "sweep", str(path), "--no-plots", "--set", "simulation.duration=0.02",
+              "--set", 'simulation.integrator="euler"']
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     procs = [
         subprocess.Popen([*common, "--out", str(tmp_path / f"p{i}"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],

@@ -28,13 +28,13 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     from tuning.objective import make_value_and_grad
 
     # voltage_margin 0.8 keeps the effort penalty active, away from its kink at the limit.
-    # Forward Euler: the objective's assembly is under test, not the integrator (a quarter of the compile).
-    pb = setup(short_tune(**{"tune.voltage_margin": 0.8, "simulation.integrator": "euler"}))
+    # Forward Euler (TUNE_SHORT): the objective's assembly is under test, not the integrator.
+    pb = setup(short_tune(**{"tune.voltage_margin": 0.8}))
     loss_fn = make_batch_loss(pb.static, pb.spec)
     theta = initial_theta(pb.params, pb.spec)
     args = (pb.params, pb.train, pb.train_limits)
     rev = fd_check(lambda th: loss_fn(th, *args)[0], theta, rel=1e-4, rtol=1e-4)
-    fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.mode": "forward", "simulation.integrator": "euler"}))
+    fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.mode": "forward"}))
     loss, fwd = jax.jit(make_value_and_grad(pb.static, fwd_spec))(theta, *args)
     np.testing.assert_allclose(float(loss), float(loss_fn(theta, *args)[0]), rtol=1e-13)
     # Two exact modes, rounding apart: 1e-9 relative per entry, with an absolute floor of 1e-12 of the
@@ -100,6 +100,9 @@ BAD = [
     ({"tune.iterations": 0}, "tune.iterations: must be a positive integer"),
     ({"tune.validation_seed": 0}, "tune.validation_seed: must differ from tune.seed"),
     ({"tune.learnig_rate": 0.1}, "tune.learnig_rate: unknown key; did you mean 'learning_rate'"),
+    ({"tune.hinge": "smooth"}, "tune.hinge: "),
+    ({"tune.hinge_sharpness": 0.0}, "tune.hinge_sharpness: "),
+    ({"tune.hinge_sharpness": float("inf")}, "tune.hinge_sharpness: "),
 ]
 
 
@@ -119,6 +122,26 @@ def test_cli_bad_tune_config_exits_2(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
     assert "tune.iterations: must be a positive integer" in proc.stderr
+
+
+def test_softplus_hinge_is_smooth_above_relu_and_within_ln2_over_s():
+    """tune.hinge = "softplus": softplus(s x) / s lies on or above relu(x) (to rounding), within ln 2 / s of it (the gap
+    is largest at the limit, x = 0), with slope 1/2 there (relu's is 0: the kink a start at the
+    limit sits on) and a finite gradient everywhere; "relu" is relu."""
+    from tuning.objective import hinge
+
+    x = jnp.linspace(-0.5, 0.5, 2001)
+    for s in (10.0, 100.0, 1000.0):
+        spec = parse_tune(load_config("configs/tune_proposed.toml", {"tune.hinge": "softplus", "tune.hinge_sharpness": s}))
+        h = np.asarray(hinge(x, spec))
+        gap = h - np.maximum(np.asarray(x), 0.0)
+        assert np.all(gap >= -1e-15) and np.max(gap) <= np.log(2.0) / s * (1 + 1e-12)
+        np.testing.assert_allclose(gap[1000], np.log(2.0) / s, rtol=1e-12)
+        slope = jax.grad(lambda v, sp=spec: hinge(v, sp))
+        assert np.all(np.isfinite(np.asarray(jax.vmap(slope)(x))))
+        np.testing.assert_allclose(float(slope(0.0)), 0.5, rtol=1e-12)
+    relu_spec = parse_tune(load_config("configs/tune_proposed.toml"))
+    np.testing.assert_array_equal(np.asarray(hinge(x, relu_spec)), np.maximum(np.asarray(x), 0.0))
 
 
 def test_held_out_scenarios_are_in_no_config():

@@ -57,7 +57,12 @@ def _old_tree(dest: pathlib.Path) -> pathlib.Path:
     return dest / "before"
 
 
+# Exhaustive: the check of a finished migration (issue 19, closed) against one old commit, 56 CPU s in
+# its subprocesses; the rollout's correctness is checked directly elsewhere (the independent numpy
+# reference, fast against straightforward, the convergence orders). Run it after a change that is
+# meant to leave behaviour identical: python -m pytest tests/test_unchanged.py --exhaustive
 @pytest.mark.slow
+@pytest.mark.exhaustive
 def test_shipped_configs_print_the_same_metrics_as_before_the_layout_move():
     cases = {name: (str(ROOT / "configs" / path), SHORT + over) for name, (path, over) in CASES.items()}
     with tempfile.TemporaryDirectory() as tmp:

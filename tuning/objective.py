@@ -2,7 +2,11 @@
 
 theta = {gain name: log(gain)} (arrays shaped like the gains). For scenario i,
 
-    loss_i = mse_task + w_c mse_current + w_e relu(effort_i / limit_i - 1)^2,
+    loss_i = mse_task + w_c mse_current + w_e hinge(effort_i / limit_i - 1)^2,
+
+with hinge = relu (tune.hinge = "relu": C1, flat below the limit, so a start at the limit has no
+slope towards it) or softplus(s x) / s (tune.hinge = "softplus", s = tune.hinge_sharpness: smooth,
+>= relu, within ln 2 / s of it, slope 1/2 at the limit),
 
 or `divergence_loss` (a constant) if the rollout diverged; the batch loss is the mean,
 or CVaR_alpha: the mean of the worst ceil((1 - alpha) B) scenario losses.
@@ -49,6 +53,14 @@ def effort_of(metrics: Any, spec: TuneSpec) -> Array:
     return metrics.peak_voltage if spec.effort == "peak" else metrics.rms_voltage
 
 
+def hinge(x: Array, spec: TuneSpec) -> Array:
+    """The effort penalty's hinge of x = effort / limit - 1 (dimensionless), by tune.hinge."""
+    if spec.hinge == "relu":
+        return jax.nn.relu(x)
+    s = spec.hinge_sharpness
+    return jax.nn.softplus(s * x) / s
+
+
 def aggregate(losses: Array, spec: TuneSpec) -> Array:
     """Mean or CVaR_alpha of per-scenario losses (B,)."""
     if spec.objective == "mean":
@@ -62,7 +74,7 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Any]:
         m = rollout(replace(with_gains(params, theta, static.controller), scenario), static).metrics
-        penalty = jnp.square(jax.nn.relu(effort_of(m, spec) / limit - 1.0))
+        penalty = jnp.square(hinge(effort_of(m, spec) / limit - 1.0, spec))
         loss = m.mse_task + spec.weight_current * m.mse_current + spec.weight_effort * penalty
         return jnp.where(m.diverged, spec.divergence_loss, loss), m
 

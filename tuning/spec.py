@@ -17,7 +17,9 @@
     objective = "mean"             # mean | cvar  (CVaR at cvar_alpha: mean of the worst 1 - alpha)
     cvar_alpha = 0.8
     weight_current = 0.0           # x mse_current
-    weight_effort = 1.0            # x relu(effort / limit - 1)^2, a smooth (C1) penalty
+    weight_effort = 1.0            # x hinge(effort / limit - 1)^2, a smooth penalty
+    hinge = "relu"                 # relu (C1, flat up to the limit) | softplus (C-infinity: softplus(s x) / s)
+    hinge_sharpness = 100.0        # s of the softplus hinge, per unit of effort / limit (its value at the limit: ln 2 / s)
     effort = "peak"                # peak | rms voltage
     voltage_limit = "initial"      # a number in V, or "initial": the initial gains' value per scenario
     voltage_margin = 1.0           # the limit is voltage_margin x that
@@ -84,7 +86,9 @@ TUNE_FIELDS: dict[str, Field] = {
     "objective": Field("str", "mean", choices=("mean", "cvar"), doc="aggregate of the scenario losses"),
     "cvar_alpha": Field("float", 0.8, "alpha", doc="CVaR level in [0, 1)"),
     "weight_current": number(0.0, "nonneg", "x mse_current"),
-    "weight_effort": number(1.0, "nonneg", "x relu(effort / limit - 1)^2"),
+    "weight_effort": number(1.0, "nonneg", "x hinge(effort / limit - 1)^2"),
+    "hinge": Field("str", "relu", choices=("relu", "softplus"), doc="the effort penalty's hinge: relu, or softplus(s x) / s (smooth, nonzero slope at the limit)"),
+    "hinge_sharpness": number(100.0, "positive", "s of the softplus hinge, per unit of effort / limit"),
     "effort": Field("str", "peak", choices=("peak", "rms"), doc="peak or RMS voltage"),
     "voltage_margin": number(1.0, "positive", "the limit is voltage_margin x voltage_limit"),
     "mode": Field("str", "auto", choices=("auto", "reverse", "forward"), doc="gradient mode; auto by the number of tuned scalars"),
@@ -159,6 +163,8 @@ class TuneSpec:
     cvar_alpha: float
     weight_current: float
     weight_effort: float
+    hinge: str
+    hinge_sharpness: float
     effort: str
     voltage_limit: float | str
     voltage_margin: float

@@ -19,7 +19,7 @@ from fatjax.config.load import Config, build, use_precision
 from fatjax.sim.rollout import Params, Static
 from fatjax.studies.sweep import sample
 from tuning.methods import Method, Objective, StepInfo, make_method
-from tuning.objective import Theta, effort_of, gains_of, initial_theta, make_batch_loss, project
+from tuning.objective import Theta, aggregate, effort_of, gains_of, initial_theta, make_batch_loss, project
 from tuning.spec import TuneSpec, parse_tune
 
 
@@ -64,7 +64,7 @@ def setup(config: Config) -> Problem:
 
 _EVALUATORS: dict[tuple, Callable[..., Any]] = {}
 
-_LOSS_FIELDS = ("controller", "gains", "objective", "cvar_alpha", "weight_current", "weight_effort", "effort", "divergence_loss")
+_LOSS_FIELDS = ("controller", "gains", "objective", "cvar_alpha", "weight_current", "weight_effort", "hinge", "hinge_sharpness", "effort", "divergence_loss")
 
 
 def loss_key(static: Static, spec: TuneSpec) -> tuple:
@@ -73,11 +73,28 @@ def loss_key(static: Static, spec: TuneSpec) -> tuple:
 
 
 def make_evaluator(static: Static, spec: TuneSpec) -> Callable[..., Any]:
-    """evaluate(theta, params, scenarios, limits) -> (loss, (losses, metrics)), jitted once per (static, loss)."""
+    """evaluate(theta, params, scenarios, limits) -> (loss, (losses (B,), metrics (B,))) for any B.
+
+    One compiled program per (static, loss), of batch size tune.train_samples: a larger set (the
+    validation and held-out sets) runs through it in chunks of that size, the last padded with
+    copies of its last scenario (whose results are dropped), and the loss is aggregated over all
+    B scenarios (tuning.objective.aggregate). So the training, validation and held-out sets share
+    one forward compilation (each batch shape compiled its own: seconds on a cold cache)."""
     key = loss_key(static, spec)
     if key not in _EVALUATORS:
         _EVALUATORS[key] = jax.jit(make_batch_loss(static, spec))
-    return _EVALUATORS[key]
+    compiled, size = _EVALUATORS[key], spec.train_samples
+
+    def evaluate(theta: Theta, params: Params, scenarios: dict[str, jax.Array], limits: jax.Array) -> Any:
+        n = int(limits.shape[0])
+        if n == size:
+            return compiled(theta, params, scenarios, limits)
+        idx = np.minimum(np.arange(-(-n // size) * size), n - 1).reshape(-1, size)  # pad: repeat the last
+        parts = [compiled(theta, params, {k: v[i] for k, v in scenarios.items()}, limits[i])[1] for i in idx]
+        losses, metrics = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *parts)
+        return aggregate(losses, spec), (losses, metrics)
+
+    return evaluate
 
 
 def objective_of(pb: Problem) -> Objective:

@@ -11,13 +11,15 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from fatjax.util.env import is_off
+
 
 def cache_dir() -> Path | None:
-    """The cache folder, or None when FATJAX_CACHE_DIR is off / 0 / empty."""
+    """The cache folder, or None when FATJAX_CACHE_DIR is an off word (fatjax.util.env.is_off: off, 0, empty, ...)."""
     value = os.environ.get("FATJAX_CACHE_DIR")
     if value is None:
         return Path.home() / ".cache" / "fatjax" / "jax"
-    return None if value.strip().lower() in ("", "0", "off", "none") else Path(value)
+    return None if is_off(value) else Path(value)
 
 
 def enable_persistent_cache() -> Path | None:

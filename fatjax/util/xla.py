@@ -16,6 +16,8 @@ from __future__ import annotations
 import os
 from collections.abc import MutableMapping
 
+from fatjax.util.env import switched_off
+
 OPTION = "xla_cpu_use_fusion_emitters"
 FLAG = f"--{OPTION}=false"
 
@@ -28,7 +30,7 @@ def use_cpu_defaults(environ: MutableMapping[str, str] | None = None) -> bool:
     subprocesses inherit it).
     """
     env = os.environ if environ is None else environ
-    if env.get("FATJAX_XLA_DEFAULTS", "").strip().lower() in ("0", "off", "no", "false"):
+    if switched_off("FATJAX_XLA_DEFAULTS", env):
         return False
     flags = env.get("XLA_FLAGS", "")
     if OPTION in flags:
