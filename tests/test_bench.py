@@ -32,6 +32,7 @@ def _fake(ours_wall=0.01, ours_err=2e-5, dfx_wall=0.1, dfx_err=1e-4, scipy_wall=
         "gradient": {"batch": 8, **{k: {**per, "wall_s": v, "cpu_s": v, "per_scenario_s": v / 8, "per_scenario_cpu_s": v / 8, "first_call_s": 1.0}
                                     for k, v in (("fatjax_forward", forward), ("fatjax_grad", grad), ("diffrax_grad", grad_dfx))}},
         "tuning": tune,
+        "floor": {"flops_per_step": 5000.0, "n": 1024, "flops_per_s": 1e10, "cpu_flops_per_s": 5e9, "us_per_scenario_step": 0.5},
     }
     res["ratios"] = ratios(res)
     return res
@@ -65,6 +66,8 @@ def test_report_and_figure(tmp_path):
     res = _fake()
     text = report(res)
     assert "one rollout vs diffrax" in text and "target >= 10x: met" in text and "target >= 10x: NOT met" in text
+    # the floor line: 5000 flops / 1e10 flop/s = 0.5 us; the batch's 2 us a scenario-step (2 ms / 1000 steps) is 4x it
+    assert "floor: 5000 flops a step" in text and "= 0.500 us a scenario-step; the B=1024 batch takes 4x it" in text
     out = figure(res, tmp_path / "wp.png")
     assert out.stat().st_size > 1000 and not list(tmp_path.glob("*.tmp*"))
 
@@ -72,6 +75,9 @@ def test_report_and_figure(tmp_path):
 def test_rel_errors():
     e = rel_errors({"mse_task": 1.1, "mse_current": 0.5}, {"mse_task": 1.0, "mse_current": 1.0})
     assert abs(e["mse_task"] - 0.1) < 1e-12 and abs(e["mse_current"] - 0.5) < 1e-12
+    # every metric it is given (the tuning configs' rows judge peak_voltage too; ratios() reads it)
+    e = rel_errors({"mse_task": 1.0, "peak_voltage": 3.0}, {"mse_task": 2.0, "mse_current": 1.0, "peak_voltage": 2.0})
+    assert set(e) == {"mse_task", "peak_voltage"} and abs(e["peak_voltage"] - 0.5) < 1e-12
 
 
 def test_bench_bad_json_targets_are_one_line_errors_before_the_run(tmp_path, capsys):
@@ -113,3 +119,23 @@ def test_batch_per_scenario_step_and_tuning_grid_targets():
     assert res["ratios"]["tuning_grid_worst"] == 2e-4 and not res["ratios"]["met"]["tuning_grid"]
     text = report(res)
     assert "per scenario-step" in text and "tuning configs' grid" in text and "NOT met" in text
+
+
+def test_batch_floor_counts_the_step_and_measures_a_peak():
+    """The floor's parts are real: XLA's flop count of a step (thousands for the 2-link closed loop)
+    and a measured matmul throughput; the floor is their quotient."""
+    from fatjax.studies.bench import batch_floor
+
+    fl = batch_floor()
+    assert 1e3 < fl["flops_per_step"] < 1e6 and fl["flops_per_s"] > 1e8
+    assert fl["us_per_scenario_step"] == pytest.approx(1e6 * fl["flops_per_step"] / fl["flops_per_s"], rel=1e-12)
+
+
+def test_report_of_a_run_whose_targets_failed_keeps_the_measurements():
+    """A bug in the ratio arithmetic (fatjax.studies.bench.run catches it) must not lose a
+    ten-minute run: the report prints every measurement and says the targets were not computed."""
+    res = _fake()
+    res["ratios"], res["ratios_error"] = None, "KeyError: 'peak_voltage'"
+    text = report(res)
+    assert "work-precision" in text and "fatjax  B=1024" in text
+    assert text.rstrip().endswith("targets: NOT computed (KeyError: 'peak_voltage'); the measurements above are in bench.json")

@@ -285,7 +285,21 @@ def test_cli_writes_outputs(record, tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     got = dict(zip([p["name"] for p in report["parameters"]], [p["fitted"] for p in report["parameters"]], strict=True))
     np.testing.assert_allclose(fitted["robot"]["link_masses"], [got["robot.link_masses[0]"], got["robot.link_masses[1]"]], rtol=1e-10)
-    assert set(report) >= {"singular_values", "residual_rms", "unidentified_combinations", "timing"}
+    assert set(report) >= {"singular_values", "residual_rms", "unidentified_combinations", "timing", "covariance_log"}
+    # the covariance of log p that [tune.dist] kind = "identified" draws from: its diagonal is the
+    # reported relative standard errors squared, and it is symmetric positive semi-definite
+    cov = np.asarray(report["covariance_log"])
+    se = np.asarray([p["relative_standard_error"] for p in report["parameters"]], float)
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), se, rtol=1e-12)
+    np.testing.assert_allclose(cov, cov.T, rtol=0, atol=1e-15 * np.max(np.abs(cov)))
+    assert np.min(np.linalg.eigvalsh(cov)) >= -1e-12 * np.max(np.abs(cov))
+    # ... and a tuning job can draw its plants from it (tests/test_sweep.py checks the draws' statistics)
+    from fatjax.studies.sweep import parse_distributions, sample
+
+    dists = parse_distributions({k: {"kind": "identified", "report": str(out / "report.json")}
+                                 for k in ("robot.link_masses", "motor.resistance")}, where="tune.dist")
+    draws = sample(dists, 4, 0)
+    assert draws["robot.link_masses"].shape == (4, 2) and np.all(draws["motor.resistance"] > 0)
     # the fragment can be included in a config
     inc = tmp_path / "with_fit.toml"
     inc.write_text(f'include = ["{CIRCLE}", "{out / "fitted.toml"}"]\n')

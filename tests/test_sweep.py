@@ -334,3 +334,67 @@ def test_shipped_mismatch_sweep_runs_every_registered_controller():
     assert set(spec.dists) == {"payload.mass", "robot.link_masses", "motor.resistance"}
     for kind in spec.controllers:
         cfg.with_values({"controller.kind": kind, "payload.mass": 4.0, "robot.link_masses": [0.35, 0.35], "motor.resistance": [0.7, 0.7]})
+
+
+def _identify_report(tmp_path, identified=(True, True, True), cov=None, name="report.json"):
+    """A report.json as fatjax-identify writes it (the fields the "identified" kind reads): link
+    masses (2 entries) and one motor resistance, with a covariance of log p that correlates them."""
+    params = [
+        {"name": "robot.link_masses[0]", "key": "robot.link_masses", "index": 0, "fitted": 0.5, "identified": identified[0]},
+        {"name": "robot.link_masses[1]", "key": "robot.link_masses", "index": 1, "fitted": 0.7, "identified": identified[1]},
+        {"name": "payload.mass", "key": "payload.mass", "index": None, "fitted": 2.0, "identified": identified[2]},
+    ]
+    if cov is None:
+        sd = np.array([0.02, 0.05, 0.1])
+        corr = np.array([[1.0, 0.6, -0.3], [0.6, 1.0, 0.2], [-0.3, 0.2, 1.0]])
+        cov = (sd[:, None] * sd[None, :] * corr).tolist()
+    combos = [] if all(identified) else [{"relative": 1e-9, "log_weights": {"robot.link_masses[1]": 0.707, "payload.mass": -0.707}}]
+    path = tmp_path / name
+    path.write_text(json.dumps({"parameters": params, "covariance_log": cov, "unidentified_combinations": combos}))
+    return path
+
+
+def test_identified_kind_draws_the_fit_jointly_log_normal(tmp_path):
+    """kind = "identified": log of the draws has the report's fitted log values as mean and its
+    covariance (cross-key correlation included: the keys of one report are drawn jointly); the
+    draws are deterministic by seed and positive."""
+    path = _identify_report(tmp_path)
+    table = {k: {"kind": "identified", "report": str(path)} for k in ("robot.link_masses", "payload.mass")}
+    dists = parse_distributions(table, where="tune.dist")
+    assert dists["robot.link_masses"].shape == (2,) and dists["payload.mass"].shape == ()
+    a = sample(dists, 20000, 5)
+    assert a["robot.link_masses"].shape == (20000, 2) and a["payload.mass"].shape == (20000,)
+    x = np.log(np.column_stack([a["robot.link_masses"], a["payload.mass"]]))
+    rep = json.loads(path.read_text())
+    np.testing.assert_allclose(x.mean(axis=0), np.log([0.5, 0.7, 2.0]), atol=4 * 0.1 / np.sqrt(20000))
+    np.testing.assert_allclose(np.cov(x.T), rep["covariance_log"], rtol=0.05, atol=2e-5)
+    b = sample(dists, 20000, 5)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(sample(dists, 10, 6)["payload.mass"], a["payload.mass"][:10])
+    assert dists["payload.mass"].describe() == {"kind": "identified", "report": str(path), "fitted": [2.0], "std_log": [0.1]}
+
+
+@pytest.mark.parametrize("case, message", [
+    ("unidentified", "tune.dist.payload.mass: payload.mass is not identified by"),
+    ("not fitted", "tune.dist.motor.resistance: motor.resistance was not fitted in"),
+    ("missing", "tune.dist.payload.mass.report: cannot read"),
+    ("old", "has no covariance_log (written by an older fatjax-identify)"),
+    ("no report key", "tune.dist.payload.mass.report: missing parameter of identified"),
+])
+def test_identified_kind_refuses_what_the_report_does_not_support(tmp_path, case, message):
+    key = "motor.resistance" if case == "not fitted" else "payload.mass"
+    if case == "unidentified":
+        path = _identify_report(tmp_path, identified=(True, False, False))
+    elif case == "old":
+        path = _identify_report(tmp_path)
+        rep = json.loads(path.read_text())
+        del rep["covariance_log"]
+        path.write_text(json.dumps(rep))
+    else:
+        path = _identify_report(tmp_path) if case != "missing" else tmp_path / "nowhere.json"
+    body = {"kind": "identified"} if case == "no report key" else {"kind": "identified", "report": str(path)}
+    with pytest.raises(ConfigError) as err:
+        parse_distributions({key: body}, where="tune.dist")
+    assert message in str(err.value) and "\n" not in str(err.value)
+    if case == "unidentified":  # in the report's own words: the combination the data cannot tell apart
+        assert "+0.707 log robot.link_masses[1] -0.707 log payload.mass" in str(err.value)

@@ -57,4 +57,7 @@ def run(args: argparse.Namespace) -> int:
                 raise UsageError(f"--json: cannot write {str(args.json)!r}: {err.strerror or err}") from None
             written.append(Path(args.json))
         print("wrote " + ", ".join(str(w) for w in written))
+        if res.get("ratios") is None:  # measured and saved, but the targets could not be judged: not a success
+            print(f"bench: the targets could not be computed: {res.get('ratios_error')}", file=sys.stderr)
+            return 1
         return 0

@@ -22,10 +22,13 @@ DISTRIBUTIONS: dict[str, dict[str, Field]] = {
                   "std": Field("numbers", REQUIRED, "nonneg", doc="of log x; " + _NUMBERS)},
     "choice": {"values": Field("numbers", REQUIRED, length="rows", doc="the values drawn (numbers, or equal-length lists)"),
                "weights": Field("numbers", None, "nonneg", doc="one per value, positive sum (default: equal)")},
+    "identified": {"report": Field("str", REQUIRED, doc="a fatjax-identify report.json (path from the working directory): "
+                                   "log-normal about the fitted values with the fit's covariance, jointly with the other keys "
+                                   "drawn from the same report; a key with an entry the data do not identify is refused")},
 }
 """A distribution's parameters by kind (the `kind` key itself is not among them)."""
 
-DIST_DOC = ('{dotted config key: distribution}: [TABLE."KEY"] kind = "uniform" | "normal" | "lognormal" | "choice" '
+DIST_DOC = ('{dotted config key: distribution}: [TABLE."KEY"] kind = "uniform" | "normal" | "lognormal" | "choice" | "identified" '
             "and its parameters (see \"Distributions\" below); only keys that can vary per scenario")
 
 # ----------------------------------------------------------------------------- [sweep]

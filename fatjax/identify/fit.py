@@ -278,7 +278,9 @@ class Uncertainty(NamedTuple):
     weighted sensitivity (after eliminating the window states), descending; vectors: (P, P) the
     right-singular vectors as columns; unidentified: indices of the singular values below
     threshold * largest; identified: (P,) bool, False for parameters in those combinations;
-    se_log: (P,) standard errors of log p (NaN where not identified); se: (P,) in the keys' units.
+    se_log: (P,) standard errors of log p (NaN where not identified); se: (P,) in the keys' units;
+    cov_log: (P, P) the covariance of log p on the identified subspace (zero along the
+    unidentified combinations, whose variance the data do not bound).
     """
 
     s2: float
@@ -289,6 +291,7 @@ class Uncertainty(NamedTuple):
     identified: np.ndarray
     se_log: np.ndarray
     se: np.ndarray
+    cov_log: np.ndarray | None = None
 
 
 COMBINATION_WEIGHT = 0.1
@@ -319,4 +322,4 @@ def uncertainty(res: FitResult, spec: IdentifySpec, free: bool, n_windows: int, 
     se_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     se_log = np.where(identified, se_log, np.nan)
     p = np.exp(from_z(res.z, np.log(spec.lower), np.log(spec.upper)))
-    return Uncertainty(s2, dof, sv, vecs, unident, identified, se_log, p * se_log)
+    return Uncertainty(s2, dof, sv, vecs, unident, identified, se_log, p * se_log, cov)

@@ -158,6 +158,9 @@ def summary(ident: Identification) -> dict[str, Any]:
         "singular_values": [float(s) for s in unc.singular],
         "singular_values_relative": [float(s / unc.singular[0]) if unc.singular[0] > 0 else 0.0 for s in unc.singular],
         "sv_threshold": spec.sv_threshold,
+        # Covariance of log p (parameters in the order above) on the identified subspace: what
+        # [tune.dist] kind = "identified" draws from (fatjax.studies.sweep.distributions).
+        "covariance_log": None if unc.cov_log is None else [[float(x) for x in row] for row in np.asarray(unc.cov_log)],
         "unidentified_combinations": combos,
         "determined_combinations": determined,
         "residual_rms": ident.rms,

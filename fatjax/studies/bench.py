@@ -131,8 +131,8 @@ def _problem(over: dict[str, Any] | None = None, name: str = CASE):
 
 
 def rel_errors(values: dict[str, float], ref: dict[str, float]) -> dict[str, float]:
-    """|value / ref - 1| per metric."""
-    return {k: abs(float(values[k]) / float(ref[k]) - 1.0) for k in METRICS}
+    """|value / ref - 1| per metric of `values` (ref may hold more)."""
+    return {k: abs(float(values[k]) / float(ref[k]) - 1.0) for k in values if k in ref}
 
 
 def _metrics_of(m: Any) -> dict[str, float]:
@@ -375,6 +375,32 @@ def bench_gpu(repeats: int) -> dict[str, Any] | None:
 
 
 # ----------------------------------------------------------------------------- the run
+def matmul_peak(n: int = 1024, repeats: int = 5) -> dict[str, float]:
+    """This machine's measured float64 arithmetic peak: an n x n matmul (2 n^3 flops) through XLA
+    on every core, the fastest of `repeats` (flop/s)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)))
+    f = jax.jit(lambda x: x @ x)
+    t = timed(lambda: f(a), repeats)
+    return {"n": n, "flops_per_s": 2.0 * n**3 / t["best_wall_s"], "cpu_flops_per_s": 2.0 * n**3 / max(t["best_cpu_s"], 1e-12)}
+
+
+def batch_floor() -> dict[str, Any]:
+    """The arithmetic floor of a scenario-step: XLA's flop count of one straightforward RK4 step of the
+    bench case's closed loop (plant + controller + metrics integrands, fatjax.studies.scaling.step_flops)
+    over this machine's measured float64 peak (matmul_peak). A floor, not a forecast: it assumes every
+    flop at matmul throughput, which scalar-heavy code of this size does not reach."""
+    from fatjax.studies.scaling import step_flops
+
+    params, static = _problem()
+    _, flops = step_flops(params, static)
+    peak = matmul_peak()
+    return {"flops_per_step": flops, **peak, "us_per_scenario_step": 1e6 * flops / peak["flops_per_s"]}
+
+
 def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """All measurements; `quick`: fewer repeats, fewer peers, smaller batches (said in the output)."""
     import jax
@@ -402,6 +428,7 @@ def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | Non
     res["points"] = points
     say("batches ...")
     res["batch"] = batches(max(1, r - 2), 256 if quick else 1024, (16,) if quick else (16, 64))
+    res["floor"] = batch_floor()
     say("gradients ...")
     res["gradient"] = gradients(max(1, r - 2), 8)
     res["gpu"] = bench_gpu(2)
@@ -416,7 +443,10 @@ def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | Non
         res["machine"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
     except (ImportError, OSError):
         res["machine"]["peak_rss_mb"] = None
-    res["ratios"] = ratios(res)
+    try:
+        res["ratios"] = ratios(res)
+    except Exception as err:  # an arithmetic bug must not lose minutes of measurements: they are still reported and saved
+        res["ratios"], res["ratios_error"] = None, f"{type(err).__name__}: {err}"
     return res
 
 
@@ -532,6 +562,12 @@ def report(res: dict[str, Any]) -> str:
               f"   (whole batch {b['fatjax']['wall_s']:.2f} s, first call incl. compile {b['fatjax']['first_call_s']:.1f} s)"]
     for row in b["diffrax"]:
         lines.append(f"  diffrax B={row['batch']:<4} {_t(row['per_rollout_s'], row['per_rollout_cpu_s'])}   (Tsit5 rtol 1e-4)")
+    fl = res.get("floor")
+    if fl:
+        lines.append(f"  floor: {fl['flops_per_step']:.0f} flops a step (XLA's count, one straightforward RK4 step) / "
+                     f"{fl['flops_per_s']:.3g} flop/s (float64 {fl['n']}x{fl['n']} matmul, all cores) = "
+                     f"{fl['us_per_scenario_step']:.3f} us a scenario-step; the B={b['fatjax']['batch']} batch takes "
+                     f"{1e6 * b['fatjax']['per_rollout_s'] / _point(res, 'fatjax graded (default)')['steps'] / fl['us_per_scenario_step']:.0f}x it")
     g = res["gradient"]
     lines += ["", f"gradient of the mean mse_task over {g['batch']} payload masses w.r.t. Kp, per scenario"]
     for key, label in (("fatjax_forward", "fatjax forward (value only)"), ("fatjax_grad", "fatjax reverse mode"),
@@ -549,6 +585,9 @@ def report(res: dict[str, Any]) -> str:
             lines.append(f"  {key:<5} {x['wall_s']:7.1f} s wall" + (f"  FAILED: {x['error']}" if x.get("error") else ""))
         lines.append(f"  compilation (cold - warm)  {tune['compile_s']:.1f} s")
     rt = res["ratios"]
+    if rt is None:
+        lines += ["", f"targets: NOT computed ({res.get('ratios_error', 'no ratios')}); the measurements above are in bench.json"]
+        return "\n".join(lines)
     met = rt["met"]
     lines += ["", "targets (at equal or better accuracy than diffrax Tsit5 rtol 1e-4, the worse metric's error against the worse: "
               + ("yes" if rt["as_accurate_as_diffrax"] else "NO, so the speed targets count as not met") + ")",

@@ -26,9 +26,55 @@ class Distribution:
     kind: str
     params: Mapping[str, np.ndarray]
     shape: tuple[int, ...]
+    source: str = ""  # kind "identified": the report's path (keys of one report are drawn jointly)
 
     def describe(self) -> dict[str, Any]:
+        if self.kind == "identified":  # the key's own entries, not the report's whole covariance
+            idx = self.params["index"].astype(int)
+            return {"kind": self.kind, "report": self.source, "fitted": np.exp(self.params["mean_log"][idx]).tolist(),
+                    "std_log": np.sqrt(np.diag(self.params["cov_log"])[idx]).tolist()}
         return {"kind": self.kind, **{k: v.tolist() for k, v in self.params.items()}}
+
+
+def _combination_text(combo: Mapping[str, Any]) -> str:
+    """An unidentified combination as report.md words it: "+0.707 log a -0.707 log b"."""
+    return " ".join(f"{w:+.3f} log {n}" for n, w in combo.get("log_weights", {}).items())
+
+
+def identified(name: str, key: str, path: str) -> Distribution:
+    """kind = "identified": `key`'s entries from a fatjax-identify report.json, log-normal about the
+    fitted values with the fit's covariance of log p. ConfigError (one line naming `name`) when the
+    report cannot be read, does not fit `key`, leaves an entry of it unidentified (quoting the
+    report's unidentified combinations), or has no covariance (an older report)."""
+    import json
+    from pathlib import Path
+
+    where = f"{name}.report"
+    try:
+        rep = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"{where}: cannot read {path!r} as a fatjax-identify report.json ({err})") from None
+    if not isinstance(rep, dict) or not isinstance(rep.get("parameters"), list):
+        raise ConfigError(f"{where}: {path!r} is not a fatjax-identify report.json (no \"parameters\" list)")
+    if rep.get("covariance_log") is None:
+        raise ConfigError(f"{where}: {path!r} has no covariance_log (written by an older fatjax-identify); run fatjax-identify again")
+    ps = rep["parameters"]
+    mine = [i for i, p in enumerate(ps) if p.get("key") == key]
+    if not mine:
+        fitted = sorted({p.get("key") for p in ps})
+        raise ConfigError(f"{name}: {key} was not fitted in {path!r} (it fits {', '.join(map(str, fitted))})")
+    for i in mine:
+        if not ps[i].get("identified"):
+            combos = "; ".join(_combination_text(c) for c in rep.get("unidentified_combinations", [])) or "see its report.md"
+            raise ConfigError(f"{name}: {ps[i]['name']} is not identified by {path!r}: the data cannot tell apart "
+                              f"(sum of weight x log parameter undetermined) {combos}")
+    cov = np.asarray(rep["covariance_log"], float)
+    if cov.shape != (len(ps), len(ps)) or not np.all(np.isfinite(cov)):
+        raise ConfigError(f"{where}: {path!r} has a covariance_log that is not a finite {len(ps)}x{len(ps)} matrix")
+    mean_log = np.log(np.asarray([p["fitted"] for p in ps], float))
+    vector = ps[mine[0]].get("index") is not None
+    shape = (len(mine),) if vector else ()
+    return Distribution("identified", {"index": np.asarray(mine, float), "mean_log": mean_log, "cov_log": cov}, shape, source=str(path))
 
 
 def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> dict[str, Distribution]:
@@ -56,6 +102,9 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
         fields = DISTRIBUTIONS[kind]
         checked = check_table(name, fields, {p: v for p, v in body.items() if p != "kind"},
                               unknown=f"not a parameter of {kind} (takes {', '.join(fields)})", missing=f"missing parameter of {kind}")
+        if kind == "identified":
+            out[key] = identified(name, key, checked["report"])
+            continue
         params = {p: np.asarray(v, dtype=float) for p, v in checked.items() if v is not None}
         if kind == "choice":
             vals = params["values"]
@@ -132,7 +181,8 @@ def sample(dists: Mapping[str, Distribution], n: int, seed: int) -> dict[str, np
     draw = _draw_fn()
     out: dict[str, np.ndarray] = {}
     with jax.default_device(jax.local_devices(backend="cpu")[0]):
-        for key in sorted(dists):
+        out.update(_sample_identified({k: d for k, d in dists.items() if d.kind == "identified"}, n, seed, draw, dtype))
+        for key in sorted(k for k, d in dists.items() if d.kind != "identified"):
             d = dists[key]
             normal = d.kind in ("normal", "lognormal")
             shape = () if d.kind == "choice" else d.shape
@@ -150,4 +200,31 @@ def sample(dists: Mapping[str, Distribution], n: int, seed: int) -> dict[str, np
             else:
                 x = p["mean"] + p["std"] * u
                 out[key] = np.exp(x) if d.kind == "lognormal" else x
+    return out
+
+
+def _sample_identified(dists: Mapping[str, Distribution], n: int, seed: int, draw: Any, dtype: Any) -> dict[str, np.ndarray]:
+    """The keys of kind "identified", jointly per report: exp(mean + S z) with z standard normal
+    and S S^T the report's covariance of log p restricted to the drawn entries (S by eigh: the
+    covariance is singular along unidentified directions of other keys). Draw j of a group uses
+    the stream of (seed, "identified:" + report + the group's keys), fold_in j, as sample's do."""
+    import jax.numpy as jnp
+
+    out: dict[str, np.ndarray] = {}
+    for source in sorted({d.source for d in dists.values()}):
+        keys = sorted(k for k, d in dists.items() if d.source == source)
+        idx = np.concatenate([dists[k].params["index"].astype(int) for k in keys])
+        first = dists[keys[0]].params
+        mean, cov = first["mean_log"][idx], first["cov_log"][np.ix_(idx, idx)]
+        lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+        root = vec * np.sqrt(np.clip(lam, 0.0, None))
+        stream = _stream(seed, "identified:" + source + ":" + ",".join(keys))
+        blocks = [np.asarray(draw(stream, jnp.uint32(b), (idx.size,), True, dtype), float) for b in range(0, n, _BLOCK)]
+        x = np.exp(mean + np.concatenate(blocks)[:n] @ root.T)  # (n, entries)
+        at = 0
+        for k in keys:
+            d = dists[k]
+            m = d.params["index"].size
+            out[k] = x[:, at:at + m].reshape((n, *d.shape))
+            at += m
     return out
