@@ -587,7 +587,7 @@ def _ident(s: float, fitted: list[float]):
     from fatjax.identify.run import Identification
 
     spec = types.SimpleNamespace(names=("motor.resistance[0]", "motor.inductance[0]"), lower=np.array([0.1, 1e-3]), upper=np.array([10.0, 1.0]))
-    unc = Uncertainty(s * s, 100, np.ones(2), np.eye(2), [], np.ones(2, bool), np.zeros(2), np.zeros(2))
+    unc = Uncertainty(s * s, 100, np.ones(2), np.eye(2), [], np.ones(2, bool), np.zeros(2), np.zeros(2), np.zeros((2, 2)))
     return Identification(types.SimpleNamespace(spec=spec), np.array(fitted), None, unc, None, {"q[0]": s, "current[0]": 0.5 * s}, {"q[0]": s, "current[0]": 0.5 * s}, 0.0)
 
 

@@ -291,7 +291,7 @@ class Uncertainty(NamedTuple):
     identified: np.ndarray
     se_log: np.ndarray
     se: np.ndarray
-    cov_log: np.ndarray | None = None
+    cov_log: np.ndarray
 
 
 COMBINATION_WEIGHT = 0.1

@@ -10,6 +10,7 @@ import numpy as np
 
 from fatjax.config.load import Config
 from fatjax.identify.run import Identification, column_labels, summary
+from fatjax.studies.sweep.distributions import combination_text
 from fatjax.util.io import atomic_savefig, atomic_write_text, json_safe
 
 OUTPUT_FILES = ("fitted.toml", "report.md", "report.json", "residuals.png")
@@ -74,12 +75,12 @@ def report_markdown(s: dict[str, Any], source: str, config: str) -> str:
         lines.append("Combinations the data cannot tell apart (sum of weight x log parameter is undetermined):")
         lines.append("")
         for c in s["unidentified_combinations"]:
-            terms = " ".join(f"{w:+.3f} log {n}" for n, w in c["log_weights"].items())
+            terms = combination_text(c)
             lines.append(f"- relative singular value {c['relative']:.2e}: {terms}")
         lines += ["", "Combinations the data determine (right-singular vectors of the singular values above the threshold; "
                   "standard error of sum of weight x log parameter):", ""]
         for c in s["determined_combinations"]:
-            terms = " ".join(f"{w:+.3f} log {n}" for n, w in c["log_weights"].items())
+            terms = combination_text(c)
             lines.append(f"- s.e. {c['standard_error']:.2e}: {terms}")
     elif all(p["identified"] for p in s["parameters"]):
         lines.append("Every fitted parameter is identified (no singular value below the threshold).")

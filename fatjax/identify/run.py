@@ -160,7 +160,7 @@ def summary(ident: Identification) -> dict[str, Any]:
         "sv_threshold": spec.sv_threshold,
         # Covariance of log p (parameters in the order above) on the identified subspace: what
         # [tune.dist] kind = "identified" draws from (fatjax.studies.sweep.distributions).
-        "covariance_log": None if unc.cov_log is None else [[float(x) for x in row] for row in np.asarray(unc.cov_log)],
+        "covariance_log": np.asarray(unc.cov_log, float).tolist(),
         "unidentified_combinations": combos,
         "determined_combinations": determined,
         "residual_rms": ident.rms,

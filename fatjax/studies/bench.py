@@ -132,7 +132,7 @@ def _problem(over: dict[str, Any] | None = None, name: str = CASE):
 
 def rel_errors(values: dict[str, float], ref: dict[str, float]) -> dict[str, float]:
     """|value / ref - 1| per metric of `values` (ref may hold more)."""
-    return {k: abs(float(values[k]) / float(ref[k]) - 1.0) for k in values if k in ref}
+    return {k: abs(float(values[k]) / float(ref[k]) - 1.0) for k in values}
 
 
 def _metrics_of(m: Any) -> dict[str, float]:

@@ -36,8 +36,9 @@ class Distribution:
         return {"kind": self.kind, **{k: v.tolist() for k, v in self.params.items()}}
 
 
-def _combination_text(combo: Mapping[str, Any]) -> str:
-    """An unidentified combination as report.md words it: "+0.707 log a -0.707 log b"."""
+def combination_text(combo: Mapping[str, Any]) -> str:
+    """A combination of log parameters of a fatjax-identify report ({"log_weights": {name: w}}) in the
+    words its report.md and the "identified" kind's refusals use: "+0.707 log a -0.707 log b"."""
     return " ".join(f"{w:+.3f} log {n}" for n, w in combo.get("log_weights", {}).items())
 
 
@@ -65,7 +66,7 @@ def identified(name: str, key: str, path: str) -> Distribution:
         raise ConfigError(f"{name}: {key} was not fitted in {path!r} (it fits {', '.join(map(str, fitted))})")
     for i in mine:
         if not ps[i].get("identified"):
-            combos = "; ".join(_combination_text(c) for c in rep.get("unidentified_combinations", [])) or "see its report.md"
+            combos = "; ".join(combination_text(c) for c in rep.get("unidentified_combinations", [])) or "see its report.md"
             raise ConfigError(f"{name}: {ps[i]['name']} is not identified by {path!r}: the data cannot tell apart "
                               f"(sum of weight x log parameter undetermined) {combos}")
     cov = np.asarray(rep["covariance_log"], float)
