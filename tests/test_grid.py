@@ -93,10 +93,12 @@ def test_closed_loop_converges_at_fourth_order_on_graded_grids():
 # The shipped configs at their defaults, with the controllers `fatjax reproduce` runs on them.
 # circle.toml and square.toml are their _payload twins without the payload, on the same grids;
 # `fatjax bench` prints every (config, registered controller) row, the suite keeps these six for its time.
-# Two of the six are exhaustive (--exhaustive; `fatjax bench` prints every row): the standard law on the
-# square and the nominal one stay checked on the circle's grid and in tests/test_nominal.py.
+# Three of the six are exhaustive (--exhaustive; `fatjax bench` prints every row): the standard law on
+# both tasks (its fast path is checked against the straightforward one in tests/test_performance_guards.py)
+# and the nominal one (tests/test_nominal.py); the full run keeps the proposed law on the three tasks.
 SHIPPED = [
-    ("configs/circle_payload.toml", "proposed"), ("configs/circle_payload.toml", "standard"),
+    ("configs/circle_payload.toml", "proposed"),
+    pytest.param("configs/circle_payload.toml", "standard", marks=pytest.mark.exhaustive),
     ("configs/square_payload.toml", "proposed"),
     pytest.param("configs/square_payload.toml", "standard", marks=pytest.mark.exhaustive),
     ("configs/circle_3link.toml", "proposed"),

@@ -36,7 +36,8 @@ def theta_like(spec):
 
 
 def quadratic(spec, inside=True):
-    """f(x) = 1/2 x^T A x - b^T x over the flat log-gains x (Box order): minimum x* = A^-1 b, in closed form."""
+    """f(x) = 1/2 (x - x*)^T A (x - x*) over the flat log-gains x (Box order), minimum x* in closed form;
+    a sum of squares, residuals L^T (x - x*) / sqrt(2) with A = L L^T (what gauss_newton needs)."""
     th0 = theta_like(spec)
     box = Box(dict(spec.bounds), th0)
     rng = np.random.default_rng(7)
@@ -44,16 +45,18 @@ def quadratic(spec, inside=True):
     a = m @ m.T / box.dim + np.eye(box.dim)  # SPD, condition number ~ 10
     z_star = rng.uniform(0.2, 0.8, box.dim) if inside else np.full(box.dim, 1.7)  # outside: pushes onto the bounds
     x_star = box.lo + z_star * box.width
-    b = a @ x_star
-    a_j, b_j = jnp.asarray(a), jnp.asarray(b)
+    lt_j, xs_j = jnp.asarray(np.linalg.cholesky(a).T), jnp.asarray(x_star)
 
-    def loss(theta, data):
+    def residuals(theta, data):
         from jax.flatten_util import ravel_pytree
 
-        x = ravel_pytree(theta)[0]
-        return 0.5 * x @ a_j @ x - b_j @ x
+        return lt_j @ (ravel_pytree(theta)[0] - xs_j) / math.sqrt(2.0)
 
-    return Objective(loss, (), 1), box, np.linalg.solve(a, b), th0
+    def loss(theta, data):
+        r = residuals(theta, data)
+        return r @ r
+
+    return Objective(loss, (), 1, residuals=residuals), box, x_star, th0
 
 
 @pytest.mark.slow
@@ -164,7 +167,12 @@ def test_every_method_lowers_a_quadratic_from_the_same_start(spec):
 
 # ----------------------------------------------------------------------------- bad input, before any work
 BAD_CONFIG = [
-    ({"tune.method": "cma"}, "tune.method: 'cma' is not one of adam, lbfgs, lbfgsb, cmaes, random; did you mean 'cmaes'"),
+    ({"tune.method": "cma"}, "tune.method: 'cma' is not one of adam, lbfgs, lbfgsb, gauss_newton, cmaes, random; did you mean 'cmaes'"),
+    ({"tune.gauss_newton": {"damping": 0.0}}, "tune.gauss_newton.damping: must be positive, got 0.0"),
+    ({"tune.gauss_newton": {"max_step": 1.5}}, "tune.gauss_newton.max_step: must lie in (0, 1]"),
+    ({"tune.gauss_newton": {"ftol": -1.0}}, "tune.gauss_newton.ftol: must be non-negative, got -1.0"),
+    ({"tune.gauss_newton": {"lambda": 1.0}}, "tune.gauss_newton.lambda: unknown key (known: damping, max_step, ftol)"),
+    ({"tune.method": "gauss_newton", "tune.objective": "cvar"}, "tune.objective: 'cvar' is not a sum of squares; method \"gauss_newton\" needs \"mean\""),
     ({"tune.cmaes": {"population": 1}}, "tune.cmaes.population: must be at least 2, got 1"),
     ({"tune.lbfgs": {"memory_size": 0}}, "tune.lbfgs.memory_size: must be at least 1, got 0"),
     ({"tune.lbfgs": {"max_linesearch_steps": 0}}, "tune.lbfgs.max_linesearch_steps: must be at least 1"),
@@ -308,10 +316,10 @@ def problem():
     return setup(short_cfg())
 
 
-# cmaes and random: exhaustive (both lower a quadratic in the fast tier and run on this objective in
-# test_resume_is_exact_for_each_method and test_race_outputs_are_written_and_consistent).
+# cmaes, random and gauss_newton: exhaustive (each lowers a quadratic in the fast tier and runs on this
+# objective in test_resume_is_exact_for_each_method; the first two also in the race test).
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [pytest.param(m, marks=pytest.mark.exhaustive) if m in ("cmaes", "random") else m for m in METHODS])
+@pytest.mark.parametrize("name", [pytest.param(m, marks=pytest.mark.exhaustive) if m in ("cmaes", "random", "gauss_newton") else m for m in METHODS])
 def test_each_method_lowers_the_short_rollout_objective(problem, name, tmp_path):
     from tuning.train import train
 
@@ -568,3 +576,38 @@ def test_gains_on_a_bound_are_flagged():
     assert on_bounds({"Kp": np.array([7990.0, 301.0]), "gamma_xi": np.array(1e-4)}, bounds) == []
     line = bounds_line(flags)
     assert "Kp[0] (upper 8000)" in line and "gamma_xi (lower 1e-06)" in line and "\n" not in line
+
+
+# ----------------------------------------------------------------------------- gauss_newton
+def test_gauss_newton_reaches_the_minimum_of_a_least_squares_quadratic(spec):
+    """Residuals linear in x: one undamped Gauss-Newton step is the exact minimiser, so with a tiny
+    damping the first accepted trial (iteration 1) lands on x* to rounding, and the method then stops."""
+    s = parse_tune(short_cfg(**{"tune.gauss_newton": {"damping": 1e-14, "max_step": 1.0}}))
+    obj, box, x_star, th0 = quadratic(s)
+    m = make_method("gauss_newton", s, obj, th0)
+    state = m.init(th0)
+    infos = []
+    for k in range(6):
+        state, info = m.step(state, k)
+        infos.append(info)
+    x = box.from_theta(m.point(state)) * box.width + box.lo
+    np.testing.assert_allclose(x, x_star, rtol=0, atol=1e-9)
+    assert infos[0].grad_evals == 1 and infos[1].grad_evals == 0  # normal equations, then a forward-only trial
+    assert infos[-1].done
+
+
+def test_lm_trial_stays_in_the_box_and_holds_coordinates_pushed_outward():
+    from tuning.methods import lm_trial
+
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=(4, 4))
+    a = m @ m.T + np.eye(4)
+    z = np.array([0.0, 1.0, 0.5, 0.0])
+    g = np.array([2.0, -1.0, 0.3, -4.0])  # coordinate 0 at its lower bound with -g pointing down: held; 1 likewise at the top
+    for lam, max_step in ((1e-6, 1.0), (1.0, 0.1)):
+        z_new, pred = lm_trial(z, g, a, lam, max_step)
+        assert z_new[0] == 0.0 and z_new[1] == 1.0
+        assert np.all(z_new >= 0.0) and np.all(z_new <= 1.0)
+        assert np.max(np.abs(z_new - z)) <= max_step + 1e-15
+        dz = z_new - z
+        assert pred == pytest.approx(-(2 * g @ dz + dz @ a @ dz), rel=1e-14) and pred > 0  # a descent step of the model

@@ -12,18 +12,20 @@ def _metrics_close(a, b, rtol):
         np.testing.assert_allclose(np.asarray(getattr(a, name), float), np.asarray(getattr(b, name), float), rtol=rtol, err_msg=name)
 
 
+# The other registered controllers: exhaustive (a second instance of the property; each runs the
+# same rollout code, and the fast-against-straightforward guards cover their laws).
 @pytest.mark.slow
-def test_jit_equals_eager(short_cfg):
+@pytest.mark.parametrize("kind", [k if k == "proposed" else pytest.param(k, marks=pytest.mark.exhaustive) for k in registry.names()])
+def test_jit_equals_eager(short_cfg, kind):
     # A few graded steps (eager mode runs every op of every step one at a time).
     cfg = short_cfg(**{"simulation.duration": 0.002, "simulation.dt_min": 5e-5, "simulation.growth": 1.5, "simulation.dt_max": 4e-4})
-    for kind in registry.names():
-        params, static = build(cfg.with_values({"controller.kind": kind}), save_every=0)
-        static = static.truncated(2)  # two steps carry the check; eager dispatches every op one by one
-        jitted = rollout(params, static)
-        with jax.disable_jit():
-            eager = rollout(params, static)  # the jitted function, run op by op
-        _metrics_close(jitted.metrics, eager.metrics, 1e-12)
-        np.testing.assert_allclose(jitted.final_state, eager.final_state, rtol=1e-12, atol=1e-14)
+    params, static = build(cfg.with_values({"controller.kind": kind}), save_every=0)
+    static = static.truncated(2)  # two steps carry the check; eager dispatches every op one by one
+    jitted = rollout(params, static)
+    with jax.disable_jit():
+        eager = rollout(params, static)  # the jitted function, run op by op
+    _metrics_close(jitted.metrics, eager.metrics, 1e-12)
+    np.testing.assert_allclose(jitted.final_state, eager.final_state, rtol=1e-12, atol=1e-14)
 
 
 def test_second_call_does_not_recompile(short_cfg):
@@ -89,3 +91,34 @@ def test_vmap_equals_loop(short_cfg):
         single = rollout(with_(params, kps[i], masses[i]), static).metrics
         for name in single._fields:
             np.testing.assert_allclose(np.asarray(getattr(batched, name)[i], float), np.asarray(getattr(single, name), float), rtol=1e-10, err_msg=name)
+
+
+@pytest.mark.parametrize("integrator", ["euler", pytest.param("rk4", marks=pytest.mark.slow), pytest.param("etd4", marks=pytest.mark.slow)])
+def test_stage_residuals_square_to_the_integrals(short_cfg, integrator):
+    """sum r^2 = mse_task (+ w_c mse_current): each integral is the step's own quadrature of the stage
+    errors, so the residuals reproduce it to rounding; a diverged run's rows are zero from its divergence
+    on, as its integrals freeze."""
+    import functools
+
+    from fatjax.sim.integrator import TABLEAUS
+    from fatjax.sim.reference import stage_residuals
+
+    params, static = build(short_cfg(**{"simulation.duration": 0.05, "simulation.integrator": integrator}), save_every=0)
+    n_stages, n = len(TABLEAUS[integrator].b), static.n_links
+    with_current = jax.jit(stage_residuals, static_argnums=1)
+    task_only = jax.jit(functools.partial(stage_residuals, weight_current=0.0), static_argnums=1)
+    cases = [params]
+    if integrator == "euler":  # the divergence guard is one code path for every tableau
+        cases.append(replace(params, {"proposed.Kc": [-600.0, -600.0]}))
+    for p in cases:
+        m = rollout(p, static).metrics
+        r, res = with_current(p, static, 0.7)
+        assert r.shape == (static.n_steps, 2 * n_stages * n)
+        np.testing.assert_allclose(float(jnp.sum(r**2)), float(m.mse_task + 0.7 * m.mse_current), rtol=1e-12)
+        r0, _ = task_only(p, static)
+        assert r0.shape == (static.n_steps, n_stages * n)
+        np.testing.assert_allclose(float(jnp.sum(r0**2)), float(m.mse_task), rtol=1e-12)
+        assert bool(res.metrics.diverged) == bool(m.diverged)
+        if bool(m.diverged):
+            k = int(np.searchsorted(np.asarray(static.grid.times(np.arange(static.n_steps))), float(m.divergence_time)))
+            assert np.all(np.asarray(r)[k:] == 0.0) and np.any(np.asarray(r)[: k] != 0.0)

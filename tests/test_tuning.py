@@ -24,17 +24,23 @@ def problem():
 
 @pytest.mark.slow
 def test_objective_gradient_matches_finite_differences_in_both_modes():
-    """Reverse mode against central differences, then forward mode (jacfwd) against reverse."""
+    """Reverse mode against central differences, then forward mode (jacfwd) against reverse, then
+    gauss_newton's residuals: their squares sum to the loss to rounding, and 2 J^T r (J by forward
+    mode, in box coordinates) is the reverse gradient x the box width."""
+    from jax.flatten_util import ravel_pytree
+
+    from tuning.methods import Box, normal_equations
     from tuning.objective import make_value_and_grad
+    from tuning.train import objective_of
 
     # voltage_margin 0.8 keeps the effort penalty active, away from its kink at the limit.
     # Forward Euler (TUNE_SHORT): the objective's assembly is under test, not the integrator.
-    pb = setup(short_tune(**{"tune.voltage_margin": 0.8}))
+    pb = setup(short_tune(**{"tune.voltage_margin": 0.8, "tune.weight_current": 0.3}))
     loss_fn = make_batch_loss(pb.static, pb.spec)
     theta = initial_theta(pb.params, pb.spec)
     args = (pb.params, pb.train, pb.train_limits)
     rev = fd_check(lambda th: loss_fn(th, *args)[0], theta, rel=1e-4, rtol=1e-4)
-    fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.mode": "forward"}))
+    fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.weight_current": 0.3, "tune.mode": "forward"}))
     loss, fwd = jax.jit(make_value_and_grad(pb.static, fwd_spec))(theta, *args)
     np.testing.assert_allclose(float(loss), float(loss_fn(theta, *args)[0]), rtol=1e-13)
     # Two exact modes, rounding apart: 1e-9 relative per entry, with an absolute floor of 1e-12 of the
@@ -42,6 +48,14 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     scale = max(float(np.max(np.abs(np.asarray(v)))) for v in rev.values())
     for k in theta:
         np.testing.assert_allclose(fwd[k], rev[k], rtol=1e-9, atol=1e-12 * scale, err_msg=k)
+    obj = objective_of(pb)
+    r = obj.residuals(theta, obj.data)
+    np.testing.assert_allclose(float(r @ r), float(loss), rtol=1e-12)
+    box = Box(dict(pb.spec.bounds), theta)
+    cost, g, _ = normal_equations(obj, box)(box.from_theta(theta), obj.data)
+    np.testing.assert_allclose(float(cost), float(loss), rtol=1e-12)
+    rev_z = np.asarray(ravel_pytree(rev)[0]) * box.width
+    np.testing.assert_allclose(2.0 * g, rev_z, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(rev_z))))
 
 
 @pytest.mark.slow

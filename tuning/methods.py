@@ -38,6 +38,7 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
+from fatjax.util import levenberg
 from tuning.objective import Theta, pick_mode, project
 from tuning.spec import TuneSpec
 
@@ -77,7 +78,8 @@ class Objective:
     (None: never cached, as for a test's closed-form objective); value(theta, data) -> scalar:
     optional, the same loss as a function already compiled for data's shape (tuning.train's
     evaluator), so that forward-only evaluations one point at a time (lbfgsb's screening) add no
-    compilation to a run (None: lbfgsb screens by one batched call of its own).
+    compilation to a run (None: lbfgsb screens by one batched call of its own); residuals(theta, data) ->
+    (M,): optional, a vector whose squares sum to loss (gauss_newton needs it).
     """
 
     loss: Callable[[Theta, Any], jax.Array]
@@ -86,6 +88,7 @@ class Objective:
     subset: Callable[[Any, jax.Array], Any] | None = None
     key: Hashable | None = None
     value: Callable[[Theta, Any], Any] | None = None
+    residuals: Callable[[Theta, Any], jax.Array] | None = None
 
 
 @dataclasses.dataclass
@@ -688,11 +691,176 @@ class Lbfgsb(Method):
         return {k: np.asarray(blob[k], dtype=np.asarray(like[k]).dtype).reshape(np.shape(like[k])).copy() for k in like}
 
 
+def normal_equations(obj: Objective, box: Box) -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(z (d,) in [0, 1], data) -> (cost, g, A): cost = |r|^2 (the training loss), g = J^T r (d,), A = J^T J
+    (d, d), with J = dr/dz by forward mode (one tangent per tuned scalar, no tape), reduced to d x d inside
+    the compiled call (the residual vector never leaves it)."""
+    if obj.residuals is None:
+        raise ValueError("gauss_newton: the objective gives no residuals (its loss is not a sum of squares)")
+
+    def normal(z: jax.Array, data: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
+        def r_of(zz: jax.Array) -> jax.Array:
+            return obj.residuals(box.to_theta(zz), data)
+
+        r = r_of(z)
+        jac = jax.jacfwd(r_of)(z)  # (M, d)
+        return r @ r, jac.T @ r, jac.T @ jac
+
+    f = _cached(None if obj.key is None else (obj.key, "gn-normal", box.dim, tuple(box.lo), tuple(box.width)), lambda: jax.jit(normal))
+
+    def call(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cost, g, a = f(jnp.asarray(np.asarray(z, np.float64)), data)
+        return np.asarray(cost, np.float64), np.asarray(g, np.float64), np.asarray(a, np.float64)
+
+    return call
+
+
+def lm_trial(z: np.ndarray, g: np.ndarray, a: np.ndarray, lam: float, max_step: float) -> tuple[np.ndarray, float]:
+    """Levenberg-Marquardt's trial point in the box [0, 1]^d and its predicted decrease of |r|^2.
+
+    At z with g = J^T r and A = J^T J: coordinates on a bound whose descent direction (-g) leaves the box
+    are held (an active set); the others solve (A + lam diag(A)) dz = -g (Marquardt's scaling; a floor of
+    1e-6 x the largest diagonal keeps the system regular); each coordinate's move is clipped to
+    max_step, then the point is projected into the box. Predicted
+    decrease: |r|^2 - |r + J dz|^2 = -(2 g.dz + dz.A dz) for the projected dz."""
+    d = len(z)
+    held = ((z <= 0.0) & (g > 0.0)) | ((z >= 1.0) & (g < 0.0))
+    free = np.flatnonzero(~held)
+    dz = np.zeros(d)
+    if len(free):
+        af = a[np.ix_(free, free)]
+        diag = np.diag(af).copy()
+        diag = np.maximum(diag, 1e-6 * max(float(diag.max()), 1e-300))
+        try:
+            dz[free] = np.linalg.solve(af + lam * np.diag(diag), -g[free])
+        except np.linalg.LinAlgError:
+            dz[free] = -g[free] / (lam * diag)
+        # Each coordinate clipped on its own (measured: scaling the whole step to max_step let the one
+        # coordinate with the largest move set every step's length). A clipped step that is no longer a
+        # descent step of the model (pred <= 0) is damped further by the caller, not evaluated.
+        dz = np.clip(dz, -max_step, max_step)
+    z_new = np.clip(z + dz, 0.0, 1.0)
+    dz = z_new - z
+    return z_new, float(-(2.0 * g @ dz + dz @ a @ dz))
+
+
+class GaussNewton(Method):
+    """Levenberg-Marquardt on the objective's residuals (tuning.objective.make_batch_residuals: the tracking
+    error at every RK stage weighted by the step's quadrature, the voltage hinge; their squares sum to the
+    loss) in box-normalised z = (log g - lo) / (hi - lo), bounds by an active set and projection (lm_trial).
+
+    One iteration of this method is one evaluation: at an accepted point the normal equations (cost,
+    J^T r, J^T J; J by forward mode, `d` tangents), else the cost of a trial point (forward only, through
+    the objective's compiled value when it has one). A trial that lowers the cost (gain ratio > 0) is
+    accepted and the damping falls, otherwise it rises and the next trial is solved from the same normal
+    equations (fatjax.util.levenberg: the rules fatjax-identify's fit uses too); a trial the box's
+    projection leaves with no predicted decrease is damped further without an evaluation. Stops (done)
+    when an accepted step lowers the cost by less than `ftol` of it, when a trial step is shorter than
+    XTOL, or when the damping exceeds 1e12. Its state is numpy arrays: checkpointed and resumed exactly.
+    """
+
+    name, gradient = "gauss_newton", True
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int, box: Box):
+        super().__init__(spec, objective, seed)
+        o = spec.opts("gauss_newton")
+        self.box = box
+        self.lam0, self.max_step, self.ftol = float(o["damping"]), float(o["max_step"]), float(o["ftol"])
+        self._normal = normal_equations(objective, box)
+        self._losses = _batched_losses(self, box) if objective.value is None else None
+
+    def init(self, theta0: Theta) -> Any:
+        d = self.box.dim
+        z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
+        return {
+            "z": z0, "cost": np.asarray(math.inf), "g": np.zeros(d), "a": np.zeros((d, d)),
+            "lam": np.asarray(self.lam0), "nu": np.asarray(2.0), "trial": z0.copy(), "pred": np.asarray(0.0),
+            "phase": np.asarray(0), "done": np.asarray(False), "accepted": np.asarray(0),
+            "best_z": z0.copy(), "best_f": np.asarray(math.inf), "skipped": np.asarray(0),
+        }
+
+    def _cost(self, z: np.ndarray) -> float:
+        if self._losses is not None:
+            return float(np.asarray(self._losses(jnp.asarray(z[None, :]), self.obj.data))[0])
+        return float(self.obj.value(self.box.host_theta(z), self.obj.data))
+
+    XTOL = 1e-12  # a trial step shorter than this (in box units, every coordinate) ends the method
+
+    def _propose(self, st: dict[str, Any]) -> None:
+        st["trial"], pred = lm_trial(st["z"], st["g"], st["a"], float(st["lam"]), self.max_step)
+        while not pred > 0.0 and float(st["lam"]) <= 1e12:  # the box's projection spoilt descent: damp more, no evaluation
+            lam, nu = levenberg.after_reject(float(st["lam"]), float(st["nu"]))
+            st["lam"], st["nu"] = np.asarray(lam), np.asarray(nu)
+            st["trial"], pred = lm_trial(st["z"], st["g"], st["a"], float(st["lam"]), self.max_step)
+        st["pred"] = np.asarray(pred)
+        st["phase"] = np.asarray(1)
+        if float(np.max(np.abs(st["trial"] - st["z"]))) <= self.XTOL:
+            st["done"] = np.asarray(True)  # at a minimum (or a corner of the box) to rounding: no step left
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        st = {key: np.array(v, copy=True) for key, v in state.items()}
+        n = self.obj.n
+        if bool(st["done"]):
+            return st, StepInfo(float(st["best_f"]), math.nan, 0, 0, int(st["skipped"]), done=True)
+        if int(st["phase"]) == 0:  # normal equations at the accepted point
+            cost, g, a = self._normal(st["z"], self.obj.data)
+            if not (np.isfinite(cost) and np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
+                # Only the start can get here (a trial is accepted on a finite cost): nothing to step from.
+                st["skipped"] = np.asarray(int(st["skipped"]) + 1)
+                st["done"] = np.asarray(True)
+                return st, StepInfo(float(st["best_f"]), math.nan, n, n, int(st["skipped"]), done=True)
+            st["cost"], st["g"], st["a"] = np.asarray(float(cost)), g, a
+            if float(cost) < float(st["best_f"]):
+                st["best_z"], st["best_f"] = st["z"].copy(), np.asarray(float(cost))
+            self._propose(st)
+            return st, StepInfo(float(st["best_f"]), float(2.0 * np.linalg.norm(g)), n, n, int(st["skipped"]), done=bool(st["done"]))
+        f = self._cost(st["trial"])  # phase 1: the trial point's cost, forward only
+        cost, pred = float(st["cost"]), float(st["pred"])
+        rho = levenberg.gain_ratio(cost, f, pred)
+        if not math.isfinite(f):
+            st["skipped"] = np.asarray(int(st["skipped"]) + 1)
+        if levenberg.accepted(rho):
+            st["z"] = st["trial"].copy()
+            lam, nu = levenberg.after_accept(float(st["lam"]), rho)
+            st["lam"], st["nu"], st["phase"] = np.asarray(lam), np.asarray(nu), np.asarray(0)
+            st["accepted"] = np.asarray(int(st["accepted"]) + 1)
+            if f < float(st["best_f"]):
+                st["best_z"], st["best_f"] = st["trial"].copy(), np.asarray(f)
+            if cost - f < self.ftol * cost:
+                st["done"] = np.asarray(True)
+        else:
+            lam, nu = levenberg.after_reject(float(st["lam"]), float(st["nu"]))
+            st["lam"], st["nu"] = np.asarray(lam), np.asarray(nu)
+            if float(st["lam"]) > 1e12:
+                st["done"] = np.asarray(True)
+            else:
+                self._propose(st)
+        return st, StepInfo(float(st["best_f"]), math.nan, n, 0, int(st["skipped"]), done=bool(st["done"]))
+
+    def warmup(self, theta0: Theta) -> None:
+        """Compile the normal equations and the trial cost (one evaluation each)."""
+        st = self.init(theta0)
+        self._normal(st["z"], self.obj.data)
+        self._cost(st["z"])
+
+    def point(self, state: Any) -> Theta:
+        return self.box.host_theta(state["best_z"])
+
+    def dump(self, state: Any) -> Any:
+        return {k: np.array(v, copy=True) for k, v in state.items()}
+
+    def load(self, blob: Any, theta0: Theta) -> Any:
+        like = self.init(theta0)
+        if set(blob) != set(like):
+            raise ValueError(f"gauss_newton state: expected keys {sorted(like)}, found {sorted(blob)}")
+        return {k: np.asarray(blob[k], dtype=np.asarray(like[k]).dtype).reshape(np.shape(like[k])).copy() for k in like}
+
+
 def make_method(name: str, spec: TuneSpec, objective: Objective, theta_like: Theta, seed: int | None = None) -> Method:
     seed = spec.seed if seed is None else seed
     if name == "adam":
         return Adam(spec, objective, seed)
     box = Box(dict(spec.bounds), theta_like)
-    cls = {"lbfgs": Lbfgs, "lbfgsb": Lbfgsb, "cmaes": Cmaes, "random": RandomSearch}[name]
+    cls = {"lbfgs": Lbfgs, "lbfgsb": Lbfgsb, "gauss_newton": GaussNewton, "cmaes": Cmaes, "random": RandomSearch}[name]
     return cls(spec, objective, seed, box)
 

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from fatjax.runs.batch import replace
+from fatjax.sim.reference import stage_residuals
 from fatjax.sim.rollout import Params, Static, rollout
 from tuning.spec import TuneSpec
 
@@ -61,6 +62,25 @@ def hinge(x: Array, spec: TuneSpec) -> Array:
     return jax.nn.softplus(s * x) / s
 
 
+@jax.custom_jvp
+def _relu_seen_at_zero(x: Array) -> Array:
+    return jax.nn.relu(x)
+
+
+@_relu_seen_at_zero.defjvp
+def _relu_seen_at_zero_jvp(primals: tuple[Array], tangents: tuple[Array]) -> tuple[Array, Array]:
+    (x,), (t,) = primals, tangents
+    # Slope 1 from just below the limit on: a start at the limit (voltage_limit = "initial") has its
+    # hinge at zero, where relu's slope is 0 and a Gauss-Newton model would not see the limit at all.
+    return jax.nn.relu(x), jnp.where(x > -1e-9, t, jnp.zeros_like(t))
+
+
+def hinge_residual(x: Array, spec: TuneSpec) -> Array:
+    """hinge(x) as a residual: the same value; for relu, the slope is 1 from x > -1e-9 on (a one-sided
+    linearisation, so that Gauss-Newton's model sees a limit it starts on)."""
+    return _relu_seen_at_zero(x) if spec.hinge == "relu" else hinge(x, spec)
+
+
 def aggregate(losses: Array, spec: TuneSpec) -> Array:
     """Mean or CVaR_alpha of per-scenario losses (B,)."""
     if spec.objective == "mean":
@@ -83,6 +103,36 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
         return aggregate(losses, spec), (losses, m)
 
     return batch_loss
+
+
+def make_batch_residuals(static: Static, spec: TuneSpec) -> Callable[..., Array]:
+    """residuals(theta, params, scenarios, limits) -> r (B * (M + 1),): the batch loss as a sum of
+    squares, sum(r**2) = make_batch_loss's value to rounding, for the "mean" objective (CVaR is not
+    a sum of squares: parse_tune refuses gauss_newton with it).
+
+    Scenario i contributes its stage_residuals (the tracking error, and the current error x
+    sqrt(weight_current), at every RK stage, weighted by the step's quadrature: M of them) and
+    sqrt(weight_effort) hinge(effort_i / limit_i - 1) (hinge_residual: its Jacobian sees a limit the
+    scenario sits on), all over sqrt(B); a diverged scenario
+    contributes zeros and sqrt(divergence_loss) (a constant: no slope), so the mean is the same."""
+    if spec.objective != "mean":
+        raise ValueError(f"tune.objective: {spec.objective!r} is not a sum of squares (gauss_newton needs \"mean\")")
+    w_c = float(spec.weight_current)
+
+    def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> Array:
+        p = replace(with_gains(params, theta, static.controller), scenario)
+        r, res = stage_residuals(p, static, w_c)
+        m = res.metrics
+        pen = math.sqrt(spec.weight_effort) * hinge_residual(effort_of(m, spec) / limit - 1.0, spec)
+        r = jnp.concatenate([r.reshape(-1), pen[None]])
+        dead = jnp.zeros_like(r).at[-1].set(math.sqrt(spec.divergence_loss))
+        return jnp.where(m.diverged, dead, r)
+
+    def residuals(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> Array:
+        rows = jax.vmap(per_scenario, in_axes=(None, None, 0, 0))(theta, params, scenarios, limits)
+        return rows.reshape(-1) / math.sqrt(rows.shape[0])
+
+    return residuals
 
 
 # mode = "auto": forward mode (one tangent per tuned scalar, no tape) for at most this many tuned

@@ -1,7 +1,7 @@
 """The [tune] table: what to tune, within which bounds, on which scenarios, for how long.
 
     [tune]
-    method = "lbfgsb"              # lbfgsb | adam | lbfgs | cmaes | random (same objective, bounds, penalty)
+    method = "lbfgsb"              # lbfgsb | gauss_newton | adam | lbfgs | cmaes | random (same objective, bounds, penalty)
     gains = ["Kp", "Kd", "Kc", "gamma_xi", "gamma_f"]   # names in [proposed] or [standard]
     iterations = 40                # adam / lbfgs steps, lbfgsb evaluation rounds, CMA-ES generations, random batches
     learning_rate = 0.08           # adam's keys: learning_rate, schedule, clip_norm, batch
@@ -35,6 +35,10 @@
     factr = 1e4                    # >= 0: stop when the loss falls by < factr x eps (absolute when the loss < 1)
     pgtol = 1e-10                  # >= 0: stop when the projected gradient in y = z / initial_step falls below it
     initial_step = 1.0             # in (0, 1]: the first trial step's length, a fraction of the box
+    [tune.gauss_newton]            # Levenberg-Marquardt on the residuals (objective = "mean"), z as lbfgsb's
+    damping = 1e-3                 # > 0: the initial lambda, x diag(J^T J)
+    max_step = 0.2                 # in (0, 1]: the largest move of one coordinate per step, a fraction of the box
+    ftol = 1e-6                    # >= 0: stop when an accepted step lowers the loss by less than this fraction
     [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
     memory_size = 10               # >= 1: curvature pairs kept
     max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
@@ -61,7 +65,7 @@ from fatjax.config.load import Config
 from fatjax.controllers import registry
 from fatjax.util.schema import ConfigError, Field, check_names, check_value, is_number, number, suggest
 
-METHODS = ("adam", "lbfgs", "lbfgsb", "cmaes", "random")
+METHODS = ("adam", "lbfgs", "lbfgsb", "gauss_newton", "cmaes", "random")
 
 # The [tune] table's keys, declared as the controller tables declare theirs (fatjax.util.schema.Field:
 # check_value checks the kind, finiteness, the choices and "positive" / "nonneg" floats). The
@@ -108,6 +112,11 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
         "factr": number(1e4, "nonneg", "stop when the loss falls by less than factr x machine epsilon (absolute below 1)"),
         "pgtol": number(1e-10, "nonneg", "stop when the projected gradient (in y = z / initial_step) is below this"),
         "initial_step": Field("float", 1.0, "frac", doc="length of the first trial step, as a fraction of the box (L-BFGS-B runs in z / initial_step)"),
+    },
+    "gauss_newton": {
+        "damping": number(1e-3, "positive", "Levenberg-Marquardt's initial damping lambda (x diag(J^T J))"),
+        "max_step": Field("float", 0.2, "frac", doc="the largest move of one coordinate in one step, a fraction of the box"),
+        "ftol": number(1e-6, "nonneg", "stop when an accepted step lowers the loss by less than this fraction of it"),
     },
     "cmaes": {"population": Field("int", 0, "min:2"), "sigma0": Field("float", 0.2, "frac")},
     "random": {"population": Field("int", 0, "min:1")},
@@ -271,6 +280,8 @@ def parse_tune(cfg: Config) -> TuneSpec:
         bounds[g] = (lo, hi)
     if t["batch"] > t["train_samples"]:
         raise ConfigError(f"tune.batch: {t['batch']} exceeds tune.train_samples {t['train_samples']}")
+    if t["method"] == "gauss_newton" and t["objective"] != "mean":
+        raise ConfigError(f"tune.objective: {t['objective']!r} is not a sum of squares; method \"gauss_newton\" needs \"mean\"")
     if t["seed"] == t["validation_seed"]:
         raise ConfigError("tune.validation_seed: must differ from tune.seed, so validation scenarios are held out")
     from fatjax.runs.batch import check_keys

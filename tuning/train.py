@@ -19,7 +19,7 @@ from fatjax.config.load import Config, build, use_precision
 from fatjax.sim.rollout import Params, Static
 from fatjax.studies.sweep import sample
 from tuning.methods import Method, Objective, StepInfo, make_method
-from tuning.objective import Theta, aggregate, effort_of, gains_of, initial_theta, make_batch_loss, project
+from tuning.objective import Theta, aggregate, effort_of, gains_of, initial_theta, make_batch_loss, make_batch_residuals, project
 from tuning.spec import TuneSpec, parse_tune
 
 
@@ -113,8 +113,15 @@ def objective_of(pb: Problem) -> Objective:
     def value(theta: Theta, data: Any) -> jax.Array:
         return evaluate(theta, *data)[0]
 
+    residuals = None
+    if pb.spec.objective == "mean":
+        batch_residuals = make_batch_residuals(pb.static, pb.spec)
+
+        def residuals(theta: Theta, data: Any) -> jax.Array:
+            return batch_residuals(theta, *data)
+
     return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset,
-                     key=loss_key(pb.static, pb.spec), value=value)
+                     key=loss_key(pb.static, pb.spec), value=value, residuals=residuals)
 
 
 def problem_method(pb: Problem, name: str | None = None) -> Method:

@@ -30,6 +30,7 @@ from jax import Array
 from fatjax.identify.replay import Windows, replay_window
 from fatjax.identify.spec import IdentifySpec
 from fatjax.runs.batch import replace
+from fatjax.util import levenberg
 
 
 class Structure(NamedTuple):
@@ -216,7 +217,7 @@ def levenberg_marquardt(
     progress: Callable[[str], None] | None = None, update_states: bool = True, label: str = "", states_only: bool = False,
 ) -> FitResult:
     """Minimise 0.5 |r(z, X)|^2 from (z0, X0) by Levenberg-Marquardt with Marquardt's diagonal
-    scaling and Nielsen's damping update; stops when a step lowers the cost by less than
+    scaling and Nielsen's damping update (fatjax.util.levenberg, shared with the Gauss-Newton tuner); stops when a step lowers the cost by less than
     `tolerance` (relative) or the step is tiny, or after `iterations` Jacobians.
 
     update_states False keeps X at X0 (the window states are not moved; same compiled code).
@@ -230,7 +231,7 @@ def levenberg_marquardt(
     compile_s = time.perf_counter() - start
     cost = 0.5 * float(np.sum(r * r))
     nb = normal_blocks(r, jz, jx)
-    lam, nu = 1e-3, 2.0
+    lam, nu = levenberg.INITIAL_DAMPING, 2.0
     history = [{"iteration": 0, "cost": cost, "step": 0.0, "lambda": lam}]
     if progress:
         progress(f"{label}iter   0  cost {cost:.6e}  (first Jacobian incl. compile {compile_s:.2f} s)")
@@ -240,17 +241,16 @@ def levenberg_marquardt(
         for _ in range(30):  # raise the damping until a step lowers the cost
             dz, dx, pred = lm_step(nb, free, lam, states_only)
             if not np.all(np.isfinite(dz)) or not np.all(np.isfinite(dx)) or np.max(np.abs(dz), initial=0.0) > MAX_DZ:
-                lam, nu = lam * nu, nu * 2.0
+                lam, nu = levenberg.after_reject(lam, nu)
                 continue
             r_new = np.asarray(residuals(st, data, jnp.asarray(z + dz), jnp.asarray(X + dx)))
             cost_new = 0.5 * float(np.sum(r_new * r_new)) if np.all(np.isfinite(r_new)) else np.inf
-            rho = (cost - cost_new) / pred if pred > 0 else -1.0
-            if rho > 0 and np.isfinite(cost_new):
+            rho = levenberg.gain_ratio(cost, cost_new, pred)
+            if levenberg.accepted(rho):
                 accepted = True
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
+                lam, nu = levenberg.after_accept(lam, rho)
                 break
-            lam, nu = lam * nu, nu * 2.0
+            lam, nu = levenberg.after_reject(lam, nu)
         if not accepted:
             # No damped step lowers the cost: a minimum if the gradient vanishes there,
             # otherwise the fit is stuck (reported as not converged).

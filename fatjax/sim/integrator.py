@@ -106,8 +106,9 @@ def exp_coefficients(tab: Tableau, z: Array) -> ExpCoefficients:
 
 
 def rk_step(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any,
-            stiff: tuple[slice, Array] | None = None) -> tuple[Array, Any]:
-    """One step of `tab` on y (m,); aux from the first stage.
+            stiff: tuple[slice, Array] | None = None, all_aux: bool = False) -> tuple[Array, Any]:
+    """One step of `tab` on y (m,); aux from the first stage (all_aux: a tuple of every stage's aux,
+    in stage order: a quantity integrated by the step is sum_s (dt / b_div) b[s] of its stage rates).
 
     stiff = (entries, rate): for an exponential tableau, y[entries]' = -rate y[entries] + N
     with rate (1/s, the entries' shape) integrated exactly; None or a classic tableau: plain RK.
@@ -133,7 +134,9 @@ def rk_step(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[Any, Any
                     lin = lin + dt * cf * (ks[j][sl] + rate * ys[j][sl])
             y_s = y_s.at[sl].set(lin)
         k, a = f(y_s, stage_inputs[node])
-        if s == 0:
+        if all_aux:
+            aux = (a,) if s == 0 else (*aux, a)
+        elif s == 0:
             aux = a
         ks.append(k)
         ys.append(y_s)
@@ -161,11 +164,12 @@ def euler(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: floa
 
 
 def integrator(name: str) -> Callable[..., tuple[Array, Any]]:
-    """step(f, y, stage_inputs, dt, stiff=None) of the tableau `name`."""
+    """step(f, y, stage_inputs, dt, stiff=None, all_aux=False) of the tableau `name`."""
     tab = TABLEAUS[name]
 
-    def step(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any, stiff: tuple[slice, Array] | None = None) -> tuple[Array, Any]:
-        return rk_step(tab, f, y, stage_inputs, dt, stiff)
+    def step(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any, stiff: tuple[slice, Array] | None = None,
+             all_aux: bool = False) -> tuple[Array, Any]:
+        return rk_step(tab, f, y, stage_inputs, dt, stiff, all_aux)
 
     step.__name__ = name
     return step

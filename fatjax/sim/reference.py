@@ -38,9 +38,33 @@ def _pack(ref: Reference) -> tuple[Array, Callable[[Array], Reference]]:
 def rollout_straightforward(params: Params, static: Static) -> RolloutResult:
     """One scenario by the straightforward formulation (this module's docstring), unjitted:
     `fatjax.sim.rollout.rollout_reference` jits it."""
+    return _straightforward(params, static, None)[0]
+
+
+def stage_residuals(params: Params, static: Static, weight_current: Array | float = 0.0) -> tuple[Array, RolloutResult]:
+    """The rollout's tracking errors at every RK stage, weighted so that their squares sum to
+    mse_task + weight_current * mse_current (to rounding): the residuals of a Gauss-Newton fit.
+
+    Returns (r, result): r (n_steps, S * n * c) with S the tableau's stages and c = 2 when
+    weight_current is given as nonzero (statically: a Python float 0.0 leaves the currents out), else 1;
+    entry (k, s, j) = sqrt(h_k b_s / (2 b_div)) (h - h_t)_j at step k's stage s (m sqrt(s)), then
+    sqrt(weight_current h_k b_s / (2 b_div)) (I - I_d)_j, since each integral is half the squared error
+    integrated by the step's own quadrature (docs/model.md, metrics). A diverged step and every later
+    one contribute zeros, as the frozen integrals do. result: the RolloutResult with no trajectory."""
+    with_current = not (isinstance(weight_current, float) and weight_current == 0.0)
+    result, rows = _straightforward(params, static, (with_current, weight_current))
+    return rows, result
+
+
+def _straightforward(params: Params, static: Static, residuals: tuple[bool, Array | float] | None) -> tuple[RolloutResult, Array | None]:
+    """The straightforward scan; residuals = (with_current, weight_current): record stage_residuals'
+    rows instead of the trajectory and return (RolloutResult without trajectory, rows)."""
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
     integrate = INTEGRATORS[static.integrator]
+    tab = TABLEAUS.get(static.integrator)
+    if residuals is not None and tab is None:
+        raise ValueError(f"stage_residuals: integrator {static.integrator!r} has no tableau (its quadrature weights)")
     grid, n_steps, n = static.grid, static.n_steps, static.n_links
     pp = params.plant
     dtype = pp.arm.link_lengths.dtype
@@ -74,19 +98,39 @@ def rollout_straightforward(params: Params, static: Static) -> RolloutResult:
         # Double where: once diverged, step from the (finite) initial state so that
         # neither values nor gradients of the discarded branch can be NaN.
         y_in = jnp.where(diverged, y0, y)
-        y_new, aux = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), h, stiff)
+        y_new, auxes = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), h, stiff, all_aux=residuals is not None)
+        aux = auxes[0] if residuals is not None else auxes
         plant_part = y_new[:n_plant]
         bad = ~jnp.all(jnp.isfinite(y_new)) | (jnp.max(jnp.abs(plant_part)) > static.divergence_threshold)
         y_next = jnp.where(diverged | bad, y, y_new)
         _, meas, out, _ = aux
         peaks = update_peaks(peaks, t, *peak_inputs(meas, out), bad)
-        return (y_next, peaks), (aux, on)
+        if residuals is None:
+            return (y_next, peaks), (aux, on)
+        return (y_next, peaks), (aux, on, _stage_rows(auxes, h, diverged | bad))
 
-    def sample(xs: tuple, aux: tuple, on: Array) -> Sample:
+    def _stage_rows(auxes: tuple, h: Array, frozen: Array) -> Array:
+        with_current, w_c = residuals
+        rows = []
+        for b, (_, meas, out, _) in zip(tab.b, auxes, strict=True):
+            # Double where: sqrt's derivative at a zero weight is never taken (h > 0, b > 0 for every tableau here).
+            w = jnp.where(frozen, 0.0, jnp.sqrt(h * (b / (2.0 * tab.b_div))))
+            rows.append(w * (meas.h - out.target))
+            if with_current:
+                rows.append(w * jnp.sqrt(w_c) * (meas.current - out.current_ref))
+        return jnp.concatenate(rows)
+
+    def sample(xs: tuple, aux: tuple, on: Array, *rows: Array) -> Sample | Array:
+        if residuals is not None:
+            return rows[0]
         return sample_of(pp, unpack(xs[0][0]), aux, on)
 
     xs_all = (stages, t_k, h_k)
     carry0 = (y0, initial_peaks(dtype))
-    (y_end, peaks), traj = scan_steps(step, sample, carry0, xs_all, n_steps, static.save_every)
+    save_every = static.save_every if residuals is None else 1
+    (y_end, peaks), traj = scan_steps(step, sample, carry0, xs_all, n_steps, save_every)
     integrals = unravel(y_end)[2]
-    return RolloutResult(finalize(integrals, peaks, static.duration, n), traj, y_end)
+    metrics = finalize(integrals, peaks, static.duration, n)
+    if residuals is None:
+        return RolloutResult(metrics, traj, y_end), None
+    return RolloutResult(metrics, None, y_end), traj
