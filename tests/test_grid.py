@@ -93,15 +93,18 @@ def test_closed_loop_converges_at_fourth_order_on_graded_grids():
 # The shipped configs at their defaults, with the controllers `fatjax reproduce` runs on them.
 # circle.toml and square.toml are their _payload twins without the payload, on the same grids;
 # `fatjax bench` prints every (config, registered controller) row, the suite keeps these six for its time.
-# Three of the six are exhaustive (--exhaustive; `fatjax bench` prints every row): the standard law on
-# both tasks (its fast path is checked against the straightforward one in tests/test_performance_guards.py)
-# and the nominal one (tests/test_nominal.py); the full run keeps the proposed law on the three tasks.
+# Four of the six are exhaustive (--exhaustive; `fatjax bench` prints every row): the standard law on
+# both tasks (its fast path is checked against the straightforward one in tests/test_performance_guards.py),
+# the nominal one (tests/test_nominal.py) and the 3-link arm (below); the full run keeps the proposed law
+# on the two 2-link tasks.
 SHIPPED = [
     ("configs/circle_payload.toml", "proposed"),
     pytest.param("configs/circle_payload.toml", "standard", marks=pytest.mark.exhaustive),
     ("configs/square_payload.toml", "proposed"),
     pytest.param("configs/square_payload.toml", "standard", marks=pytest.mark.exhaustive),
-    ("configs/circle_3link.toml", "proposed"),
+    # The 3-link arm hand-sets dt_max = 1e-4 s, REFERENCE's own: against it this row checks the initial
+    # transient's steps only, for 42 CPU s (`fatjax bench` prints it against its converged run).
+    pytest.param("configs/circle_3link.toml", "proposed", marks=pytest.mark.exhaustive),
     pytest.param("configs/circle_payload.toml", "nominal", marks=pytest.mark.exhaustive),
 ]
 

@@ -611,3 +611,29 @@ def test_lm_trial_stays_in_the_box_and_holds_coordinates_pushed_outward():
         assert np.max(np.abs(z_new - z)) <= max_step + 1e-15
         dz = z_new - z
         assert pred == pytest.approx(-(2 * g @ dz + dz @ a @ dz), rel=1e-14) and pred > 0  # a descent step of the model
+
+
+def test_gauss_newton_counts_and_skips_a_non_finite_trial(spec):
+    """A trial whose loss is NaN (a diverged scenario the objective does not catch) is rejected and
+    counted; the method goes on from the same point with more damping and still reaches x*."""
+    s = parse_tune(short_cfg(**{"tune.gauss_newton": {"damping": 1e-14, "max_step": 1.0}}))
+    obj, box, x_star, th0 = quadratic(s)
+    z_star, z0 = (x_star - box.lo) / box.width, box.from_theta(th0)
+    reach = 0.9 * float(np.sum((z_star - z0) ** 2))
+
+    def loss(theta, data):  # NaN on the far side of the way from the start to x*, within the first step
+        from jax.flatten_util import ravel_pytree
+
+        z = (ravel_pytree(theta)[0] - jnp.asarray(box.lo)) / jnp.asarray(box.width)
+        far = jnp.dot(z - jnp.asarray(z0), jnp.asarray(z_star - z0)) > reach
+        return jnp.where(far, jnp.nan, obj.loss(theta, data))
+
+    bad = Objective(loss, (), 1, residuals=obj.residuals)
+    m = make_method("gauss_newton", s, bad, th0)
+    state = m.init(th0)
+    for k in range(40):
+        state, info = m.step(state, k)
+        if info.done:
+            break
+    assert info.skipped >= 1
+    assert np.isfinite(info.loss) and info.loss < float(obj.loss(th0, ()))
