@@ -128,7 +128,8 @@ def test_default_grid_is_within_1e4_of_a_converged_run(path, kind):
 
 @pytest.mark.slow
 def test_payload_carried_by_the_steps_inside_the_window():
-    cfg = load_config("configs/circle_payload.toml", {"simulation.duration": 1.0, "simulation.save_every": 1})
+    # Forward Euler: the payload flag's steps are under test, not the integrator (the graded grid stays).
+    cfg = load_config("configs/circle_payload.toml", {"simulation.duration": 1.0, "simulation.save_every": 1, "simulation.integrator": "euler"})
     params, static = build(cfg)
     tr = rollout(params, static).trajectory
     t, on = np.asarray(tr.t), np.asarray(tr.payload_on)
@@ -141,7 +142,8 @@ def test_payload_carried_by_the_steps_inside_the_window():
 
 @pytest.mark.slow
 def test_save_every_that_does_not_divide_the_steps_records_whole_blocks():
-    cfg = load_config("configs/circle.toml", {"simulation.duration": 0.05, "simulation.save_every": 7})
+    # Forward Euler: the recording's blocks are under test, not the integrator (the graded grid stays).
+    cfg = load_config("configs/circle.toml", {"simulation.duration": 0.05, "simulation.save_every": 7, "simulation.integrator": "euler"})
     params, static = build(cfg)
     res = rollout(params, static)
     assert res.trajectory.t.shape == (static.n_steps // 7,)

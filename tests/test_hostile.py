@@ -574,7 +574,8 @@ def test_sweep_flags_and_counts_an_implausible_scenario_without_simulating_it(mo
         seen.append(True)
         return real(*a, **k)
 
-    out = batch.simulate_batch(_cfg(**{"simulation.duration": 0.01}), {"robot.link_com": [[0.375, 0.375], [0.9, 0.375]]})
+    # Forward Euler: the flagging is under test, not the integrator (a one-stage step compiles in a quarter of the time).
+    out = batch.simulate_batch(_cfg(**{"simulation.duration": 0.01, "simulation.integrator": "euler"}), {"robot.link_com": [[0.375, 0.375], [0.9, 0.375]]})
     assert out["infeasible"].tolist() == [False, True]
     assert np.isnan(out["mse_task"][1]) and np.isfinite(out["mse_task"][0])
 

@@ -72,7 +72,8 @@ def test_rollout_traces_once_per_shape(monkeypatch, short_cfg):
 
 @pytest.mark.slow
 def test_vmapped_batch_traces_once(short_cfg):
-    params, static = build(short_cfg(**{"simulation.duration": 0.003}), save_every=0)
+    # Forward Euler: the trace count is under test, not the integrator (a quarter of RK4's compile).
+    params, static = build(short_cfg(**{"simulation.duration": 0.003, "simulation.integrator": "euler"}), save_every=0)
     traces = []
 
     def one(mass):

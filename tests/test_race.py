@@ -637,3 +637,26 @@ def test_gauss_newton_counts_and_skips_a_non_finite_trial(spec):
             break
     assert info.skipped >= 1
     assert np.isfinite(info.loss) and info.loss < float(obj.loss(th0, ()))
+
+
+def test_race_leaves_gauss_newton_out_of_its_default_list_for_cvar_and_refuses_it_by_name(tmp_path, capsys):
+    from tuning.cli import main as tune_main
+
+    argv = ["race", "configs/tune_proposed.toml", "--set", 'tune.objective="cvar"', "--out", str(tmp_path / "r")]
+    assert tune_main([*argv, "--methods", "lbfgsb,gauss_newton"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--methods: gauss_newton needs tune.objective" in err[0]
+    assert not (tmp_path / "r").exists()
+
+
+def test_gauss_newton_jacobian_beyond_memory_is_refused_naming_train_samples(monkeypatch):
+    import tuning.checks as checks
+    from fatjax.runs import memory
+
+    cfg = load_config("configs/tune_proposed.toml", {"tune.method": "gauss_newton"})
+    s = parse_tune(cfg)
+    checks.check_tune_budget(cfg, s)  # fits on this machine
+    monkeypatch.setattr(memory, "available_bytes", lambda: 10_000_000)  # 10 MB
+    with pytest.raises(ConfigError) as err:
+        checks.check_tune_budget(cfg, s)
+    assert str(err.value).startswith("tune.train_samples: gauss_newton's Jacobian (")

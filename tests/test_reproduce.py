@@ -78,7 +78,8 @@ def test_payload_window_is_exactly_the_step_window():
     step k_on and differs from the next one on; it matches a run whose payload is never removed
     up to the state that starts step k_off and differs after."""
     cfg = load_config("configs/circle.toml", {"simulation.duration": 0.03, "payload.mass": 4.0, "simulation.dt": 1e-4,
-                                              "payload.t_on": 0.01, "payload.t_off": 0.02})  # a window inside the run
+                                              "payload.t_on": 0.01, "payload.t_off": 0.02,  # a window inside the run
+                                              "simulation.integrator": "euler"})  # the window is under test, not the integrator
     params, static = build(cfg, save_every=1)  # a uniform grid: the window is a step-index window
     dt = static.dt
     t_on, t_off = 0.01004, 0.02  # t_on off the step grid: rounds to step 100

@@ -40,7 +40,8 @@ def test_second_call_does_not_recompile(short_cfg):
 
 @pytest.mark.slow
 def test_recording_does_not_change_the_result(short_cfg):
-    params, static = build(short_cfg(), save_every=0)
+    # Forward Euler: the recording (one scan for every tableau) is under test, not the integrator.
+    params, static = build(short_cfg(**{"simulation.integrator": "euler"}), save_every=0)
     quiet = rollout(params, static)
     rec = rollout(params, static.__class__(**{**static.__dict__, "save_every": 10}))
     _metrics_close(quiet.metrics, rec.metrics, 1e-13)

@@ -55,7 +55,7 @@ def test_precision_float32_after_float64_in_one_process():
 
     from fatjax.config.load import build
 
-    short = {"simulation.duration": 0.05}
+    short = {"simulation.duration": 0.05, "simulation.integrator": "euler"}  # the dtype is under test, not the integrator
     try:
         a = simulate(load_config("configs/circle.toml", short))
         b = simulate(load_config("configs/circle.toml", {**short, "simulation.precision": "float32"}))

@@ -39,7 +39,8 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
     Work: steps x (training scenario-evaluations per iteration x tune.iterations + the validation
     set at each validation). Memory: the initial gains are evaluated on the whole training and
     validation sets in one batch, and a reverse-mode gradient keeps about one state per step for
-    each scenario of its batch (tune.batch for adam, the whole training set for lbfgs)."""
+    each scenario of its batch (tune.batch for adam, the whole training set for lbfgs); gauss_newton
+    holds its residual Jacobian (training scenarios x steps x stages x links, by tuned scalar)."""
     from fatjax.runs.memory import BATCH_STATE_COPIES, _gb, available_bytes, check_batch, check_run, scenario_bytes
 
     methods = methods or (spec.method,)
@@ -52,6 +53,22 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
         check_run(cfg, evals, 1, "tune.iterations (with tune.train_samples, tune.batch)")
     for n, key in ((spec.train_samples, "tune.train_samples"), (spec.validation_samples, "tune.validation_samples")):
         check_batch(cfg, n, n, 1, 1, keys=(key, key))
+    if "gauss_newton" in methods:
+        # The residual Jacobian (scenarios x steps x stages x links (x 2 with the current) x tuned
+        # scalars), held once inside the compiled call, and once more while J^T J is formed.
+        from fatjax.sim.integrator import TABLEAUS
+
+        kind = cfg["controller"]["kind"]
+        stages = len(TABLEAUS[cfg["simulation"]["integrator"]].b)
+        n = cfg.n_links
+        d = sum(len(v) if isinstance(v, list) else 1 for v in (cfg[kind][g] for g in spec.gains))
+        rows = spec.train_samples * (steps * stages * n * (2 if spec.weight_current > 0 else 1) + 1)
+        need = 2 * 8 * rows * (d + 1)
+        have = available_bytes()
+        if need > have:
+            raise ConfigError(f"tune.train_samples: gauss_newton's Jacobian ({rows} residuals x {d} gains) needs about {_gb(need)}, more "
+                              f"than the {_gb(have)} of memory available; lower tune.train_samples, shorten simulation.duration, "
+                              "or use method \"lbfgsb\"")
     grad = [min(spec.batch, spec.train_samples) if m == "adam" else spec.train_samples for m in methods if m in ("adam", "lbfgs")]
     if grad and spec.mode == "reverse":
         b = max(grad)

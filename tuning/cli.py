@@ -142,6 +142,10 @@ def run_race_cmd(args: argparse.Namespace) -> int:
     cfg, race_spec = _load(args.config, args.overrides, args.seed)
     from tuning.checks import check_tune_budget, check_validation_set
 
+    if race_spec.objective != "mean" and "gauss_newton" in methods:
+        if args.methods != ",".join(METHODS):
+            raise UsageError(f"--methods: gauss_newton needs tune.objective = \"mean\" (a sum of squares); {args.config} has {race_spec.objective!r}")
+        methods = [m for m in methods if m != "gauss_newton"]  # the default list: race the others
     check_validation_set(race_spec)
     check_tune_budget(cfg, race_spec, tuple(methods))
     _need_cma(methods)

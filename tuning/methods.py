@@ -1,6 +1,6 @@
-"""The five tuners behind one interface: `lbfgsb`, `adam`, `lbfgs`, `cmaes`, `random`.
+"""The six tuners behind one interface: `lbfgsb`, `gauss_newton`, `adam`, `lbfgs`, `cmaes`, `random`.
 
-All four minimise the same training objective (tuning.objective: mse_task + penalties,
+All six minimise the same training objective (tuning.objective: mse_task + penalties,
 the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
 
 - adam: optax adam on log-gains, projected into the box after every step (tuning.train's
@@ -11,6 +11,9 @@ the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
 - lbfgsb: scipy's L-BFGS-B in z (box-normalised log-gains), driven one value-and-gradient at a
   time through its reverse-communication routine, so its state is numpy arrays (exact resume);
   K starts in lockstep, their points one batched call; optional forward-only screening.
+- gauss_newton: Levenberg-Marquardt on the loss's residuals (tuning.objective.make_batch_residuals)
+  in the same z, J by forward mode reduced to J^T J inside the compiled call; one evaluation
+  (normal equations or a forward-only trial) per iteration; numpy state (exact resume).
 - cmaes: pycma's CMAEvolutionStrategy in box-normalised coordinates z in [0, 1]^d
   (z = (log-gain - lo) / (hi - lo), pycma's BoundTransform keeps candidates inside);
   each generation's candidates x training scenarios are one vmapped call.
