@@ -531,7 +531,26 @@ def space_filling(dim: int, count: int, seed: int) -> np.ndarray:
 _START, _NEW_X, _FG = 0, 1, 3
 
 
-class Lbfgsb(Method):
+class _NumpyStateMethod(Method):
+    """A method whose state is a dict of numpy arrays and numbers with the best point so far in
+    state["best_z"] (box coordinates): its point, and a dump / load that round-trips it exactly."""
+
+    box: Box
+
+    def point(self, state: Any) -> Theta:
+        return self.box.host_theta(state["best_z"])
+
+    def dump(self, state: Any) -> Any:
+        return {k: np.array(v, copy=True) for k, v in state.items()}
+
+    def load(self, blob: Any, theta0: Theta) -> Any:
+        like = self.init(theta0)
+        if set(blob) != set(like):
+            raise ValueError(f"{self.name} state: expected keys {sorted(like)}, found {sorted(blob)}")
+        return {k: np.asarray(blob[k], dtype=np.asarray(like[k]).dtype).reshape(np.shape(like[k])).copy() for k in like}
+
+
+class Lbfgsb(_NumpyStateMethod):
     """scipy's L-BFGS-B (the reference implementation, the routine scipy.optimize.minimize(method=
     "L-BFGS-B") runs) in box-normalised z in [0, 1]^d, driven one value-and-gradient at a time
     through its reverse-communication interface `setulb`, so its whole state (iterate, workspace
@@ -681,17 +700,6 @@ class Lbfgsb(Method):
             jax.block_until_ready(self._losses(jnp.asarray(np.tile(state["best_z"], (self.screen + 1, 1))), self.obj.data))
         self._vg(np.tile(state["best_z"], (self.K, 1)), self.obj.data)
 
-    def point(self, state: Any) -> Theta:
-        return self.box.host_theta(state["best_z"])
-
-    def dump(self, state: Any) -> Any:
-        return {k: np.array(v, copy=True) for k, v in state.items()}
-
-    def load(self, blob: Any, theta0: Theta) -> Any:
-        like = self.init(theta0)
-        if set(blob) != set(like):
-            raise ValueError(f"lbfgsb state: expected keys {sorted(like)}, found {sorted(blob)}")
-        return {k: np.asarray(blob[k], dtype=np.asarray(like[k]).dtype).reshape(np.shape(like[k])).copy() for k in like}
 
 
 def normal_equations(obj: Objective, box: Box) -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -747,7 +755,7 @@ def lm_trial(z: np.ndarray, g: np.ndarray, a: np.ndarray, lam: float, max_step: 
     return z_new, float(-(2.0 * g @ dz + dz @ a @ dz))
 
 
-class GaussNewton(Method):
+class GaussNewton(_NumpyStateMethod):
     """Levenberg-Marquardt on the objective's residuals (tuning.objective.make_batch_residuals: the tracking
     error at every RK stage weighted by the step's quadrature, the voltage hinge; their squares sum to the
     loss) in box-normalised z = (log g - lo) / (hi - lo), bounds by an active set and projection (lm_trial).
@@ -846,17 +854,6 @@ class GaussNewton(Method):
         self._normal(st["z"], self.obj.data)
         self._cost(st["z"])
 
-    def point(self, state: Any) -> Theta:
-        return self.box.host_theta(state["best_z"])
-
-    def dump(self, state: Any) -> Any:
-        return {k: np.array(v, copy=True) for k, v in state.items()}
-
-    def load(self, blob: Any, theta0: Theta) -> Any:
-        like = self.init(theta0)
-        if set(blob) != set(like):
-            raise ValueError(f"gauss_newton state: expected keys {sorted(like)}, found {sorted(blob)}")
-        return {k: np.asarray(blob[k], dtype=np.asarray(like[k]).dtype).reshape(np.shape(like[k])).copy() for k in like}
 
 
 def make_method(name: str, spec: TuneSpec, objective: Objective, theta_like: Theta, seed: int | None = None) -> Method:
