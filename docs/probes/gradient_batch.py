@@ -3,11 +3,11 @@
 
     python docs/probes/gradient_batch.py configs/tune_proposed.toml 1,8
 
-Prints, per B, the first call (compile) and the median of 3 calls, wall and process CPU.
+Prints, per B, the first call (compile) and the median of 3 calls, wall and process CPU
+(docs/probes/gradient_routes.py's timer).
 """
 
 import sys
-import time
 
 import jax
 
@@ -15,6 +15,8 @@ from fatjax.util.xla import use_cpu_defaults
 
 use_cpu_defaults()  # the command lines' XLA:CPU code generation
 jax.config.update("jax_enable_x64", True)
+
+from gradient_routes import timed  # noqa: E402  (the neighbouring probe, on sys.path as this script's folder)
 
 import tuning.objective as objective  # noqa: E402
 from fatjax.config.load import load_config  # noqa: E402
@@ -32,16 +34,7 @@ def main(config: str, sizes: list[int]) -> None:
             return bl(th, *a)[0]
 
         for name, fn in (("forward", jax.jit(loss)), ("reverse", jax.jit(jax.value_and_grad(loss)))):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(theta, *args))
-            first = time.perf_counter() - t0
-            walls, cpus = [], []
-            for _ in range(3):
-                t0, c0 = time.perf_counter(), time.process_time()
-                jax.block_until_ready(fn(theta, *args))
-                walls.append(time.perf_counter() - t0)
-                cpus.append(time.process_time() - c0)
-            print(f"B={b} {name}: first {first:.1f} s, median {sorted(walls)[1]:.3f} s wall, {sorted(cpus)[1]:.3f} s CPU", flush=True)
+            timed(f"B={b} {name}", fn, theta, args)  # first call, then the median of 3 (gradient_routes' timer)
 
 
 if __name__ == "__main__":
