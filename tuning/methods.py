@@ -701,7 +701,6 @@ class Lbfgsb(_NumpyStateMethod):
         self._vg(np.tile(state["best_z"], (self.K, 1)), self.obj.data)
 
 
-
 def normal_equations(obj: Objective, box: Box) -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(z (d,) in [0, 1], data) -> (cost, g, A): cost = |r|^2 (the training loss), g = J^T r (d,), A = J^T J
     (d, d), with J = dr/dz by forward mode (one tangent per tuned scalar, no tape), reduced to d x d inside

@@ -63,6 +63,7 @@ from typing import Any
 
 from fatjax.config.load import Config
 from fatjax.controllers import registry
+from fatjax.util import levenberg
 from fatjax.util.schema import ConfigError, Field, check_names, check_value, is_number, number, suggest
 
 METHODS = ("adam", "lbfgs", "lbfgsb", "gauss_newton", "cmaes", "random")
@@ -114,7 +115,7 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
         "initial_step": Field("float", 1.0, "frac", doc="length of the first trial step, as a fraction of the box (L-BFGS-B runs in z / initial_step)"),
     },
     "gauss_newton": {
-        "damping": number(1e-3, "positive", "Levenberg-Marquardt's initial damping lambda (x diag(J^T J))"),
+        "damping": number(levenberg.INITIAL_DAMPING, "positive", "Levenberg-Marquardt's initial damping lambda (x diag(J^T J))"),
         "max_step": Field("float", 0.2, "frac", doc="the largest move of one coordinate in one step, a fraction of the box"),
         "ftol": number(1e-6, "nonneg", "stop when an accepted step lowers the loss by less than this fraction of it"),
     },

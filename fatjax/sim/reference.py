@@ -61,15 +61,12 @@ def _straightforward(params: Params, static: Static, residuals: tuple[bool, Arra
     rows instead of the trajectory and return (RolloutResult without trajectory, rows)."""
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
-    integrate = INTEGRATORS[static.integrator]
-    tab = TABLEAUS.get(static.integrator)
-    if residuals is not None and tab is None:
-        raise ValueError(f"stage_residuals: integrator {static.integrator!r} has no tableau (its quadrature weights)")
+    integrate, tab = INTEGRATORS[static.integrator], TABLEAUS[static.integrator]  # one table: every integrator has a tableau
     grid, n_steps, n = static.grid, static.n_steps, static.n_links
     pp = params.plant
     dtype = pp.arm.link_lengths.dtype
     # The armature currents (entries 2n..3n of the flat state) for an exponential scheme.
-    stiff = (slice(2 * n, 3 * n), current_decay(params)) if TABLEAUS[static.integrator].exponential else None
+    stiff = (slice(2 * n, 3 * n), current_decay(params)) if tab.exponential else None
 
     # Time-only signals at every stage time (t_k, t_k + h_k/2, t_k + h_k), computed once
     # and fed to the scan as inputs.

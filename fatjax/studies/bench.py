@@ -454,6 +454,11 @@ def _point(res: dict[str, Any], method: str) -> dict[str, Any]:
     return next(p for p in res["points"] if p["method"] == method)
 
 
+def batch_us_per_scenario_step(res: dict[str, Any]) -> float:
+    """The batch's wall time per scenario and step (us), on the default graded grid's steps."""
+    return 1e6 * res["batch"]["fatjax"]["per_rollout_s"] / _point(res, "fatjax graded (default)")["steps"]
+
+
 def ratios(res: dict[str, Any]) -> dict[str, Any]:
     """The target ratios of this run, each with whether it is met."""
     ours = _point(res, "fatjax graded (default)")
@@ -475,7 +480,7 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
     b = res["batch"]
     out["batch_vs_diffrax"] = b["diffrax_best"]["per_rollout_s"] / b["fatjax"]["per_rollout_s"]
     out["batch_vs_diffrax_cpu"] = b["diffrax_best"]["per_rollout_cpu_s"] / b["fatjax"]["per_rollout_cpu_s"]
-    out["batch_us_per_scenario_step"] = 1e6 * b["fatjax"]["per_rollout_s"] / ours["steps"]
+    out["batch_us_per_scenario_step"] = batch_us_per_scenario_step(res)
     out["batch_scenario_steps_per_s"] = ours["steps"] / b["fatjax"]["per_rollout_s"]
     tg = res.get("tuning_grid") or []
     out["tuning_grid_worst"] = max((max(r["errors"]["mse_task"], r["errors"]["peak_voltage"]) for r in tg), default=None)
@@ -567,7 +572,7 @@ def report(res: dict[str, Any]) -> str:
         lines.append(f"  floor: {fl['flops_per_step']:.0f} flops a step (XLA's count, one straightforward RK4 step) / "
                      f"{fl['flops_per_s']:.3g} flop/s (float64 {fl['n']}x{fl['n']} matmul, all cores) = "
                      f"{fl['us_per_scenario_step']:.3f} us a scenario-step; the B={b['fatjax']['batch']} batch takes "
-                     f"{1e6 * b['fatjax']['per_rollout_s'] / _point(res, 'fatjax graded (default)')['steps'] / fl['us_per_scenario_step']:.0f}x it")
+                     f"{batch_us_per_scenario_step(res) / fl['us_per_scenario_step']:.0f}x it")
     g = res["gradient"]
     lines += ["", f"gradient of the mean mse_task over {g['batch']} payload masses w.r.t. Kp, per scenario"]
     for key, label in (("fatjax_forward", "fatjax forward (value only)"), ("fatjax_grad", "fatjax reverse mode"),
