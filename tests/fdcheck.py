@@ -5,10 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def fd_check(loss, x: dict, rel=1e-3, rtol=1e-4):
-    """Compare jax.grad(loss) at the dict x of arrays with central differences, entry by entry; returns the grad."""
+def fd_check(loss, x: dict, rel=1e-3, rtol=1e-4, value=False):
+    """Compare jax.grad(loss) at the dict x of arrays with central differences, entry by entry; returns
+    the grad (and loss(x) with value=True: a caller that needs it compiles nothing more)."""
     loss = jax.jit(loss)
-    grad = jax.jit(jax.grad(loss))(x)
+    loss_x, grad = jax.jit(jax.value_and_grad(loss))(x)
     for name, v in x.items():
         flat = np.asarray(v, float).ravel()
         fd = np.zeros_like(flat)
@@ -22,4 +23,4 @@ def fd_check(loss, x: dict, rel=1e-3, rtol=1e-4):
             fd[i] = (vals[0] - vals[1]) / (2 * h)
         assert np.abs(fd).max() > 0, name  # the check is not vacuous
         np.testing.assert_allclose(np.asarray(grad[name]).ravel(), fd, rtol=rtol, atol=1e-10 * np.abs(fd).max(), err_msg=name)
-    return grad
+    return (grad, loss_x) if value else grad

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fatjax.config.load import ConfigError, build, desired_path, load_config
+from fatjax.config.load import ConfigError, build, desired_path, fastest_mode, load_config
 from fatjax.controllers import ControllerInputs
 from fatjax.physics import arm, plant
 from fatjax.physics.arm import ArmParams
@@ -227,6 +227,43 @@ def test_both_controllers_track_the_three_link_circle(kind):
     assert np.max(np.abs(np.asarray(tr.h[:, 2]))) < 0.01  # the orientation is held (rad)
     assert np.max(np.abs(np.asarray(tr.h - tr.h_target)[:, :2])) < 0.06  # m: bounded tracking error
     assert 0.25 < float(m.first_contact_time) < 0.4 and 10.0 < float(m.peak_force) < 200.0
+
+
+def test_step_check_sees_the_tool_links_velocity_loop():
+    """The light tool link's velocity loop, closed through its current loop (controllers.base.
+    velocity_loop_mode), is the 3-link arm's fastest estimated mode for both FAT laws; under the
+    proposed one a uniform 5e-4 s grid (on which the arm diverges, docs/performance.md) is refused
+    before any simulation, naming the mode and its keys. The 2-link arms keep their estimates
+    (the current loops decide there)."""
+    over = {"simulation.grid": "uniform", "simulation.dt": 5e-4}
+    with pytest.raises(ConfigError, match=r"^simulation\.dt: .*velocity loop of joint 3 .*proposed\.Kd"):
+        load_config("configs/circle_3link.toml", over)
+    load_config("configs/circle_3link.toml", {**over, "simulation.dt": 2e-4})  # within the limit
+    for kind in ("proposed", "standard"):
+        assert fastest_mode(load_config("configs/circle_3link.toml", {"controller.kind": kind}))[1] == "velocity loop of joint 3 through its current loop"
+        assert fastest_mode(load_config("configs/circle.toml", {"controller.kind": kind}))[1] == "current loop of joint 2"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("path", "kind"), [("configs/circle_3link.toml", "proposed"), ("configs/circle_3link.toml", "standard"),
+                                            ("configs/circle.toml", "proposed")])
+def test_fastest_mode_estimate_matches_the_linearised_loop(path, kind):
+    """config.load.fastest_mode against the eigenvalues of the closed loop's Jacobian at t = 0
+    (the field every rollout integrates; the integrals' rows left out: they feed nothing back).
+    Along the whole run the largest |lambda| is 1-3% above t = 0's (docs/probes/modes.py). On
+    three links the tool link's velocity loop decides (the estimate without it was 0.33x)."""
+    from fatjax.sim.loop import N_INTEGRANDS, closed_loop, reference_at
+
+    cfg = load_config(path, {"controller.kind": kind})
+    params, static = build(cfg, save_every=0)
+    y0, field, _ = closed_loop(params, static)
+    ref0 = reference_at(params, static, 0.0)
+    k = y0.shape[0] - N_INTEGRANDS
+    jac = jax.jit(jax.jacfwd(lambda y: field(y, ref0, jnp.asarray(False))[0]))(y0)
+    fastest = float(np.max(np.abs(np.linalg.eigvals(np.asarray(jac)[:k, :k]))))
+    estimate, what = fastest_mode(cfg)
+    assert what.startswith("velocity loop of joint 3" if cfg.n_links == 3 else "current loop"), what
+    assert 0.8 < estimate / fastest < 1.25, (estimate, fastest)
 
 
 # ----------------------------------------------------------------------------- scaling

@@ -39,10 +39,10 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     loss_fn = make_batch_loss(pb.static, pb.spec)
     theta = initial_theta(pb.params, pb.spec)
     args = (pb.params, pb.train, pb.train_limits)
-    rev = fd_check(lambda th: loss_fn(th, *args)[0], theta, rel=1e-4, rtol=1e-4)
+    rev, rev_loss = fd_check(lambda th: loss_fn(th, *args)[0], theta, rel=1e-4, rtol=1e-4, value=True)
     fwd_spec = parse_tune(short_tune(**{"tune.voltage_margin": 0.8, "tune.weight_current": 0.3, "tune.mode": "forward"}))
     loss, fwd = jax.jit(make_value_and_grad(pb.static, fwd_spec))(theta, *args)
-    np.testing.assert_allclose(float(loss), float(loss_fn(theta, *args)[0]), rtol=1e-13)
+    np.testing.assert_allclose(float(loss), float(rev_loss), rtol=1e-13)
     # Two exact modes, rounding apart: 1e-9 relative per entry, with an absolute floor of 1e-12 of the
     # largest entry for components that cancel to ~1e-6 of it (rounding there is relative to the large terms).
     scale = max(float(np.max(np.abs(np.asarray(v)))) for v in rev.values())

@@ -125,4 +125,6 @@ def mode_keys(what: str, kind: str) -> str:
         return "wall.stiffness (against the lightest robot.link_masses)"
     if what.startswith("current loop"):
         return f"motor.inductance / motor.resistance (with {kind}.Kc)"
+    if what.startswith("velocity loop"):
+        return f"{kind}.Kd against the last link's robot.link_inertias / robot.link_masses (with {kind}.Kc)"
     return f"the {kind} gains ({what})"

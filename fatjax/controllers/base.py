@@ -180,3 +180,28 @@ def current_loop_modes(cfg: Any, kc: list[float], rate: float = 0.0, z_sq: float
             lam = (a + math.sqrt(disc)) / 2 if disc > 0 else math.sqrt(b)
         out.append((lam, f"current loop of joint {i + 1}"))
     return out
+
+
+def velocity_loop_mode(cfg: Any, kd: list[float], kc: list[float]) -> tuple[float, str]:
+    """The distal link's velocity loop closed through its current loop (1/s, docs/model.md §14.6).
+
+    A law whose current reference carries J^T (-Kd h') / H (a task-space damping force Kd, N s/m
+    per axis, not scaled by the arm's inertia) damps the last joint at d = D / I_n, with
+    D = max(Kd_x, Kd_y) l_n^2 (+ Kd_phi on a 3-link arm, whose orientation axis the last joint
+    turns one to one) and I_n = I_zz,n + m_n c_n^2 the last link's inertia about its joint
+    (the inner joints held). The current follows its reference at a = (Kc_n + R_n) / L_n, so
+    the pair is s^2 + a s + a d: a complex pair of magnitude sqrt(a d) when a < 4 d (the light
+    tool link of configs/circle_3link.toml: linearised along the run, 8,225 1/s against this
+    7,170; docs/probes/modes.py), else two real roots: the fast one, near a, is the current
+    loop's own decay (current_loop_modes covers it, with the f adaptation that makes it a
+    pair), so the slow one, near d, is reported.
+    """
+    r, m = cfg["robot"], cfg["motor"]
+    n = cfg.n_links
+    inertia = r["link_inertias"][-1] + r["link_masses"][-1] * r["link_com"][-1] ** 2
+    damping = max(kd[0], kd[1]) * r["link_lengths"][-1] ** 2 + (kd[2] if n == 3 else 0.0)
+    d = damping / inertia
+    a = (kc[-1] + m["resistance"][-1]) / m["inductance"][-1]
+    disc = a * a - 4.0 * a * d
+    lam = math.sqrt(a * d) if disc < 0 else (a - math.sqrt(disc)) / 2
+    return lam, f"velocity loop of joint {n} through its current loop"

@@ -23,6 +23,7 @@ from fatjax.controllers.base import (
     LinearForm,
     current_loop_modes,
     linear_step,
+    velocity_loop_mode,
 )
 from fatjax.physics.arm import jacobian, matvec_t
 from fatjax.physics.basis import stacked_basis
@@ -162,12 +163,14 @@ TABLE = {
 
 
 def modes(cfg: Any) -> list[tuple[float, str]]:
-    """Fastest-mode estimates (1/s): the current loops with the W_f adaptation, and per axis the
+    """Fastest-mode estimates (1/s): the current loops with the W_f adaptation, the last joint's
+    velocity loop through its current loop (base.velocity_loop_mode), and per axis the
     position loop with the Xi adaptation, e'' + Kd e' + Kp e + xi~ = 0, xi~' = k (p12 e + p22 e'),
     k = n |z|^2 / gamma_xi, so s^3 + Kd s^2 + (Kp + k p22) s + k p12 = 0."""
     g, n = cfg["proposed"], cfg.n_links
     z_sq = n * (g["basis_terms"] + 1) / 2  # |Z|^2 = n (1 + K), K harmonics of cos^2 + sin^2
     out = current_loop_modes(cfg, g["Kc"], 1.0 / g["gamma_f"], z_sq)
+    out.append(velocity_loop_mode(cfg, g["Kd"], g["Kc"]))
     k = z_sq / g["gamma_xi"]
     for i in range(n):
         kp, kd = g["Kp"][i], g["Kd"][i]

@@ -23,6 +23,7 @@ from fatjax.controllers.base import (
     LinearForm,
     current_loop_modes,
     linear_step,
+    velocity_loop_mode,
 )
 from fatjax.physics.arm import jacobian, matvec, matvec_t, small_solve
 from fatjax.physics.impedance import target_acceleration
@@ -149,9 +150,10 @@ TABLE = {
 
 
 def modes(cfg: Any) -> list[tuple[float, str]]:
-    """Fastest-mode estimates (1/s): the current loops with the w_f adaptation at rate qf."""
+    """Fastest-mode estimates (1/s): the current loops with the w_f adaptation at rate qf, and the
+    last joint's velocity loop through its current loop (base.velocity_loop_mode: -Kd s in F_d)."""
     g = cfg["standard"]
-    return current_loop_modes(cfg, g["Kc"], g["qf"], (g["basis_terms"] + 1) / 2)
+    return [*current_loop_modes(cfg, g["Kc"], g["qf"], (g["basis_terms"] + 1) / 2), velocity_loop_mode(cfg, g["Kd"], g["Kc"])]
 
 
 # dt_max share 0.3: its mse_current is 20x smaller than the proposed one's and its current
