@@ -27,9 +27,10 @@ _EVENTS = {
     "/jax/core/compile/jaxpr_trace_duration": "trace",
     "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
     "/jax/core/compile/backend_compile_duration": "compile",
+    "/jax/compilation_cache/compile_time_saved_sec": "saved",  # a persistent-cache hit, where one is on
 }
 _acc: collections.Counter = collections.Counter()
-_rows: list[tuple[str, float, float, float, float, int]] = []
+_rows: list[tuple[str, float, float, float, float, int, float]] = []
 
 
 def _listener(event: str, duration: float, **_: object) -> None:
@@ -54,12 +55,12 @@ def pytest_runtest_protocol(item, nextitem):
     before, cpu0 = collections.Counter(_acc), time.process_time()
     yield
     d = _acc - before
-    _rows.append((item.nodeid, time.process_time() - cpu0, d["trace"], d["lower"], d["compile"], int(d["programs"])))
+    _rows.append((item.nodeid, time.process_time() - cpu0, d["trace"], d["lower"], d["compile"], int(d["programs"]), d["saved"]))
 
 
 def pytest_sessionfinish(session):
     worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
-    lines = ["\t".join([worker, nodeid, *(f"{x:.3f}" for x in vals[:4]), str(vals[4])]) for nodeid, *vals in _rows]
+    lines = ["\t".join([worker, nodeid, *(f"{x:.3f}" for x in vals[:4]), str(vals[4]), f"{vals[5]:.3f}"]) for nodeid, *vals in _rows]
     (Path(os.environ[_KEY]) / f"{worker}.tsv").write_text("\n".join(lines) + "\n")
 
 
@@ -71,15 +72,16 @@ def pytest_terminal_summary(terminalreporter, config):
     for path in sorted(folder.glob("*.tsv")):
         for line in path.read_text().splitlines():
             if line:
-                worker, nodeid, cpu, trace, lower, comp, programs = line.split("\t")
-                rows.append((worker, nodeid, float(cpu), float(trace), float(lower), float(comp), int(programs)))
+                worker, nodeid, cpu, trace, lower, comp, programs, saved = line.split("\t")
+                rows.append((worker, nodeid, float(cpu), float(trace), float(lower), float(comp), int(programs), float(saved)))
     shutil.rmtree(folder, ignore_errors=True)
     w = terminalreporter
     w.section("JAX tracing, lowering and XLA compilation (tests/compile_times.py)")
     cpu, trace, lower, comp = (sum(r[i] for r in rows) for i in (2, 3, 4, 5))
     w.line(f"all tests: {cpu:.1f} s of CPU in the test processes; trace {trace:.1f} s, lower {lower:.1f} s, "
-           f"XLA compile {comp:.1f} s ({sum(r[6] for r in rows)} programs)")
+           f"XLA compile {comp:.1f} s ({sum(r[6] for r in rows)} programs); "
+           f"compile time saved by persistent-cache hits {sum(r[7] for r in rows):.1f} s")
     rows.sort(key=lambda r: r[3] + r[4] + r[5], reverse=True)
     w.line("  cpu s  trace  lower compile programs")
-    for worker, nodeid, c, t, lo, co, n in rows[:30]:
+    for worker, nodeid, c, t, lo, co, n, _ in rows[:30]:
         w.line(f"{c:7.1f} {t:6.1f} {lo:6.1f} {co:7.1f} {n:8d}  {worker}  {nodeid}")

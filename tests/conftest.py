@@ -35,6 +35,12 @@ use_cpu_defaults()
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# FATJAX_TEST_PROCESS_CACHE=1: the run's cache in the test processes too, to measure what it saves
+# (tests/compile_times.py prints the compile time its hits saved: 10.2 s in a full run, docs/testing.md).
+if not is_off(os.environ.get("FATJAX_TEST_PROCESS_CACHE", "off")):
+    from fatjax.util.cache import enable_persistent_cache  # noqa: E402
+
+    enable_persistent_cache()
 
 import pytest  # noqa: E402
 

@@ -2,8 +2,13 @@
 StableHLO, XLA compilation; with the StableHLO size and XLA's cost analysis.
 
     python docs/probes/compile_split.py configs/tune_proposed.toml
+    XLA_FLAGS=--xla_backend_optimization_level=1 python docs/probes/compile_split.py configs/tune_proposed.toml
+
+Also times 5 calls of each compiled program and prints the loss, so that an A/B of XLA options
+(XLA_FLAGS, one process each) shows what they do to compile time, call time and the numbers.
 """
 
+import statistics
 import sys
 import time
 
@@ -39,8 +44,15 @@ def main(config: str) -> None:
         lines = lowered.as_text().count("\n")
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
+        calls = []
+        for _ in range(5):
+            a = time.perf_counter()
+            out = jax.block_until_ready(compiled(theta, *args))
+            calls.append(time.perf_counter() - a)
+        value = out[0] if isinstance(out, tuple) else out
         print(f"{name}: trace {t1 - t0:.1f} s, lower {t2 - t1:.1f} s, XLA compile {t3 - t2:.1f} s; "
-              f"{lines} StableHLO lines; XLA flops {cost.get('flops', float('nan')):.4g}", flush=True)
+              f"{lines} StableHLO lines; XLA flops {cost.get('flops', float('nan')):.4g}; "
+              f"median of 5 calls {statistics.median(calls):.4f} s; loss {float(value):.17g}", flush=True)
 
 
 if __name__ == "__main__":
