@@ -89,9 +89,12 @@ def update_peaks(peaks: Array, t: Array, vmax: Array, fmax: Array, force0: Array
     was_diverged = p.diverged > 0
     live = ~was_diverged
     touching = jnp.abs(force0) > 0.0
+    # where(>) rather than maximum: maximum's tangent finds the larger operand by comparing each
+    # with the result, which two copies computed differently in the last bit can make fail for
+    # both (a zero tangent); a select on one comparison always takes one side's (lane_max_abs: why).
     new = Peaks(
-        jnp.where(live, jnp.maximum(p.peak_voltage, vmax), p.peak_voltage),
-        jnp.where(live, jnp.maximum(p.peak_force, fmax), p.peak_force),
+        jnp.where(live & (vmax > p.peak_voltage), vmax, p.peak_voltage),
+        jnp.where(live & (fmax > p.peak_force), fmax, p.peak_force),
         jnp.where(live & touching & jnp.isinf(p.first_contact_time), t, p.first_contact_time),
         jnp.where(bad | was_diverged, 1.0, 0.0),
         jnp.where(bad & live, t, p.divergence_time),

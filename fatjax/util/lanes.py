@@ -175,10 +175,26 @@ def lane_sum(x: Any) -> Any:
     return jnp.sum(x)
 
 
+@jax.custom_jvp
+def _max_abs(v: Array) -> Array:
+    return jnp.max(jnp.abs(v))
+
+
+@_max_abs.defjvp
+def _max_abs_jvp(primals: tuple[Array], tangents: tuple[Array]) -> tuple[Array, Array]:
+    # The tangent of the lane that attains the max, read by its index. jnp.max's own rule finds
+    # that lane by comparing every |v_i| with the max: XLA's algebraic simplifier may compute the
+    # two copies of |v| differently in the last bit, and then no lane compares equal and the
+    # tangent is 0 / 0 (docs/probes/peak_tangent.py, docs/testing.md). At a tie: the first lane.
+    (v,), (t,) = primals, tangents
+    i = jnp.argmax(jnp.abs(v))
+    return jnp.max(jnp.abs(v)), jnp.sign(v[i]) * t[i]
+
+
 def lane_max_abs(v: Any) -> Any:
     """max |v_i| over the lanes of an (n,) vector (Lanes or array)."""
     if not isinstance(v, Lanes):
-        return jnp.max(jnp.abs(v))
+        return _max_abs(v)
     acc = jnp.abs(v.xs[0])
     for x in v.xs[1:]:
         acc = jnp.maximum(acc, jnp.abs(x))
