@@ -26,7 +26,7 @@ def test_peak_tangent_is_the_op_by_op_one_when_compiled():
     """Forward mode through the straightforward rollout (the one every derivative comes from), along
     log Kp: compiled whole, XLA once made jnp.max's tangent 0 / 0 here (its rule compares each lane
     with the max, and the two copies of |V| differed in the last bit), NaN against 480 op by op;
-    fatjax.util.lanes.lane_max_abs reads the max lane's tangent by index (docs/testing.md)."""
+    the max is now folded by fatjax.util.lanes.larger, a select on one comparison (docs/testing.md)."""
     from cases import short_tune
 
     from fatjax.sim.reference import rollout_straightforward

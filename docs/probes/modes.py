@@ -17,7 +17,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 from fatjax.config.load import build, fastest_mode, graded_dt_max, load_config  # noqa: E402
-from fatjax.sim.integrator import STABILITY_LIMIT  # noqa: E402
+from fatjax.sim.integrator import STABILITY_LIMIT, rk4  # noqa: E402
 from fatjax.sim.loop import N_INTEGRANDS, closed_loop, reference_at  # noqa: E402
 
 
@@ -32,19 +32,15 @@ def main(path: str, overrides: list[str], dt: float = 2e-5, every: int = 250) ->
         on = (t >= pay.t_on) & (t < pay.t_off)
         return field(y, reference_at(params, static, t), on)[0]
 
-    def rk4(y, t):
-        k1 = f(t, y)
-        k2 = f(t + dt / 2, y + dt / 2 * k1)
-        k3 = f(t + dt / 2, y + dt / 2 * k2)
-        k4 = f(t + dt, y + dt * k3)
-        return y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    def step(y, t):  # the project's RK4 (fatjax.sim.integrator), stage inputs the stage times
+        return rk4(lambda yy, tt: (f(tt, yy), None), y, (t, t + dt / 2, t + dt), dt)[0]
 
     n_steps = round(cfg["simulation"]["duration"] / dt)
 
     @jax.jit
     def run():
         def body(y, t):
-            y1 = rk4(y, t)
+            y1 = step(y, t)
             return y1, y1
 
         ts = jnp.arange(n_steps) * dt

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from fatjax.physics.signals import ControlOutput, Measurement
-from fatjax.util.lanes import lane_max_abs, lane_sum
+from fatjax.util.lanes import lane_max_abs, lane_sum, larger
 
 INTEGRALS = ("mse_task", "mse_desired", "mse_reference", "mse_current", "voltage_sq", "energy")
 
@@ -89,12 +89,9 @@ def update_peaks(peaks: Array, t: Array, vmax: Array, fmax: Array, force0: Array
     was_diverged = p.diverged > 0
     live = ~was_diverged
     touching = jnp.abs(force0) > 0.0
-    # where(>) rather than maximum: maximum's tangent finds the larger operand by comparing each
-    # with the result, which two copies computed differently in the last bit can make fail for
-    # both (a zero tangent); a select on one comparison always takes one side's (lane_max_abs: why).
-    new = Peaks(
-        jnp.where(live & (vmax > p.peak_voltage), vmax, p.peak_voltage),
-        jnp.where(live & (fmax > p.peak_force), fmax, p.peak_force),
+    new = Peaks(  # `larger`, not jnp.maximum: its tangent never rests on an equality (fatjax.util.lanes)
+        jnp.where(live, larger(p.peak_voltage, vmax), p.peak_voltage),
+        jnp.where(live, larger(p.peak_force, fmax), p.peak_force),
         jnp.where(live & touching & jnp.isinf(p.first_contact_time), t, p.first_contact_time),
         jnp.where(bad | was_diverged, 1.0, 0.0),
         jnp.where(bad & live, t, p.divergence_time),

@@ -175,29 +175,21 @@ def lane_sum(x: Any) -> Any:
     return jnp.sum(x)
 
 
-@jax.custom_jvp
-def _max_abs(v: Array) -> Array:
-    return jnp.max(jnp.abs(v))
-
-
-@_max_abs.defjvp
-def _max_abs_jvp(primals: tuple[Array], tangents: tuple[Array]) -> tuple[Array, Array]:
-    # The tangent of the lane that attains the max, read by its index. jnp.max's own rule finds
-    # that lane by comparing every |v_i| with the max: XLA's algebraic simplifier may compute the
-    # two copies of |v| differently in the last bit, and then no lane compares equal and the
-    # tangent is 0 / 0 (docs/probes/peak_tangent.py, docs/testing.md). At a tie: the first lane.
-    (v,), (t,) = primals, tangents
-    i = jnp.argmax(jnp.abs(v))
-    return jnp.max(jnp.abs(v)), jnp.sign(v[i]) * t[i]
+def larger(a: Any, b: Any) -> Any:
+    """max(a, b) whose tangent is one side's, picked by one comparison (b's where b > a, else a's,
+    at a tie too). jnp.maximum's and jnp.max's tangent rules find the larger side by comparing each
+    operand with the result; XLA's algebraic simplifier may compute the two copies of an operand
+    differently in the last bit, and then no side compares equal: a zero tangent from jnp.maximum,
+    0 / 0 from jnp.max (docs/probes/peak_tangent.py, docs/testing.md)."""
+    return jnp.where(b > a, b, a)
 
 
 def lane_max_abs(v: Any) -> Any:
-    """max |v_i| over the lanes of an (n,) vector (Lanes or array)."""
-    if not isinstance(v, Lanes):
-        return _max_abs(v)
-    acc = jnp.abs(v.xs[0])
-    for x in v.xs[1:]:
-        acc = jnp.maximum(acc, jnp.abs(x))
+    """max |v_i| over the lanes of an (n,) vector (Lanes or array), folded by `larger`."""
+    xs = v.xs if isinstance(v, Lanes) else [v[i] for i in range(v.shape[0])]
+    acc = jnp.abs(xs[0])
+    for x in xs[1:]:
+        acc = larger(acc, jnp.abs(x))
     return acc
 
 
