@@ -20,6 +20,7 @@ TUNE_SHORT = {
     "tune.validate_every": 2,
     "tune.checkpoint_every": 2,
     "tune.learning_rate": 0.2,
+    "tune.sqp": {"explore": 2},  # two CMA-ES generations, then SQP: 4 iterations see both phases
 }
 
 

@@ -167,7 +167,12 @@ def test_every_method_lowers_a_quadratic_from_the_same_start(spec):
 
 # ----------------------------------------------------------------------------- bad input, before any work
 BAD_CONFIG = [
-    ({"tune.method": "cma"}, "tune.method: 'cma' is not one of adam, lbfgs, lbfgsb, gauss_newton, cmaes, random; did you mean 'cmaes'"),
+    ({"tune.method": "cma"}, "tune.method: 'cma' is not one of adam, lbfgs, lbfgsb, gauss_newton, sqp, cmaes, random; did you mean 'cmaes'"),
+    ({"tune.sqp": {"explore": -1}}, "tune.sqp.explore: must be at least 0, got -1"),
+    ({"tune.sqp": {"radius": 0.0}}, "tune.sqp.radius: must lie in (0, 1]"),
+    ({"tune.sqp": {"radius": 1.5}}, "tune.sqp.radius: must lie in (0, 1]"),
+    ({"tune.sqp": {"trust": 0.1}}, "tune.sqp.trust: unknown key (known: explore, radius)"),
+    ({"tune.method": "sqp", "tune.objective": "cvar"}, "tune.objective: 'cvar' does not split per scenario; method \"sqp\" needs \"mean\""),
     ({"tune.gauss_newton": {"damping": 0.0}}, "tune.gauss_newton.damping: must be positive, got 0.0"),
     ({"tune.gauss_newton": {"max_step": 1.5}}, "tune.gauss_newton.max_step: must lie in (0, 1]"),
     ({"tune.gauss_newton": {"ftol": -1.0}}, "tune.gauss_newton.ftol: must be non-negative, got -1.0"),
@@ -316,10 +321,10 @@ def problem():
     return setup(short_cfg())
 
 
-# cmaes, random and gauss_newton: exhaustive (each lowers a quadratic in the fast tier and runs on this
-# objective in test_resume_is_exact_for_each_method; the first two also in the race test).
+# cmaes, random, gauss_newton and sqp: exhaustive (each lowers a quadratic in the fast tier and runs on this
+# objective in test_resume_is_exact_for_each_method; cmaes, random and sqp also in the race test).
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [pytest.param(m, marks=pytest.mark.exhaustive) if m in ("cmaes", "random", "gauss_newton") else m for m in METHODS])
+@pytest.mark.parametrize("name", [pytest.param(m, marks=pytest.mark.exhaustive) if m in ("cmaes", "random", "gauss_newton", "sqp") else m for m in METHODS])
 def test_each_method_lowers_the_short_rollout_objective(problem, name, tmp_path):
     from tuning.train import train
 
@@ -639,13 +644,14 @@ def test_gauss_newton_counts_and_skips_a_non_finite_trial(spec):
     assert np.isfinite(info.loss) and info.loss < float(obj.loss(th0, ()))
 
 
-def test_race_leaves_gauss_newton_out_of_its_default_list_for_cvar_and_refuses_it_by_name(tmp_path, capsys):
+@pytest.mark.parametrize("name", ["gauss_newton", "sqp"])
+def test_race_leaves_mean_only_methods_out_of_its_default_list_for_cvar_and_refuses_them_by_name(tmp_path, capsys, name):
     from tuning.cli import main as tune_main
 
     argv = ["race", "configs/tune_proposed.toml", "--set", 'tune.objective="cvar"', "--out", str(tmp_path / "r")]
-    assert tune_main([*argv, "--methods", "lbfgsb,gauss_newton"]) == 2
+    assert tune_main([*argv, "--methods", f"lbfgsb,{name}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--methods: gauss_newton needs tune.objective" in err[0]
+    assert len(err) == 1 and f"--methods: {name} needs tune.objective" in err[0]
     assert not (tmp_path / "r").exists()
 
 
@@ -660,3 +666,118 @@ def test_gauss_newton_jacobian_beyond_memory_is_refused_naming_train_samples(mon
     with pytest.raises(ConfigError) as err:
         checks.check_tune_budget(cfg, s)
     assert str(err.value).startswith("tune.train_samples: gauss_newton's Jacobian (")
+
+
+# ----------------------------------------------------------------------------- sqp
+def limited_quadratic(spec, weight):
+    """smooth(x) = 1/2 (x - x*)^T A (x - x*), two linear limits c_i = a_i.x - b_i (x*: both violated), and
+    the penalised minimiser in closed form: with both limits active the loss is quadratic, its minimum
+    solves (A + (2 w / B) sum a_i a_i^T) x = A x* + (2 w / B) sum a_i b_i."""
+    obj, box, x_star, th0 = quadratic(spec)
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(2, box.dim))
+    b = a @ x_star - np.array([0.3, 0.2])  # c_i(x*) = 0.3, 0.2 > 0: the unconstrained minimum breaks both
+    a_j, b_j = jnp.asarray(a), jnp.asarray(b)
+
+    def parts(theta, data):
+        from jax.flatten_util import ravel_pytree
+
+        return obj.loss(theta, data), a_j @ ravel_pytree(theta)[0] - b_j
+
+    def loss(theta, data):
+        smooth, c = parts(theta, data)
+        return smooth + weight / 2 * jnp.sum(jnp.square(jnp.maximum(c, 0.0)))
+
+    rng2 = np.random.default_rng(7)  # quadratic()'s A, rebuilt from its seed
+    m = rng2.normal(size=(box.dim, box.dim))
+    A = m @ m.T / box.dim + np.eye(box.dim)
+    x_pen = np.linalg.solve(A + weight * a.T @ a, A @ x_star + weight * a.T @ b)
+    assert np.all(a @ x_pen - b > 0)  # both limits still active at the penalised minimum: the closed form holds
+    return Objective(loss, (), 2, parts=parts), box, x_pen, th0
+
+
+def test_sqp_model_is_the_loss_at_zero_and_its_gradient_matches_central_differences(spec):
+    from tuning.methods import sqp_loss, sqp_model
+
+    rng = np.random.default_rng(5)
+    d = 4
+    m = rng.normal(size=(d, d))
+    h = m @ m.T + np.eye(d)
+    u = np.array([0.7, 0.05, -0.3, 0.2])  # smooth part, three limits (one inside)
+    jac = rng.normal(size=(4, d))
+    w = float(spec.weight_effort)
+    assert sqp_model(np.zeros(d), u, jac, h, w, spec)[0] == pytest.approx(sqp_loss(u, w, spec), rel=1e-15)
+    x = rng.normal(size=d) * 0.01
+    g = sqp_model(x, u, jac, h, w, spec)[1]
+    step = 1e-6
+    fd = [(sqp_model(x + step * e, u, jac, h, w, spec)[0] - sqp_model(x - step * e, u, jac, h, w, spec)[0]) / (2 * step) for e in np.eye(d)]
+    np.testing.assert_allclose(g, fd, rtol=1e-7, atol=1e-9)
+
+
+def test_sqp_reaches_the_penalised_minimum_of_a_quadratic_with_linear_limits():
+    """Explore off: the trust-region SQP from the config's gains lands on the closed-form minimiser of a
+    quadratic plus the relu^2 penalty of two active linear limits, and stops (done)."""
+    s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.1}}))
+    obj, box, x_pen, th0 = limited_quadratic(s, float(s.weight_effort))
+    m = make_method("sqp", s, obj, th0)
+    state = m.init(th0)
+    for k in range(200):
+        state, info = m.step(state, k)
+        if info.done:
+            break
+    x = box.from_theta(m.point(state)) * box.width + box.lo
+    np.testing.assert_allclose(x, x_pen, rtol=0, atol=1e-6)
+    assert info.done and k < 199
+
+
+def test_sqp_explores_with_cmaes_then_resumes_exactly_in_either_phase():
+    """explore = 2: iterations 0-1 are CMA-ES generations (no gradients), 2 evaluates the start's
+    Jacobian, 3 on trials. A dump / checkpoint encode / load at every cut gives bitwise the run's points."""
+    from fatjax.util.checkpoint import decode, encode
+
+    s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 2, "radius": 0.1}, "tune.cmaes": {"population": 4}}))
+    obj, box, _, th0 = limited_quadratic(s, float(s.weight_effort))
+
+    def run(cut):
+        m = make_method("sqp", s, obj, th0)
+        state, infos = m.init(th0), []
+        for k in range(6):
+            if k == cut:
+                blob = decode(encode(m.dump(state)))
+                np.random.seed(3)
+                m = make_method("sqp", s, obj, th0)
+                state = m.load(blob, th0)
+            state, info = m.step(state, k)
+            infos.append(info)
+        return box.from_theta(m.point(state)), infos
+
+    ref, infos = run(None)
+    assert [i.grad_evals for i in infos[:3]] == [0, 0, 2] and infos[0].rollouts == 4 * 2  # 2 "scenarios"
+    assert infos[-1].loss < infos[1].loss  # SQP improved on CMA-ES's best
+    for cut in (1, 2, 3, 4):
+        np.testing.assert_array_equal(run(cut)[0], ref, err_msg=f"cut at {cut}")
+
+
+def test_sqp_counts_and_rejects_a_non_finite_trial():
+    s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.5}}))
+    obj, box, x_pen, th0 = limited_quadratic(s, float(s.weight_effort))
+    z0 = box.from_theta(th0)
+
+    def parts(theta, data):  # NaN more than 0.05 of the box away from the start: the first trials fail
+        from jax.flatten_util import ravel_pytree
+
+        z = (ravel_pytree(theta)[0] - jnp.asarray(box.lo)) / jnp.asarray(box.width)
+        smooth, c = obj.parts(theta, data)
+        return jnp.where(jnp.max(jnp.abs(z - jnp.asarray(z0))) > 0.05, jnp.nan, smooth), c
+
+    bad = Objective(obj.loss, (), 2, parts=parts)
+    m = make_method("sqp", s, bad, th0)
+    state = m.init(th0)
+    start = None
+    for k in range(30):
+        state, info = m.step(state, k)
+        start = info.loss if start is None else start
+        if info.done:
+            break
+    assert info.skipped >= 1
+    assert np.isfinite(info.loss) and info.loss < start

@@ -56,6 +56,19 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     np.testing.assert_allclose(float(cost), float(loss), rtol=1e-12)
     rev_z = np.asarray(ravel_pytree(rev)[0]) * box.width
     np.testing.assert_allclose(2.0 * g, rev_z, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(rev_z))))
+    # sqp's parts: loss = smooth + (w_e / B) sum relu(c_i)^2, and their per-scenario Jacobian (reverse
+    # mode under "auto", and forward mode) assembles the reverse gradient checked above.
+    from tuning.objective import make_batch_parts_jacobian
+
+    rev_flat = np.asarray(ravel_pytree(rev)[0])
+    w, n = pb.spec.weight_effort, pb.spec.train_samples
+    for sp in (pb.spec, fwd_spec):
+        u, jac = (np.asarray(x) for x in jax.jit(make_batch_parts_jacobian(pb.static, sp))(theta, *args))
+        hinge = np.maximum(u[1:], 0.0)
+        assert np.any(hinge > 0)  # the penalty is active (voltage_margin 0.8): its rows are under test
+        np.testing.assert_allclose(u[0] + w / n * float(hinge @ hinge), float(loss), rtol=1e-12)
+        assembled = jac[0] + 2.0 * w / n * (jac[1:].T @ hinge)
+        np.testing.assert_allclose(assembled, rev_flat, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(rev_flat))), err_msg=sp.mode)
 
 
 @pytest.mark.slow
@@ -186,18 +199,21 @@ def test_held_out_ratio_of_the_config_gains_is_one():
     assert other["mse_task_ratio"] != 1.0
 
 
-def test_report_timing_splits_the_run_into_setup_first_iteration_and_the_rest():
-    """report.json's timing: the first iteration (it compiles the gradient) apart from the others, and the
-    parts sum to the run's wall time; timing_line prints each."""
+def test_report_timing_splits_the_run_into_setup_compiling_iterations_and_the_rest():
+    """report.json's timing: the iterations that compiled (over 4x the median iteration: here the first and
+    the fifth, as sqp's CMA-ES generation and Jacobian) apart from the others, the parts summing to the
+    run's wall time; timing_line prints each."""
     from tuning.report import timing, timing_line
     from tuning.train import TuneResult
 
-    history = [{"wall_s": 0.0}, {"wall_s": 7.5}, {"wall_s": 9.0}, {"wall_s": 10.0}]
-    t = timing(TuneResult(None, {}, {}, history, 0, 20.0, "lbfgsb", setup_s=6.0))
-    assert t["first_iteration_s"] == 7.5 and t["other_iterations_s"] == 2.5 and t["other_s"] == pytest.approx(4.0)
-    assert t["setup_s"] + t["first_iteration_s"] + t["other_iterations_s"] + t["other_s"] == pytest.approx(t["total_s"])
+    steps = [7.5, 1.0, 1.2, 0.9, 6.0, 1.1]
+    history = [{"wall_s": float(x)} for x in np.concatenate([[0.0], np.cumsum(steps)])]
+    t = timing(TuneResult(None, {}, {}, history, 0, 30.0, "sqp", setup_s=6.0))
+    assert t["compiling_iterations"] == 2 and t["compiling_iterations_s"] == pytest.approx(13.5)
+    assert t["other_iterations_s"] == pytest.approx(4.2) and t["other_s"] == pytest.approx(30.0 - 6.0 - sum(steps))
+    assert t["setup_s"] + t["compiling_iterations_s"] + t["other_iterations_s"] + t["other_s"] == pytest.approx(t["total_s"])
     line = timing_line(t)
-    assert "setup 6 s" in line and "first iteration 8 s" in line and "20 s" in line
+    assert "setup 6 s" in line and "2 compiling iteration(s) 14 s" in line and "30 s" in line
 
 
 def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, monkeypatch):
@@ -211,7 +227,7 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
     out = tmp_path / "job"
     out.mkdir()
     (out / "best_gains.toml").write_text("[proposed]\nKp = [1200.0, 1200.0]\n")
-    timing = {"setup_s": 5.0, "first_iteration_s": 4.0, "other_iterations_s": 3.0, "other_s": 1.0, "total_s": 13.0}
+    timing = {"setup_s": 5.0, "compiling_iterations_s": 4.0, "compiling_iterations": 1, "other_iterations_s": 3.0, "other_s": 1.0, "total_s": 13.0}
     (out / "report.json").write_text(json.dumps({"method": "lbfgsb", "timing": timing}))
     monkeypatch.setattr(ev, "run_shipped_job", lambda *a: 25.0)
     fake = {"samples": 16, "seed": 2019, "mse_task_ratio": 0.05, "max_peak_voltage_ratio": 1.2, "diverged_tuned": 0, "diverged_initial": 0}

@@ -11,6 +11,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from fatjax.cli.main import Parser, UsageError, run_with_subcommands
 from fatjax.config.load import ConfigError, check_running_gains, load_config, parse_override
@@ -79,11 +80,13 @@ def _load(path: str, overrides: list[str], seed: int | None = None, running: tup
     return cfg, parse_tune(cfg)
 
 
-def _need_cma(methods: Sequence[str]) -> None:
+def _need_cma(methods: Sequence[str], spec: Any = None) -> None:
     import importlib.util
 
-    if "cmaes" in methods and importlib.util.find_spec("cma") is None:
-        raise UsageError("method cmaes needs pycma: pip install -e '.[tune]' (or pip install cma)")
+    needs = [m for m in methods if m == "cmaes" or (m == "sqp" and (spec is None or spec.opts("sqp")["explore"] > 0))]
+    if needs and importlib.util.find_spec("cma") is None:
+        how = "method cmaes needs" if needs[0] == "cmaes" else "method sqp explores with CMA-ES (tune.sqp.explore > 0), which needs"
+        raise UsageError(f"{how} pycma: pip install -e '.[tune]' (or pip install cma)")
 
 
 def run_tune(args: argparse.Namespace) -> int:
@@ -95,7 +98,7 @@ def run_tune(args: argparse.Namespace) -> int:
 
     out = check_output_dir(args.out, "--out", TUNE_FILES)
     cfg, spec = _load(args.config, args.overrides, args.seed)
-    _need_cma([spec.method])
+    _need_cma([spec.method], spec)
     check_validation_set(spec)
     check_tune_budget(cfg, spec)
     if args.resume and args.force:
@@ -142,13 +145,14 @@ def run_race_cmd(args: argparse.Namespace) -> int:
     cfg, race_spec = _load(args.config, args.overrides, args.seed)
     from tuning.checks import check_tune_budget, check_validation_set
 
-    if race_spec.objective != "mean" and "gauss_newton" in methods:
+    mean_only = [m for m in ("gauss_newton", "sqp") if m in methods]
+    if race_spec.objective != "mean" and mean_only:
         if args.methods != ",".join(METHODS):
-            raise UsageError(f"--methods: gauss_newton needs tune.objective = \"mean\" (a sum of squares); {args.config} has {race_spec.objective!r}")
-        methods = [m for m in methods if m != "gauss_newton"]  # the default list: race the others
+            raise UsageError(f"--methods: {mean_only[0]} needs tune.objective = \"mean\" (a per-scenario sum); {args.config} has {race_spec.objective!r}")
+        methods = [m for m in methods if m not in mean_only]  # the default list: race the others
     check_validation_set(race_spec)
     check_tune_budget(cfg, race_spec, tuple(methods))
-    _need_cma(methods)
+    _need_cma(methods, race_spec)
     with run_dir(out, "--out", f"fatjax-tune race {args.config}"):
         race = run_race(cfg, methods, budget_s=args.budget_s, budget_rollouts=args.budget_rollouts)
         command = "fatjax-tune race " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["race"] else [args.config, "--out", str(args.out)])
@@ -247,7 +251,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     out = check_output_dir(args.out, "--out", TUNE_FILES + ("evaluate.json",))
     cfg, spec = _load(args.config, args.overrides)
-    _need_cma([spec.method])
+    _need_cma([spec.method], spec)
     try:
         r = evaluate(cfg, args.config, out, list(args.overrides))
     except RuntimeError as err:

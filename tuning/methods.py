@@ -1,6 +1,6 @@
-"""The six tuners behind one interface: `lbfgsb`, `gauss_newton`, `adam`, `lbfgs`, `cmaes`, `random`.
+"""The seven tuners behind one interface: `lbfgsb`, `gauss_newton`, `sqp`, `adam`, `lbfgs`, `cmaes`, `random`.
 
-All six minimise the same training objective (tuning.objective: mse_task + penalties,
+All seven minimise the same training objective (tuning.objective: mse_task + penalties,
 the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
 
 - adam: optax adam on log-gains, projected into the box after every step (tuning.train's
@@ -14,6 +14,9 @@ the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
 - gauss_newton: Levenberg-Marquardt on the loss's residuals (tuning.objective.make_batch_residuals)
   in the same z, J by forward mode reduced to J^T J inside the compiled call; one evaluation
   (normal equations or a forward-only trial) per iteration; numpy state (exact resume).
+- sqp: trust-region SQP on the loss's parts (tuning.objective.make_batch_parts): BFGS on the smooth
+  tracking part, each scenario's voltage limit linearised inside the penalty, the model minimised over
+  box and trust region; optionally after `explore` CMA-ES generations; numpy state (exact resume).
 - cmaes: pycma's CMAEvolutionStrategy in box-normalised coordinates z in [0, 1]^d
   (z = (log-gain - lo) / (hi - lo), pycma's BoundTransform keeps candidates inside);
   each generation's candidates x training scenarios are one vmapped call.
@@ -67,7 +70,7 @@ def skipped_steps(state: Any) -> int:
     return int(state.total_notfinite)
 
 
-__all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Lbfgsb", "Method", "Objective", "RandomSearch", "StepInfo", "make_method"]
+__all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Lbfgsb", "Method", "Objective", "RandomSearch", "Sqp", "StepInfo", "make_method"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,7 +85,12 @@ class Objective:
     optional, the same loss as a function already compiled for data's shape (tuning.train's
     evaluator), so that forward-only evaluations one point at a time (lbfgsb's screening) add no
     compilation to a run (None: lbfgsb screens by one batched call of its own); residuals(theta, data) ->
-    (M,): optional, a vector whose squares sum to loss (gauss_newton needs it).
+    (M,): optional, a vector whose squares sum to loss (gauss_newton needs it); parts(theta, data) ->
+    (smooth, c (B,)): optional, loss = smooth + (weight_effort / B) sum hinge(c_i)^2
+    (tuning.objective.make_batch_parts; sqp models the two apart; None: all of loss is smooth);
+    parts_jacobian(theta, data) -> (u, du / dx): optional, [smooth, c...] and its Jacobian in the flat
+    log-gains, built per scenario (tuning.objective.make_batch_parts_jacobian; None: sqp takes the
+    Jacobian of parts by forward mode).
     """
 
     loss: Callable[[Theta, Any], jax.Array]
@@ -92,6 +100,8 @@ class Objective:
     key: Hashable | None = None
     value: Callable[[Theta, Any], Any] | None = None
     residuals: Callable[[Theta, Any], jax.Array] | None = None
+    parts: Callable[[Theta, Any], tuple[jax.Array, jax.Array]] | None = None
+    parts_jacobian: Callable[[Theta, Any], tuple[jax.Array, jax.Array]] | None = None
 
 
 @dataclasses.dataclass
@@ -855,11 +865,277 @@ class GaussNewton(_NumpyStateMethod):
 
 
 
+def limit_jacobian(obj: Objective, box: Box) -> Callable[..., tuple[np.ndarray, np.ndarray]]:
+    """(z (d,) in [0, 1], data) -> (u, J): u = [smooth, c_1 .. c_B] (the objective's parts; [loss] when it
+    has none) and J = du/dz (1 + B, d): the objective's parts_jacobian (per scenario, by tune.mode) times
+    the box's widths, or else forward mode through parts (one tangent per tuned scalar, one pass)."""
+    if obj.parts_jacobian is not None:
+        pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac"), lambda: jax.jit(obj.parts_jacobian))
+        width = box.width
+
+        def fast(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+            with jax.default_device(None):
+                u, jac = pj(box.host_theta(z), data)
+            return np.asarray(u, np.float64), np.asarray(jac, np.float64) * width[None, :]
+
+        return fast
+
+    def u_of(z: jax.Array, data: Any) -> jax.Array:
+        theta = box.to_theta(z)
+        if obj.parts is None:
+            return obj.loss(theta, data)[None]
+        smooth, c = obj.parts(theta, data)
+        return jnp.concatenate([smooth[None], c])
+
+    def both(z: jax.Array, data: Any) -> tuple[jax.Array, jax.Array]:
+        u = u_of(z, data)
+        return u, u
+
+    f = _cached(None if obj.key is None else (obj.key, "sqp-jac", box.dim, tuple(box.lo), tuple(box.width)),
+                lambda: jax.jit(jax.jacfwd(both, has_aux=True)))
+
+    def call(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+        jac, u = f(jnp.asarray(np.asarray(z, np.float64)), data)
+        return np.asarray(u, np.float64), np.asarray(jac, np.float64)
+
+    return call
+
+
+def _hinge_np(x: np.ndarray, spec: TuneSpec) -> tuple[np.ndarray, np.ndarray]:
+    """tuning.objective.hinge and its slope, in numpy (the sqp model's penalty)."""
+    if spec.hinge == "relu":
+        return np.maximum(x, 0.0), (x > 0.0).astype(float)
+    s = spec.hinge_sharpness
+    return np.logaddexp(0.0, s * x) / s, 0.5 * (1.0 + np.tanh(0.5 * s * x))
+
+
+def sqp_model(d: np.ndarray, u: np.ndarray, jac: np.ndarray, h: np.ndarray, weight: float, spec: TuneSpec) -> tuple[float, np.ndarray]:
+    """The sqp model of the loss at z + d and its gradient in d: u[0] + J[0] d + d H d / 2 (the smooth part,
+    H its BFGS matrix) + (weight / B) sum_i hinge(u_i + J_i d)^2 (each scenario's limit linearised)."""
+    m = float(u[0] + jac[0] @ d + 0.5 * d @ h @ d)
+    grad = jac[0] + h @ d
+    if len(u) > 1:
+        c = u[1:] + jac[1:] @ d
+        hv, slope = _hinge_np(c, spec)
+        scale = weight / (len(u) - 1)
+        m += scale * float(hv @ hv)
+        grad = grad + 2.0 * scale * (jac[1:].T @ (hv * slope))
+    return m, grad
+
+
+def sqp_loss(u: np.ndarray, weight: float, spec: TuneSpec) -> float:
+    """The loss from the parts u = [smooth, c...]: what the model equals at d = 0."""
+    if len(u) == 1:
+        return float(u[0])
+    hv, _ = _hinge_np(u[1:], spec)
+    return float(u[0] + weight / (len(u) - 1) * (hv @ hv))
+
+
+def damped_bfgs(h: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Powell's damped BFGS update of the Hessian model h by the step s and gradient change y: stays
+    positive definite whatever the curvature s.y (Nocedal & Wright, Procedure 18.2)."""
+    hs = h @ s
+    shs = float(s @ hs)
+    if not shs > 0.0:
+        return h
+    sy = float(s @ y)
+    theta = 1.0 if sy >= 0.2 * shs else 0.8 * shs / (shs - sy)
+    r = theta * y + (1.0 - theta) * hs
+    return h - np.outer(hs, hs) / shs + np.outer(r, r) / float(s @ r)
+
+
+class Sqp(Method):
+    """Trust-region SQP on the objective's parts (tuning.objective.make_batch_parts): the smooth part
+    (mean mse_task, + weight_current x mse_current) modelled by a damped BFGS matrix, each training
+    scenario's voltage limit c_i = effort_i / limit_i - 1 by its linearisation inside the penalty
+    (weight_effort / B) sum hinge(c_i)^2, so that the model sees the limit's wall where L-BFGS-B's
+    curvature pairs do not. The model is minimised over the box [0, 1]^d intersected with an
+    infinity-norm trust region (scipy's L-BFGS-B on the d-dimensional model: a pure function of the
+    state), the trial's loss is evaluated forward only and the trial taken when it lowers the loss, and
+    only then u and du/dz there (limit_jacobian); the radius follows the ratio of actual to predicted
+    decrease.
+
+    With `explore` = N > 0 the first N iterations are CMA-ES generations (the `cmaes` method with its
+    [tune.cmaes] options) and SQP starts from their best point, at radius `radius`.
+
+    One iteration = one CMA-ES generation, the start's Jacobian, or one trial (a forward evaluation, and
+    the Jacobian when the trial is taken). The state is numpy arrays (and
+    CMA-ES's told values, replayed on load): checkpointed and resumed exactly.
+    """
+
+    name, gradient = "sqp", True
+    ACCEPT = 1e-4  # accept a trial whose actual decrease is at least this fraction of the predicted one
+    MIN_RADIUS = 1e-10  # the trust region shrank to rounding: stop
+
+    def __init__(self, spec: TuneSpec, objective: Objective, seed: int, box: Box):
+        super().__init__(spec, objective, seed)
+        o = spec.opts("sqp")
+        self.box = box
+        self.explore, self.radius0 = int(o["explore"]), float(o["radius"])
+        self.weight = float(spec.weight_effort)
+        self.cma = Cmaes(spec, objective, seed, box) if self.explore else None
+        self._jac = limit_jacobian(objective, box)
+        self._losses = _batched_losses(self, box) if objective.value is None else None
+
+    def init(self, theta0: Theta) -> Any:
+        d = self.box.dim
+        z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
+        return {
+            "phase": np.asarray(0 if self.explore else 1), "cma": self.cma.init(theta0) if self.cma else None,
+            "z": z0, "f": np.asarray(math.inf), "u": np.zeros(0), "jac": np.zeros((0, d)), "h": np.eye(d),
+            "radius": np.asarray(self.radius0), "scaled": np.asarray(False), "best_z": z0.copy(), "best_f": np.asarray(math.inf),
+            "skipped": np.asarray(0), "done": np.asarray(False),
+        }
+
+    def _info(self, st: dict[str, Any], grads: bool) -> StepInfo:
+        n = self.obj.n
+        return StepInfo(float(st["best_f"]), float(np.linalg.norm(st["jac"][0])) if len(st["jac"]) else math.nan,
+                        n, n if grads else 0, int(st["skipped"]), done=bool(st["done"]))
+
+    def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
+        st = {key: (v if key == "cma" else np.array(v, copy=True)) for key, v in state.items()}
+        if bool(st["done"]):
+            return st, StepInfo(float(st["best_f"]), math.nan, 0, 0, int(st["skipped"]), done=True)
+        if int(st["phase"]) == 0:  # CMA-ES explores
+            st["cma"], info = self.cma.step(st["cma"], k)
+            if float(st["cma"]["best_f"]) < float(st["best_f"]):
+                st["best_z"], st["best_f"] = np.asarray(st["cma"]["best_z"], float).copy(), np.asarray(float(st["cma"]["best_f"]))
+            if len(st["cma"]["fitness"]) >= self.explore:
+                st["z"], st["phase"] = st["best_z"].copy(), np.asarray(1)
+            return st, info
+        if int(st["phase"]) == 1:  # the model's first point: the start
+            u, jac = self._jac(st["z"], self.obj.data)
+            f = sqp_loss(u, self.weight, self.spec)
+            if not (math.isfinite(f) and np.all(np.isfinite(jac))):
+                st["skipped"], st["done"] = np.asarray(int(st["skipped"]) + 1), np.asarray(True)
+                return st, self._info(st, True)
+            g = jac[0]
+            st["u"], st["jac"], st["f"], st["phase"] = u, jac, np.asarray(f), np.asarray(2)
+            # The first model step, unconstrained, has the length of the trust region.
+            st["h"] = np.eye(self.box.dim) * max(float(np.linalg.norm(g)), 1e-300) / float(st["radius"])
+            if f < float(st["best_f"]):
+                st["best_z"], st["best_f"] = st["z"].copy(), np.asarray(f)
+            return st, self._info(st, True)
+        st, evaluated = self._trial(st)
+        n = self.obj.n
+        return st, StepInfo(float(st["best_f"]), float(np.linalg.norm(st["jac"][0])), n * evaluated,
+                            n if evaluated == 2 else 0, int(st["skipped"]), done=bool(st["done"]))
+
+    def model_step(self, st: dict[str, Any]) -> np.ndarray:
+        """The step d minimising the model over box and trust region (infinity norm, radius r).
+
+        Solved by scipy's L-BFGS-B in x = d / r in [-1, 1]^d (within the box), the model's change divided
+        by r |grad| so both are of order one whatever the radius and the loss's scale (unscaled, its line
+        search failed at small radii, measured on the standard controller); if that finds no descent, the
+        projected steepest-descent step, halved until the model decreases."""
+        from scipy.optimize import minimize
+
+        z, r = st["z"], float(st["radius"])
+        args = (st["u"], st["jac"], st["h"], self.weight, self.spec)
+        m0, g0 = sqp_model(np.zeros_like(z), *args)
+        lo, hi = (np.maximum(0.0, z - r) - z) / r, (np.minimum(1.0, z + r) - z) / r
+        scale = max(r * float(np.linalg.norm(g0)), 1e-300)
+
+        def scaled(x: np.ndarray) -> tuple[float, np.ndarray]:
+            m, g = sqp_model(r * x, *args)
+            return (m - m0) / scale, g * (r / scale)
+
+        res = minimize(scaled, np.zeros_like(z), jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi, strict=True)),
+                       options={"ftol": 1e-13, "gtol": 1e-10, "maxiter": 500})
+        x = np.clip(res.x, lo, hi)
+        if scaled(x)[0] < 0.0:
+            return r * x
+        x = np.clip(-g0 / max(float(np.max(np.abs(g0))), 1e-300), lo, hi)  # projected steepest descent, unit length
+        for _ in range(40):
+            if scaled(x)[0] < 0.0:
+                return r * x
+            x = 0.5 * x
+        return np.zeros_like(z)
+
+    def _cost(self, z: np.ndarray) -> float:
+        """The training loss at z, forward only (through the objective's compiled value when it has one)."""
+        if self._losses is not None:
+            return float(np.asarray(self._losses(jnp.asarray(z[None, :]), self.obj.data))[0])
+        return float(self.obj.value(self.box.host_theta(z), self.obj.data))
+
+    def _trial(self, st: dict[str, Any]) -> tuple[dict[str, Any], int]:
+        """One trial: the model's step, its loss forward only, and the Jacobian there only if it is taken
+        (a rejected trial costs a forward rollout, not a Jacobian). Returns (state, what was evaluated:
+        0 nothing (the model had no descent: the region shrank), 1 the forward loss, 2 and the Jacobian)."""
+        z, r, f = st["z"], float(st["radius"]), float(st["f"])
+        d = self.model_step(st)
+        pred = f - sqp_model(d, st["u"], st["jac"], st["h"], self.weight, self.spec)[0]
+        if not pred > 0.0 or float(np.max(np.abs(d))) <= 1e-14:
+            # No descent of the model inside box and trust region: shrink the region, no evaluation; a
+            # region shrunk to rounding means a stationary point of the model (the method stops).
+            st["radius"] = np.asarray(0.25 * r)
+            st["done"] = np.asarray(0.25 * r < self.MIN_RADIUS)
+            return st, 0
+        zt = z + d
+        ft = self._cost(zt)
+        rho = (f - ft) / pred if math.isfinite(ft) else -1.0
+        taken = rho > self.ACCEPT
+        if taken:
+            u, jac = self._jac(zt, self.obj.data)
+            if not (math.isfinite(sqp_loss(u, self.weight, self.spec)) and np.all(np.isfinite(jac))):
+                taken, rho = False, -1.0
+        if rho == -1.0:
+            st["skipped"] = np.asarray(int(st["skipped"]) + 1)
+        step = float(np.max(np.abs(d)))
+        if rho < 0.25:
+            r = 0.25 * step
+        elif rho > 0.75 and step >= 0.9 * r:
+            r = min(2.0 * r, 1.0)
+        st["radius"] = np.asarray(r)
+        if taken:
+            y = jac[0] - st["jac"][0]
+            if not bool(st["scaled"]) and float(d @ y) > 0.0:
+                # The first pair rescales the initial matrix to the curvature it measured (Shanno and
+                # Phua; Nocedal & Wright eq. 6.20): the start's |g| / radius is a guess of the step, not of curvature.
+                st["h"], st["scaled"] = np.eye(len(d)) * (float(y @ y) / float(d @ y)), np.asarray(True)
+            st["h"] = damped_bfgs(st["h"], d, y)
+            ft = sqp_loss(u, self.weight, self.spec)  # the model's constant: the loss from its own parts
+            st["z"], st["u"], st["jac"], st["f"] = zt, u, jac, np.asarray(ft)
+            if ft < float(st["best_f"]):
+                st["best_z"], st["best_f"] = zt.copy(), np.asarray(ft)
+        if r < self.MIN_RADIUS:
+            st["done"] = np.asarray(True)
+        return st, 2 if taken else 1
+
+    def point(self, state: Any) -> Theta:
+        return self.box.host_theta(state["best_z"])
+
+    def dump(self, state: Any) -> Any:
+        blob = {k: np.array(v, copy=True) for k, v in state.items() if k != "cma"}
+        blob["cma"] = self.cma.dump(state["cma"]) if self.cma else None
+        return blob
+
+    def load(self, blob: Any, theta0: Theta) -> Any:
+        like = self.init(theta0)
+        if set(blob) != set(like):
+            raise ValueError(f"sqp state: expected keys {sorted(like)}, found {sorted(blob)}")
+        st = {}
+        for k in like:
+            if k != "cma":  # u and jac grow from empty at the first evaluation: only scalars are reshaped
+                v = np.asarray(blob[k], dtype=np.asarray(like[k]).dtype)
+                st[k] = (v.reshape(()) if np.ndim(like[k]) == 0 else v).copy()
+        st["cma"] = self.cma.load(blob["cma"], theta0) if self.cma else None
+        return st
+
+    def warmup(self, theta0: Theta) -> None:
+        """Compile CMA-ES's batched generation (when it explores), the Jacobian and the forward trial."""
+        if self.cma:
+            self.cma.warmup(theta0)
+        z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
+        self._jac(z0, self.obj.data)
+        self._cost(z0)
+
+
 def make_method(name: str, spec: TuneSpec, objective: Objective, theta_like: Theta, seed: int | None = None) -> Method:
     seed = spec.seed if seed is None else seed
     if name == "adam":
         return Adam(spec, objective, seed)
     box = Box(dict(spec.bounds), theta_like)
-    cls = {"lbfgs": Lbfgs, "lbfgsb": Lbfgsb, "gauss_newton": GaussNewton, "cmaes": Cmaes, "random": RandomSearch}[name]
+    cls = {"lbfgs": Lbfgs, "lbfgsb": Lbfgsb, "gauss_newton": GaussNewton, "sqp": Sqp, "cmaes": Cmaes, "random": RandomSearch}[name]
     return cls(spec, objective, seed, box)
 

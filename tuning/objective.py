@@ -105,6 +105,64 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
     return batch_loss
 
 
+
+def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, Array]]:
+    """parts(theta, params, scenarios, limits) -> (smooth, c): the "mean" batch loss split as
+
+        loss = smooth + (weight_effort / B) sum_i hinge(c_i)^2,
+
+    smooth (scalar) the mean over scenarios of mse_task + weight_current x mse_current (a diverged
+    scenario: divergence_loss), c (B,) each scenario's effort / limit - 1 (a diverged one: -1, no
+    penalty). The sqp method models smooth by BFGS and each c_i by its linearisation, so that the
+    voltage limit, a wall of the penalty only ~1e-3 wide in box coordinates, is modelled exactly."""
+    if spec.objective != "mean":
+        raise ValueError(f"tune.objective: {spec.objective!r} does not split per scenario (sqp needs \"mean\")")
+
+    def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:
+        m = rollout(replace(with_gains(params, theta, static.controller), scenario), static).metrics
+        smooth = m.mse_task + spec.weight_current * m.mse_current
+        c = effort_of(m, spec) / limit - 1.0
+        return jnp.where(m.diverged, spec.divergence_loss, smooth), jnp.where(m.diverged, -1.0, c)
+
+    def parts(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, Array]:
+        smooth, c = jax.vmap(per_scenario, in_axes=(None, None, 0, 0))(theta, params, scenarios, limits)
+        return jnp.mean(smooth), c
+
+    return parts
+
+
+def make_batch_parts_jacobian(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, Array]]:
+    """jac(theta, params, scenarios, limits) -> (u (1 + B,), J (1 + B, d)): u = [smooth, c_1 .. c_B] of
+    make_batch_parts and J = du / dx, x = ravel_pytree(theta) (the flat log-gains, jax.flatten_util's
+    order). Scenario i's c_i depends on its own rollout only, so J is built per scenario: the
+    Jacobian of (smooth_i, c_i) by reverse mode (one backward pass per output, 2 per scenario) or by
+    forward mode (one tangent per tuned scalar), by spec.mode (pick_mode: "auto" takes reverse above
+    FORWARD_MAX_SCALARS), then J's first row is the mean over scenarios of the smooth rows."""
+    from jax.flatten_util import ravel_pytree
+
+    parts = make_batch_parts(static, spec)
+
+    def jac(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, Array]:
+        flat, unravel = ravel_pytree(theta)
+
+        def u_one(x: Array, scenario: Mapping[str, Array], limit: Array) -> Array:
+            one = {k: v[None] for k, v in scenario.items()}
+            smooth, c = parts(unravel(x), params, one, limit[None])
+            return jnp.concatenate([smooth[None], c])  # (2,): this scenario's smooth part and limit
+
+        def value_and_jacobian(scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:
+            if pick_mode(spec.mode, theta) == "reverse":
+                u, pullback = jax.vjp(lambda x: u_one(x, scenario, limit), flat)
+                return u, jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=u.dtype))
+            jacobian, u = jax.jacfwd(lambda x: (u_one(x, scenario, limit),) * 2, has_aux=True)(flat)
+            return u, jacobian
+
+        u, jacobian = jax.vmap(value_and_jacobian)(scenarios, limits)  # (B, 2), (B, 2, d)
+        return (jnp.concatenate([jnp.mean(u[:, 0])[None], u[:, 1]]),
+                jnp.concatenate([jnp.mean(jacobian[:, 0], axis=0)[None], jacobian[:, 1]]))
+
+    return jac
+
 def make_batch_residuals(static: Static, spec: TuneSpec) -> Callable[..., Array]:
     """residuals(theta, params, scenarios, limits) -> r (B * (M + 1),): the batch loss as a sum of
     squares, sum(r**2) = make_batch_loss's value to rounding, for the "mean" objective (CVaR is not

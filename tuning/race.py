@@ -37,7 +37,7 @@ from tuning.train import drive, make_evaluator, objective_of, problem_method, se
 
 RACE_FILES = ("race.csv", "race.json", "race.md", "race.png")
 DEFAULT_BUDGET_S = 20.0
-GRADIENT_METHODS = ("adam", "lbfgs", "lbfgsb", "gauss_newton")
+GRADIENT_METHODS = ("adam", "lbfgs", "lbfgsb", "gauss_newton", "sqp")
 CSV_FIELDS = ("method", "iteration", "wall_s", "rollouts", "grad_evals", "rollout_equiv", "train_loss", "val_loss", "best_val_loss")
 
 

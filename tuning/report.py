@@ -132,23 +132,31 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     return report
 
 
+# An iteration over COMPILING_FACTOR x the median iteration (and over a second) is counted as compiling:
+# a method's programs compile on their first call (lbfgsb's gradient in its first round; sqp's CMA-ES
+# generation in its first and its Jacobian when SQP starts), which is where a cold job's time goes.
+COMPILING_FACTOR = 4.0
+
+
 def timing(result: TuneResult) -> dict[str, float]:
     """Where the run's seconds went: setup (sampling, the initial gains on the training and validation
-    sets, their forward compilation), the first iteration (it compiles the method's gradient), the
-    other iterations, and the rest (validation, checkpoints) up to the end of the loop."""
+    sets, their forward compilation), the iterations that compiled a program (over COMPILING_FACTOR x the
+    median iteration), the other iterations, and the rest (validation, checkpoints) up to the end of the loop."""
     h = result.history
-    first = h[1]["wall_s"] - h[0]["wall_s"] if len(h) > 1 else 0.0
-    rest_it = h[-1]["wall_s"] - h[0]["wall_s"] - first
+    steps = [b["wall_s"] - a["wall_s"] for a, b in zip(h, h[1:], strict=False)]
+    median = float(np.median(steps)) if steps else 0.0
+    slow = [d for d in steps if d > COMPILING_FACTOR * median and d > 1.0]
+    inside = h[-1]["wall_s"] - h[0]["wall_s"] if h else 0.0
     return {
-        "setup_s": result.setup_s, "first_iteration_s": first, "other_iterations_s": rest_it,
-        "other_s": result.wall_time - result.setup_s - first - rest_it, "total_s": result.wall_time,
+        "setup_s": result.setup_s, "compiling_iterations_s": float(sum(slow)), "compiling_iterations": len(slow),
+        "other_iterations_s": inside - float(sum(slow)), "other_s": result.wall_time - result.setup_s - inside, "total_s": result.wall_time,
     }
 
 
 def timing_line(t: dict[str, float]) -> str:
-    return (f"time: {t['total_s']:.0f} s = setup {t['setup_s']:.0f} s (initial gains on both sets, forward compile) + first iteration "
-            f"{t['first_iteration_s']:.0f} s (gradient compile) + other iterations {t['other_iterations_s']:.0f} s + validation and "
-            f"checkpoints {t['other_s']:.0f} s")
+    return (f"time: {t['total_s']:.0f} s = setup {t['setup_s']:.0f} s (initial gains on both sets, forward compile) + "
+            f"{t['compiling_iterations']} compiling iteration(s) {t['compiling_iterations_s']:.0f} s (the method's programs) + "
+            f"other iterations {t['other_iterations_s']:.0f} s + validation and checkpoints {t['other_s']:.0f} s")
 
 
 def fmt(v: Any) -> str:

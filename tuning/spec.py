@@ -1,7 +1,7 @@
 """The [tune] table: what to tune, within which bounds, on which scenarios, for how long.
 
     [tune]
-    method = "lbfgsb"              # lbfgsb | gauss_newton | adam | lbfgs | cmaes | random (same objective, bounds, penalty)
+    method = "lbfgsb"              # lbfgsb | gauss_newton | sqp | adam | lbfgs | cmaes | random (same objective, bounds, penalty)
     gains = ["Kp", "Kd", "Kc", "gamma_xi", "gamma_f"]   # names in [proposed] or [standard]
     iterations = 40                # adam / lbfgs steps, lbfgsb evaluation rounds, CMA-ES generations, random batches
     learning_rate = 0.08           # adam's keys: learning_rate, schedule, clip_norm, batch
@@ -39,6 +39,9 @@
     damping = 1e-3                 # > 0: the initial lambda, x diag(J^T J)
     max_step = 0.2                 # in (0, 1]: the largest move of one coordinate per step, a fraction of the box
     ftol = 1e-6                    # >= 0: stop when an accepted step lowers the loss by less than this fraction
+    [tune.sqp]                     # trust-region SQP: BFGS on the tracking loss, each voltage limit linearised
+    explore = 8                    # >= 0: CMA-ES generations ([tune.cmaes]) first; SQP starts from their best
+    radius = 0.1                   # in (0, 1]: the initial trust-region radius, a fraction of the box
     [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
     memory_size = 10               # >= 1: curvature pairs kept
     max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
@@ -66,7 +69,7 @@ from fatjax.controllers import registry
 from fatjax.util import levenberg
 from fatjax.util.schema import ConfigError, Field, check_names, check_value, is_number, number, suggest
 
-METHODS = ("adam", "lbfgs", "lbfgsb", "gauss_newton", "cmaes", "random")
+METHODS = ("adam", "lbfgs", "lbfgsb", "gauss_newton", "sqp", "cmaes", "random")
 
 # The [tune] table's keys, declared as the controller tables declare theirs (fatjax.util.schema.Field:
 # check_value checks the kind, finiteness, the choices and "positive" / "nonneg" floats). The
@@ -118,6 +121,10 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
         "damping": number(levenberg.INITIAL_DAMPING, "positive", "Levenberg-Marquardt's initial damping lambda (x diag(J^T J))"),
         "max_step": Field("float", 0.2, "frac", doc="the largest move of one coordinate in one step, a fraction of the box"),
         "ftol": number(1e-6, "nonneg", "stop when an accepted step lowers the loss by less than this fraction of it"),
+    },
+    "sqp": {
+        "explore": Field("int", 8, "min:0", doc="CMA-ES generations ([tune.cmaes]) before SQP starts from their best point"),
+        "radius": Field("float", 0.1, "frac", doc="the initial trust-region radius (infinity norm), a fraction of the box"),
     },
     "cmaes": {"population": Field("int", 0, "min:2"), "sigma0": Field("float", 0.2, "frac")},
     "random": {"population": Field("int", 0, "min:1")},
@@ -283,6 +290,8 @@ def parse_tune(cfg: Config) -> TuneSpec:
         raise ConfigError(f"tune.batch: {t['batch']} exceeds tune.train_samples {t['train_samples']}")
     if t["method"] == "gauss_newton" and t["objective"] != "mean":
         raise ConfigError(f"tune.objective: {t['objective']!r} is not a sum of squares; method \"gauss_newton\" needs \"mean\"")
+    if t["method"] == "sqp" and t["objective"] != "mean":
+        raise ConfigError(f"tune.objective: {t['objective']!r} does not split per scenario; method \"sqp\" needs \"mean\"")
     if t["seed"] == t["validation_seed"]:
         raise ConfigError("tune.validation_seed: must differ from tune.seed, so validation scenarios are held out")
     from fatjax.runs.batch import check_keys

@@ -19,7 +19,18 @@ from fatjax.config.load import Config, build, use_precision
 from fatjax.sim.rollout import Params, Static
 from fatjax.studies.sweep import sample
 from tuning.methods import Method, Objective, StepInfo, make_method
-from tuning.objective import Theta, aggregate, effort_of, gains_of, initial_theta, make_batch_loss, make_batch_residuals, project
+from tuning.objective import (
+    Theta,
+    aggregate,
+    effort_of,
+    gains_of,
+    initial_theta,
+    make_batch_loss,
+    make_batch_parts,
+    make_batch_parts_jacobian,
+    make_batch_residuals,
+    project,
+)
 from tuning.spec import TuneSpec, parse_tune
 
 
@@ -120,8 +131,20 @@ def objective_of(pb: Problem) -> Objective:
         def residuals(theta: Theta, data: Any) -> jax.Array:
             return batch_residuals(theta, *data)
 
+    parts = parts_jacobian = None
+    if pb.spec.objective == "mean":
+        batch_parts = make_batch_parts(pb.static, pb.spec)
+        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec)
+
+        def parts(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
+            return batch_parts(theta, *data)
+
+        def parts_jacobian(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
+            return batch_parts_jacobian(theta, *data)
+
     return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset,
-                     key=loss_key(pb.static, pb.spec), value=value, residuals=residuals)
+                     key=loss_key(pb.static, pb.spec), value=value, residuals=residuals, parts=parts,
+                     parts_jacobian=parts_jacobian)
 
 
 def problem_method(pb: Problem, name: str | None = None) -> Method:
