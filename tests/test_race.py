@@ -173,6 +173,7 @@ BAD_CONFIG = [
     ({"tune.sqp": {"radius": 1.5}}, "tune.sqp.radius: must lie in (0, 1]"),
     ({"tune.sqp": {"trust": 0.1}}, "tune.sqp.trust: unknown key (known: explore, radius)"),
     ({"tune.method": "sqp", "tune.objective": "cvar"}, "tune.objective: 'cvar' does not split per scenario; method \"sqp\" needs \"mean\""),
+    ({"tune.method": "sqp", "tune.iterations": 8}, "tune.sqp.explore: 8 CMA-ES generations leave no SQP iteration within tune.iterations = 8"),
     ({"tune.gauss_newton": {"damping": 0.0}}, "tune.gauss_newton.damping: must be positive, got 0.0"),
     ({"tune.gauss_newton": {"max_step": 1.5}}, "tune.gauss_newton.max_step: must lie in (0, 1]"),
     ({"tune.gauss_newton": {"ftol": -1.0}}, "tune.gauss_newton.ftol: must be non-negative, got -1.0"),
@@ -732,7 +733,8 @@ def test_sqp_reaches_the_penalised_minimum_of_a_quadratic_with_linear_limits():
 
 def test_sqp_explores_with_cmaes_then_resumes_exactly_in_either_phase():
     """explore = 2: iterations 0-1 are CMA-ES generations (no gradients), 2 evaluates the start's
-    Jacobian, 3 on trials. A dump / checkpoint encode / load at every cut gives bitwise the run's points."""
+    Jacobian, 3 on trials. A dump / checkpoint encode / load at every cut gives bitwise the same state
+    (every array: iterate, BFGS matrix, radius, CMA-ES's told values) and the same costs."""
     from fatjax.util.checkpoint import decode, encode
 
     s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 2, "radius": 0.1}, "tune.cmaes": {"population": 4}}))
@@ -741,43 +743,83 @@ def test_sqp_explores_with_cmaes_then_resumes_exactly_in_either_phase():
     def run(cut):
         m = make_method("sqp", s, obj, th0)
         state, infos = m.init(th0), []
-        for k in range(6):
+        for k in range(7):
             if k == cut:
                 blob = decode(encode(m.dump(state)))
                 np.random.seed(3)
                 m = make_method("sqp", s, obj, th0)
                 state = m.load(blob, th0)
             state, info = m.step(state, k)
-            infos.append(info)
-        return box.from_theta(m.point(state)), infos
+            infos.append((info.loss, info.rollouts, info.grad_evals, info.skipped, info.done))
+        return m.dump(state), infos
 
     ref, infos = run(None)
-    assert [i.grad_evals for i in infos[:3]] == [0, 0, 2] and infos[0].rollouts == 4 * 2  # 2 "scenarios"
-    assert infos[-1].loss < infos[1].loss  # SQP improved on CMA-ES's best
-    for cut in (1, 2, 3, 4):
-        np.testing.assert_array_equal(run(cut)[0], ref, err_msg=f"cut at {cut}")
+    assert [i[2] for i in infos[:3]] == [0, 0, 2 * 2] and infos[0][1] == 4 * 2  # 2 "scenarios"; a Jacobian = 2 gradients each
+    assert infos[-1][0] < infos[1][0]  # SQP improved on CMA-ES's best
+    for cut in (1, 2, 3, 4, 5):
+        dump, got = run(cut)
+        assert got == infos, f"cut at {cut}"
+        for k, v in ref.items():
+            if k == "cma":
+                np.testing.assert_array_equal(dump[k]["fitness"], v["fitness"], err_msg=f"cut at {cut}: cma")
+            else:
+                np.testing.assert_array_equal(dump[k], v, err_msg=f"cut at {cut}: {k}")
+
+
+def _far_nan(box, th0, radius):
+    """f(theta, value) -> value, NaN more than `radius` of the box from th0 (infinity norm)."""
+    from jax.flatten_util import ravel_pytree
+
+    z0 = jnp.asarray(box.from_theta(th0))
+
+    def far(theta, value):
+        z = (ravel_pytree(theta)[0] - jnp.asarray(box.lo)) / jnp.asarray(box.width)
+        return jnp.where(jnp.max(jnp.abs(z - z0)) > radius, jnp.nan, value)
+
+    return far
 
 
 def test_sqp_counts_and_rejects_a_non_finite_trial():
+    """A trial whose loss is NaN (beyond 0.05 of the box from the start, inside the first trust region)
+    costs one forward evaluation, no gradient, is counted in skipped and rejected; the method goes on
+    and lowers the loss."""
     s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.5}}))
-    obj, box, x_pen, th0 = limited_quadratic(s, float(s.weight_effort))
-    z0 = box.from_theta(th0)
+    obj, box, _, th0 = limited_quadratic(s, float(s.weight_effort))
+    far = _far_nan(box, th0, 0.05)
 
-    def parts(theta, data):  # NaN more than 0.05 of the box away from the start: the first trials fail
-        from jax.flatten_util import ravel_pytree
-
-        z = (ravel_pytree(theta)[0] - jnp.asarray(box.lo)) / jnp.asarray(box.width)
+    def parts(theta, data):
         smooth, c = obj.parts(theta, data)
-        return jnp.where(jnp.max(jnp.abs(z - jnp.asarray(z0))) > 0.05, jnp.nan, smooth), c
+        return far(theta, smooth), c
+
+    bad = Objective(lambda th, d: far(th, obj.loss(th, d)), (), 2, parts=parts)
+    m = make_method("sqp", s, bad, th0)
+    state = m.init(th0)
+    state, first = m.step(state, 0)  # the start's Jacobian
+    state, info = m.step(state, 1)  # the first trial: a step of the radius, 0.5, into the NaN region
+    assert (info.rollouts, info.grad_evals, info.skipped) == (2, 0, 1)
+    start = first.loss
+    for k in range(2, 40):
+        state, info = m.step(state, k)
+        if info.done:
+            break
+    assert np.isfinite(info.loss) and info.loss < start
+
+
+def test_sqp_counts_a_non_finite_jacobian_at_an_accepted_trial():
+    """The loss is finite but the parts' Jacobian there is not: the trial is rejected after its Jacobian,
+    which is charged (rollouts 2 + 2 x 2, gradients 2 x 2) and counted in skipped."""
+    s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.5}}))
+    obj, box, _, th0 = limited_quadratic(s, float(s.weight_effort))
+    far = _far_nan(box, th0, 0.05)
+
+    def parts(theta, data):
+        smooth, c = obj.parts(theta, data)
+        return far(theta, smooth), c
 
     bad = Objective(obj.loss, (), 2, parts=parts)
     m = make_method("sqp", s, bad, th0)
     state = m.init(th0)
-    start = None
-    for k in range(30):
-        state, info = m.step(state, k)
-        start = info.loss if start is None else start
-        if info.done:
-            break
-    assert info.skipped >= 1
-    assert np.isfinite(info.loss) and info.loss < start
+    state, _ = m.step(state, 0)
+    state, info = m.step(state, 1)
+    assert (info.rollouts, info.grad_evals, info.skipped) == (2 + 2 * 2, 2 * 2, 1)
+    np.testing.assert_array_equal(state["z"], box.from_theta(th0))  # not taken

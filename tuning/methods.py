@@ -865,12 +865,13 @@ class GaussNewton(_NumpyStateMethod):
 
 
 
-def limit_jacobian(obj: Objective, box: Box) -> Callable[..., tuple[np.ndarray, np.ndarray]]:
+def limit_jacobian(obj: Objective, box: Box, mode: str = "auto") -> Callable[..., tuple[np.ndarray, np.ndarray]]:
     """(z (d,) in [0, 1], data) -> (u, J): u = [smooth, c_1 .. c_B] (the objective's parts; [loss] when it
     has none) and J = du/dz (1 + B, d): the objective's parts_jacobian (per scenario, by tune.mode) times
     the box's widths, or else forward mode through parts (one tangent per tuned scalar, one pass)."""
     if obj.parts_jacobian is not None:
-        pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac"), lambda: jax.jit(obj.parts_jacobian))
+        # mode: the parts_jacobian's own mode (tune.mode, which the objective's key does not hold)
+        pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac", mode), lambda: jax.jit(obj.parts_jacobian))
         width = box.width
 
         def fast(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -974,7 +975,7 @@ class Sqp(Method):
         self.explore, self.radius0 = int(o["explore"]), float(o["radius"])
         self.weight = float(spec.weight_effort)
         self.cma = Cmaes(spec, objective, seed, box) if self.explore else None
-        self._jac = limit_jacobian(objective, box)
+        self._jac = limit_jacobian(objective, box, spec.mode)
         self._losses = _batched_losses(self, box) if objective.value is None else None
 
     def init(self, theta0: Theta) -> Any:
@@ -987,10 +988,20 @@ class Sqp(Method):
             "skipped": np.asarray(0), "done": np.asarray(False),
         }
 
-    def _info(self, st: dict[str, Any], grads: bool) -> StepInfo:
-        n = self.obj.n
-        return StepInfo(float(st["best_f"]), float(np.linalg.norm(st["jac"][0])) if len(st["jac"]) else math.nan,
-                        n, n if grads else 0, int(st["skipped"]), done=bool(st["done"]))
+    # A Jacobian of the two parts of each scenario counts as two scenario-gradients (reverse mode: two
+    # backward passes; docs/probes/sqp_jacobian.py measured it at 2.3x a value-and-gradient), so the race's
+    # rollout-equivalents charge it at twice the measured gradient cost.
+    JACOBIAN_GRADIENTS = 2
+
+    def _info(self, st: dict[str, Any], forward: int, jacobians: int) -> StepInfo:
+        """StepInfo after `forward` forward evaluations and `jacobians` Jacobians of the training set;
+        grad_norm: the loss's gradient at the current point (the model's at d = 0)."""
+        n, g = self.obj.n, self.JACOBIAN_GRADIENTS
+        gnorm = math.nan
+        if len(st["u"]):
+            gnorm = float(np.linalg.norm(sqp_model(np.zeros(self.box.dim), st["u"], st["jac"], st["h"], self.weight, self.spec)[1]))
+        return StepInfo(float(st["best_f"]), gnorm, n * (forward + g * jacobians), n * g * jacobians, int(st["skipped"]),
+                        done=bool(st["done"]))
 
     def step(self, state: Any, k: int) -> tuple[Any, StepInfo]:
         st = {key: (v if key == "cma" else np.array(v, copy=True)) for key, v in state.items()}
@@ -1008,18 +1019,16 @@ class Sqp(Method):
             f = sqp_loss(u, self.weight, self.spec)
             if not (math.isfinite(f) and np.all(np.isfinite(jac))):
                 st["skipped"], st["done"] = np.asarray(int(st["skipped"]) + 1), np.asarray(True)
-                return st, self._info(st, True)
+                return st, self._info(st, 0, 1)
             g = jac[0]
             st["u"], st["jac"], st["f"], st["phase"] = u, jac, np.asarray(f), np.asarray(2)
             # The first model step, unconstrained, has the length of the trust region.
             st["h"] = np.eye(self.box.dim) * max(float(np.linalg.norm(g)), 1e-300) / float(st["radius"])
             if f < float(st["best_f"]):
                 st["best_z"], st["best_f"] = st["z"].copy(), np.asarray(f)
-            return st, self._info(st, True)
-        st, evaluated = self._trial(st)
-        n = self.obj.n
-        return st, StepInfo(float(st["best_f"]), float(np.linalg.norm(st["jac"][0])), n * evaluated,
-                            n if evaluated == 2 else 0, int(st["skipped"]), done=bool(st["done"]))
+            return st, self._info(st, 0, 1)
+        st, forward, jacobians = self._trial(st)
+        return st, self._info(st, forward, jacobians)
 
     def model_step(self, st: dict[str, Any]) -> np.ndarray:
         """The step d minimising the model over box and trust region (infinity norm, radius r).
@@ -1058,10 +1067,10 @@ class Sqp(Method):
             return float(np.asarray(self._losses(jnp.asarray(z[None, :]), self.obj.data))[0])
         return float(self.obj.value(self.box.host_theta(z), self.obj.data))
 
-    def _trial(self, st: dict[str, Any]) -> tuple[dict[str, Any], int]:
-        """One trial: the model's step, its loss forward only, and the Jacobian there only if it is taken
-        (a rejected trial costs a forward rollout, not a Jacobian). Returns (state, what was evaluated:
-        0 nothing (the model had no descent: the region shrank), 1 the forward loss, 2 and the Jacobian)."""
+    def _trial(self, st: dict[str, Any]) -> tuple[dict[str, Any], int, int]:
+        """One trial: the model's step, its loss forward only, and the Jacobian there only if the loss
+        accepts it (a rejected trial costs a forward rollout, not a Jacobian). Returns (state, forward
+        evaluations, Jacobians): (0, 0) when the model had no descent (the region shrank, nothing ran)."""
         z, r, f = st["z"], float(st["radius"]), float(st["f"])
         d = self.model_step(st)
         pred = f - sqp_model(d, st["u"], st["jac"], st["h"], self.weight, self.spec)[0]
@@ -1070,13 +1079,15 @@ class Sqp(Method):
             # region shrunk to rounding means a stationary point of the model (the method stops).
             st["radius"] = np.asarray(0.25 * r)
             st["done"] = np.asarray(0.25 * r < self.MIN_RADIUS)
-            return st, 0
+            return st, 0, 0
         zt = z + d
         ft = self._cost(zt)
         rho = (f - ft) / pred if math.isfinite(ft) else -1.0
         taken = rho > self.ACCEPT
+        jacobians = 0
         if taken:
             u, jac = self._jac(zt, self.obj.data)
+            jacobians = 1
             if not (math.isfinite(sqp_loss(u, self.weight, self.spec)) and np.all(np.isfinite(jac))):
                 taken, rho = False, -1.0
         if rho == -1.0:
@@ -1100,7 +1111,7 @@ class Sqp(Method):
                 st["best_z"], st["best_f"] = zt.copy(), np.asarray(ft)
         if r < self.MIN_RADIUS:
             st["done"] = np.asarray(True)
-        return st, 2 if taken else 1
+        return st, 1, jacobians
 
     def point(self, state: Any) -> Theta:
         return self.box.host_theta(state["best_z"])

@@ -106,14 +106,17 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
 
 
 
+DIVERGED_LIMIT = -1e6  # c of a diverged scenario in make_batch_parts: relu 0, softplus(-1e6 s) / s = 0 in float64
+
+
 def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, Array]]:
     """parts(theta, params, scenarios, limits) -> (smooth, c): the "mean" batch loss split as
 
         loss = smooth + (weight_effort / B) sum_i hinge(c_i)^2,
 
     smooth (scalar) the mean over scenarios of mse_task + weight_current x mse_current (a diverged
-    scenario: divergence_loss), c (B,) each scenario's effort / limit - 1 (a diverged one: -1, no
-    penalty). The sqp method models smooth by BFGS and each c_i by its linearisation, so that the
+    scenario: divergence_loss), c (B,) each scenario's effort / limit - 1 (a diverged one:
+    DIVERGED_LIMIT, no penalty). The sqp method models smooth by BFGS and each c_i by its linearisation, so that the
     voltage limit, a wall of the penalty only ~1e-3 wide in box coordinates, is modelled exactly."""
     if spec.objective != "mean":
         raise ValueError(f"tune.objective: {spec.objective!r} does not split per scenario (sqp needs \"mean\")")
@@ -122,7 +125,8 @@ def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Arra
         m = rollout(replace(with_gains(params, theta, static.controller), scenario), static).metrics
         smooth = m.mse_task + spec.weight_current * m.mse_current
         c = effort_of(m, spec) / limit - 1.0
-        return jnp.where(m.diverged, spec.divergence_loss, smooth), jnp.where(m.diverged, -1.0, c)
+        # A diverged scenario's limit: far inside (hinge 0 under relu and, to rounding, under softplus).
+        return jnp.where(m.diverged, spec.divergence_loss, smooth), jnp.where(m.diverged, DIVERGED_LIMIT, c)
 
     def parts(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, Array]:
         smooth, c = jax.vmap(per_scenario, in_axes=(None, None, 0, 0))(theta, params, scenarios, limits)

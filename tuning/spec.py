@@ -292,6 +292,10 @@ def parse_tune(cfg: Config) -> TuneSpec:
         raise ConfigError(f"tune.objective: {t['objective']!r} is not a sum of squares; method \"gauss_newton\" needs \"mean\"")
     if t["method"] == "sqp" and t["objective"] != "mean":
         raise ConfigError(f"tune.objective: {t['objective']!r} does not split per scenario; method \"sqp\" needs \"mean\"")
+    if t["method"] == "sqp":
+        explore = method_options("sqp", t["sqp"])["explore"]
+        if explore >= t["iterations"]:
+            raise ConfigError(f"tune.sqp.explore: {explore} CMA-ES generations leave no SQP iteration within tune.iterations = {t['iterations']}")
     if t["seed"] == t["validation_seed"]:
         raise ConfigError("tune.validation_seed: must differ from tune.seed, so validation scenarios are held out")
     from fatjax.runs.batch import check_keys
