@@ -1033,9 +1033,9 @@ class Sqp(Method):
     def model_step(self, st: dict[str, Any]) -> np.ndarray:
         """The step d minimising the model over box and trust region (infinity norm, radius r).
 
-        Solved by scipy's L-BFGS-B in x = d / r in [-1, 1]^d (within the box), the model's change divided
-        by r |grad| so both are of order one whatever the radius and the loss's scale (unscaled, its line
-        search failed at small radii, measured on the standard controller); if that finds no descent, the
+        Solved by scipy's L-BFGS-B on the model; if that finds no descent (its line search failed at
+        small radii on the standard controller), again in x = d / r in [-1, 1]^d (within the box) with the
+        model's change divided by r |grad|, so both are of order one; if that finds none either, the
         projected steepest-descent step, halved until the model decreases."""
         from scipy.optimize import minimize
 
@@ -1049,6 +1049,13 @@ class Sqp(Method):
             m, g = sqp_model(r * x, *args)
             return (m - m0) / scale, g * (r / scale)
 
+        # First the model as it is (the solve behind the races in docs/tuning.md); its line search can fail
+        # at small radii and return no step, then the scaled model.
+        res = minimize(sqp_model, np.zeros_like(z), args=args, jac=True, method="L-BFGS-B", bounds=list(zip(r * lo, r * hi, strict=True)),
+                       options={"ftol": 1e-15, "gtol": 1e-14, "maxiter": 500})
+        x = np.clip(res.x / r, lo, hi)
+        if scaled(x)[0] < 0.0:
+            return r * x
         res = minimize(scaled, np.zeros_like(z), jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi, strict=True)),
                        options={"ftol": 1e-13, "gtol": 1e-10, "maxiter": 500})
         x = np.clip(res.x, lo, hi)
