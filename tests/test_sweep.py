@@ -354,12 +354,16 @@ def _identify_report(tmp_path, identified=(True, True, True), cov=None, name="re
     return path
 
 
-def test_identified_kind_draws_the_fit_jointly_log_normal(tmp_path):
+def test_identified_kind_draws_the_fit_jointly_log_normal(tmp_path, monkeypatch):
     """kind = "identified": log of the draws has the report's fitted log values as mean and its
     covariance (cross-key correlation included: the keys of one report are drawn jointly); the
     draws are deterministic by seed and positive."""
     path = _identify_report(tmp_path)
-    table = {k: {"kind": "identified", "report": str(path)} for k in ("robot.link_masses", "payload.mass")}
+    # The group's stream is keyed on the report's path as written: a relative one, so that this
+    # statistical check sees the same draws on every run (under pytest's numbered tmp_path the sample
+    # changed from run to run, and the cross-covariance's 5% tolerance is about 2 standard errors).
+    monkeypatch.chdir(tmp_path)
+    table = {k: {"kind": "identified", "report": path.name} for k in ("robot.link_masses", "payload.mass")}
     dists = parse_distributions(table, where="tune.dist")
     assert dists["robot.link_masses"].shape == (2,) and dists["payload.mass"].shape == ()
     a = sample(dists, 20000, 5)
@@ -371,7 +375,7 @@ def test_identified_kind_draws_the_fit_jointly_log_normal(tmp_path):
     b = sample(dists, 20000, 5)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert not np.array_equal(sample(dists, 10, 6)["payload.mass"], a["payload.mass"][:10])
-    assert dists["payload.mass"].describe() == {"kind": "identified", "report": str(path), "fitted": [2.0], "std_log": [0.1]}
+    assert dists["payload.mass"].describe() == {"kind": "identified", "report": path.name, "fitted": [2.0], "std_log": [0.1]}
 
 
 @pytest.mark.parametrize("case, message", [
