@@ -721,14 +721,10 @@ def test_sqp_reaches_the_penalised_minimum_of_a_quadratic_with_linear_limits():
     s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.1}}))
     obj, box, x_pen, th0 = limited_quadratic(s, float(s.weight_effort))
     m = make_method("sqp", s, obj, th0)
-    state = m.init(th0)
-    for k in range(200):
-        state, info = m.step(state, k)
-        if info.done:
-            break
+    state, infos = _run(m, th0, 200)  # steps until done
     x = box.from_theta(m.point(state)) * box.width + box.lo
     np.testing.assert_allclose(x, x_pen, rtol=0, atol=1e-6)
-    assert info.done and k < 199
+    assert infos[-1].done and len(infos) < 200
 
 
 def test_sqp_explores_with_cmaes_then_resumes_exactly_in_either_phase():
@@ -779,10 +775,9 @@ def _far_nan(box, th0, radius):
     return far
 
 
-def test_sqp_counts_and_rejects_a_non_finite_trial():
-    """A trial whose loss is NaN (beyond 0.05 of the box from the start, inside the first trust region)
-    costs one forward evaluation, no gradient, is counted in skipped and rejected; the method goes on
-    and lowers the loss."""
+def _nan_far_problem():
+    """sqp without exploring on limited_quadratic, with `far` and parts whose smooth part is NaN beyond
+    0.05 of the box from the start (inside the first trust region, radius 0.5)."""
     s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.5}}))
     obj, box, _, th0 = limited_quadratic(s, float(s.weight_effort))
     far = _far_nan(box, th0, 0.05)
@@ -791,6 +786,14 @@ def test_sqp_counts_and_rejects_a_non_finite_trial():
         smooth, c = obj.parts(theta, data)
         return far(theta, smooth), c
 
+    return s, obj, box, th0, far, parts
+
+
+def test_sqp_counts_and_rejects_a_non_finite_trial():
+    """A trial whose loss is NaN (beyond 0.05 of the box from the start, inside the first trust region)
+    costs one forward evaluation, no gradient, is counted in skipped and rejected; the method goes on
+    and lowers the loss."""
+    s, obj, box, th0, far, parts = _nan_far_problem()
     bad = Objective(lambda th, d: far(th, obj.loss(th, d)), (), 2, parts=parts)
     m = make_method("sqp", s, bad, th0)
     state = m.init(th0)
@@ -808,14 +811,7 @@ def test_sqp_counts_and_rejects_a_non_finite_trial():
 def test_sqp_counts_a_non_finite_jacobian_at_an_accepted_trial():
     """The loss is finite but the parts' Jacobian there is not: the trial is rejected after its Jacobian,
     which is charged (rollouts 2 + 2 x 2, gradients 2 x 2) and counted in skipped."""
-    s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.5}}))
-    obj, box, _, th0 = limited_quadratic(s, float(s.weight_effort))
-    far = _far_nan(box, th0, 0.05)
-
-    def parts(theta, data):
-        smooth, c = obj.parts(theta, data)
-        return far(theta, smooth), c
-
+    s, obj, box, th0, _, parts = _nan_far_problem()
     bad = Objective(obj.loss, (), 2, parts=parts)
     m = make_method("sqp", s, bad, th0)
     state = m.init(th0)
