@@ -546,9 +546,17 @@ class _NumpyStateMethod(Method):
     state["best_z"] (box coordinates): its point, and a dump / load that round-trips it exactly."""
 
     box: Box
+    _losses: Callable[..., Any] | None = None
 
     def point(self, state: Any) -> Theta:
         return self.box.host_theta(state["best_z"])
+
+    def _cost(self, z: np.ndarray) -> float:
+        """The training loss at z, forward only: through the objective's compiled value when it has one,
+        else the method's batched call (self._losses) on one point."""
+        if self._losses is not None:
+            return float(np.asarray(self._losses(jnp.asarray(z[None, :]), self.obj.data))[0])
+        return float(self.obj.value(self.box.host_theta(z), self.obj.data))
 
     def dump(self, state: Any) -> Any:
         return {k: np.array(v, copy=True) for k, v in state.items()}
@@ -799,10 +807,6 @@ class GaussNewton(_NumpyStateMethod):
             "best_z": z0.copy(), "best_f": np.asarray(math.inf), "skipped": np.asarray(0),
         }
 
-    def _cost(self, z: np.ndarray) -> float:
-        if self._losses is not None:
-            return float(np.asarray(self._losses(jnp.asarray(z[None, :]), self.obj.data))[0])
-        return float(self.obj.value(self.box.host_theta(z), self.obj.data))
 
     XTOL = 1e-12  # a trial step shorter than this (in box units, every coordinate) ends the method
 
@@ -945,7 +949,7 @@ def damped_bfgs(h: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
     return h - np.outer(hs, hs) / shs + np.outer(r, r) / float(s @ r)
 
 
-class Sqp(Method):
+class Sqp(_NumpyStateMethod):
     """Trust-region SQP on the objective's parts (tuning.objective.make_batch_parts): the smooth part
     (mean mse_task, + weight_current x mse_current) modelled by a damped BFGS matrix, each training
     scenario's voltage limit c_i = effort_i / limit_i - 1 by its linearisation inside the penalty
@@ -1068,12 +1072,6 @@ class Sqp(Method):
             x = 0.5 * x
         return np.zeros_like(z)
 
-    def _cost(self, z: np.ndarray) -> float:
-        """The training loss at z, forward only (through the objective's compiled value when it has one)."""
-        if self._losses is not None:
-            return float(np.asarray(self._losses(jnp.asarray(z[None, :]), self.obj.data))[0])
-        return float(self.obj.value(self.box.host_theta(z), self.obj.data))
-
     def _trial(self, st: dict[str, Any]) -> tuple[dict[str, Any], int, int]:
         """One trial: the model's step, its loss forward only, and the Jacobian there only if the loss
         accepts it (a rejected trial costs a forward rollout, not a Jacobian). Returns (state, forward
@@ -1119,9 +1117,6 @@ class Sqp(Method):
         if r < self.MIN_RADIUS:
             st["done"] = np.asarray(True)
         return st, 1, jacobians
-
-    def point(self, state: Any) -> Theta:
-        return self.box.host_theta(state["best_z"])
 
     def dump(self, state: Any) -> Any:
         blob = {k: np.array(v, copy=True) for k, v in state.items() if k != "cma"}
