@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from fatjax.sim.rollout import Sample as Sample
     from fatjax.sim.rollout import Static as Static
     from fatjax.sim.rollout import rollout as rollout
+    from fatjax.sim.rollout import rollout_direct as rollout_direct
     from fatjax.util.schema import ConfigError as ConfigError
 
 _EXPORTS = {
@@ -50,6 +51,7 @@ _EXPORTS = {
     "load_config": "fatjax.config.load",
     "replace": "fatjax.runs.batch",
     "rollout": "fatjax.sim.rollout",
+    "rollout_direct": "fatjax.sim.rollout",
     "simulate": "fatjax.runs.simulate",
     "simulate_batch": "fatjax.runs.batch",
 }

@@ -16,7 +16,7 @@ def _point(method, family, wall, task, current, steps=1000):
 
 
 def _fake(ours_wall=0.01, ours_err=2e-5, dfx_wall=0.1, dfx_err=1e-4, scipy_wall=5.0, batch_ours=0.002, batch_dfx=0.03,
-          grad=0.05, forward=0.02, grad_dfx=0.3, tune=None):
+          grad=0.05, forward=0.02, grad_dfx=0.3, jvp=0.07, tune=None):
     per = {"wall_s": 1.0, "cpu_s": 1.0}
     res = {
         "machine": {"cpu": "x", "cores": 2, "jax": "0", "platform": "cpu"},
@@ -30,7 +30,8 @@ def _fake(ours_wall=0.01, ours_err=2e-5, dfx_wall=0.1, dfx_err=1e-4, scipy_wall=
                   "diffrax": [{"batch": 16, "per_rollout_s": batch_dfx, "per_rollout_cpu_s": batch_dfx}],
                   "diffrax_best": {"batch": 16, "per_rollout_s": batch_dfx, "per_rollout_cpu_s": batch_dfx}},
         "gradient": {"batch": 8, **{k: {**per, "wall_s": v, "cpu_s": v, "per_scenario_s": v / 8, "per_scenario_cpu_s": v / 8, "first_call_s": 1.0}
-                                    for k, v in (("fatjax_forward", forward), ("fatjax_grad", grad), ("diffrax_grad", grad_dfx))}},
+                                    for k, v in (("fatjax_forward", forward), ("fatjax_grad", grad), ("fatjax_jvp", jvp),
+                                                 ("diffrax_grad", grad_dfx)) if v is not None}},
         "tuning": tune,
         "floor": {"flops_per_step": 5000.0, "n": 1024, "flops_per_s": 1e10, "cpu_flops_per_s": 5e9, "us_per_scenario_step": 0.5},
     }
@@ -45,6 +46,8 @@ def test_ratios_arithmetic_and_targets():
     assert abs(r["batch_vs_diffrax"] - 15.0) < 1e-9 and r["met"]["batch_vs_diffrax"]
     assert abs(r["grad_vs_diffrax"] - 6.0) < 1e-9 and not r["met"]["grad_vs_diffrax"]
     assert abs(r["grad_over_forward"] - 2.5) < 1e-9 and r["met"]["grad_over_forward"]
+    assert abs(r["jvp_over_forward"] - 3.5) < 1e-9 and r["met"]["jvp_over_forward"] is False
+    assert abs(r["jvp_vs_diffrax"] - 0.3 / 0.07) < 1e-9 and r["met"]["jvp_vs_diffrax"] is False
     assert r["met"]["accuracy"] and r["as_accurate_as_diffrax"]
     assert r["met"]["tune_job_s"] is None and TARGETS["tune_job_s"] == 20.0
 
@@ -171,3 +174,14 @@ def test_the_other_loop_setting_is_reported_beside_the_main_run():
     res["ratios"] = ratios(res)
     assert res["ratios"]["met"]["single_vs_diffrax"] and "KeyError" in res["ratios"]["other_error"]
     assert "under the other loop setting: ratios NOT computed (KeyError" in report(res)
+
+
+def test_forward_mode_gradient_row_and_its_target():
+    res = _fake(jvp=0.05)
+    assert abs(res["ratios"]["jvp_over_forward"] - 2.5) < 1e-9 and res["ratios"]["met"]["jvp_over_forward"]
+    text = report(res)
+    assert "fatjax forward mode (jvp)" in text
+    assert "(forward mode: tune.mode = \"auto\" for this one tuned scalar)" in text and "(reverse mode)" in text
+    old = _fake(jvp=None)  # a bench.json from before the row existed: no forward-mode line, no error
+    assert old["ratios"]["jvp_over_forward"] is None and old["ratios"]["met"]["jvp_over_forward"] is None
+    assert "forward mode" not in report(old)

@@ -123,3 +123,29 @@ def test_stage_residuals_square_to_the_integrals(short_cfg, integrator):
         if bool(m.diverged):
             k = int(np.searchsorted(np.asarray(static.grid.times(np.arange(static.n_steps))), float(m.divergence_time)))
             assert np.all(np.asarray(r)[k:] == 0.0) and np.any(np.asarray(r)[: k] != 0.0)
+
+
+@pytest.mark.slow
+def test_rollout_direct_equals_rollout_and_its_forward_mode_agrees(short_cfg):
+    # rollout_direct differentiates the fast formulation itself, rollout the straightforward one (a
+    # custom_jvp): the same values to the bit, and two independent routes to the same tangent, through
+    # the wall contact (0.335 s) and a payload window.
+    from fatjax.sim.rollout import rollout_direct
+
+    cfg = short_cfg(**{"simulation.duration": 0.4, "payload.mass": 2.0, "payload.t_on": 0.1, "payload.t_off": 0.25})
+    params, static = build(cfg, save_every=0)
+    a, b = rollout(params, static), rollout_direct(params, static)
+    for name in a.metrics._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(a.metrics, name)), np.asarray(getattr(b.metrics, name)), err_msg=name)
+    assert float(b.metrics.peak_force) > 0.0  # the run reaches its wall
+
+    def metrics_of(run, kp, kc):
+        m = run(replace(params, {"proposed.Kp": kp, "proposed.Kc": kc}), static).metrics
+        return jnp.stack([m.mse_task, m.mse_current, m.peak_voltage, m.energy])
+
+    g = params.controller.gains
+    tangent = (jnp.array([1.0, -0.5]), jnp.array([0.3, 1.0]))
+    _, t_ref = jax.jvp(lambda kp, kc: metrics_of(rollout, kp, kc), (g.Kp, g.Kc), tangent)
+    _, t_dir = jax.jvp(lambda kp, kc: metrics_of(rollout_direct, kp, kc), (g.Kp, g.Kc), tangent)
+    np.testing.assert_allclose(np.asarray(t_dir), np.asarray(t_ref), rtol=1e-9)
+    assert np.all(np.abs(np.asarray(t_ref)) > 0.0)  # every metric moves with the gains

@@ -24,7 +24,7 @@ from jax import Array
 
 from fatjax.runs.batch import replace
 from fatjax.sim.reference import stage_residuals
-from fatjax.sim.rollout import Params, Static, rollout
+from fatjax.sim.rollout import Params, Static, rollout, rollout_direct
 from tuning.spec import TuneSpec
 
 Theta = dict[str, Array]
@@ -89,11 +89,18 @@ def aggregate(losses: Array, spec: TuneSpec) -> Array:
     return jnp.mean(jnp.sort(losses)[-k:])
 
 
+def rollout_for(theta: Theta, spec: TuneSpec) -> Callable[..., Any]:
+    """The rollout whose derivatives suit tune.mode for theta (static, from its shapes): rollout_direct in
+    forward mode (jvp through the fast formulation: cheaper for a few tangents), rollout in reverse mode.
+    Their values are the same."""
+    return rollout_direct if pick_mode(spec.mode, theta) == "forward" else rollout
+
+
 def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, tuple[Array, Any]]]:
     """loss(theta, params, scenarios, limits) -> (batch loss, (per-scenario losses (B,), Metrics (B,)))."""
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Any]:
-        m = rollout(replace(with_gains(params, theta, static.controller), scenario), static).metrics
+        m = rollout_for(theta, spec)(replace(with_gains(params, theta, static.controller), scenario), static).metrics
         penalty = jnp.square(hinge(effort_of(m, spec) / limit - 1.0, spec))
         loss = m.mse_task + spec.weight_current * m.mse_current + spec.weight_effort * penalty
         return jnp.where(m.diverged, spec.divergence_loss, loss), m
@@ -122,7 +129,7 @@ def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Arra
         raise ValueError(f"tune.objective: {spec.objective!r} does not split per scenario (sqp needs \"mean\")")
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:
-        m = rollout(replace(with_gains(params, theta, static.controller), scenario), static).metrics
+        m = rollout_for(theta, spec)(replace(with_gains(params, theta, static.controller), scenario), static).metrics
         smooth = m.mse_task + spec.weight_current * m.mse_current
         c = effort_of(m, spec) / limit - 1.0
         # A diverged scenario's limit: far inside (hinge 0 under relu and, to rounding, under softplus).
@@ -198,9 +205,11 @@ def make_batch_residuals(static: Static, spec: TuneSpec) -> Callable[..., Array]
 
 
 # mode = "auto": forward mode (one tangent per tuned scalar, no tape) for at most this many tuned
-# scalars, reverse mode above. Measured by `python -m tuning.sensitivity configs/tune_proposed.toml`
-# (docs/tuning.md, "Gradients"), which prints both modes' times against the number of tuned scalars.
-FORWARD_MAX_SCALARS = 2
+# scalars, reverse mode above. Measured by `fatjax-tune grad-cost configs/tune_proposed.toml --subset ...`
+# (docs/tuning.md, "Gradients"), which prints both modes' times against the number of tuned scalars:
+# since forward mode runs through rollout_direct (the fast formulation) the two tie at 5 scalars
+# (2 before, through the straightforward formulation's jvp).
+FORWARD_MAX_SCALARS = 4
 
 
 def n_scalars(theta: Mapping[str, Any]) -> int:

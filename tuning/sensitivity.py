@@ -40,7 +40,10 @@ def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3)
     tuning `gains` (default: all of tune.gains; the others stay at the config's values)."""
     spec = pb.spec if gains is None else dataclasses.replace(pb.spec, gains=tuple(gains))
     theta = initial_theta(pb.params, spec)
-    loss = make_batch_loss(pb.static, spec)
+    # Each mode through the rollout it would run (tuning.objective.rollout_for): forward mode differentiates
+    # the fast formulation itself (rollout_direct), reverse mode the straightforward one (rollout).
+    loss_rev = make_batch_loss(pb.static, dataclasses.replace(spec, mode="reverse"))
+    loss_fwd = make_batch_loss(pb.static, dataclasses.replace(spec, mode="forward"))
     args = (pb.params, pb.train, pb.train_limits)
     evaluate = make_evaluator(pb.static, pb.spec)
     full = initial_theta(pb.params, pb.spec)
@@ -48,10 +51,10 @@ def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3)
     out["forward"] = _cpu_timed(evaluate, full, *args, reps=reps)
 
     def rev(th: Any, *a: Any) -> Any:
-        return jax.value_and_grad(lambda t: loss(t, *a)[0])(th)
+        return jax.value_and_grad(lambda t: loss_rev(t, *a)[0])(th)
 
     def fwd(th: Any, *a: Any) -> Any:
-        g, v = jax.jacfwd(lambda t: (loss(t, *a)[0],) * 2, has_aux=True)(th)
+        g, v = jax.jacfwd(lambda t: (loss_fwd(t, *a)[0],) * 2, has_aux=True)(th)
         return v, g
 
     out["reverse"] = _cpu_timed(jax.jit(rev), theta, *args, reps=reps)

@@ -92,6 +92,25 @@ straightforward formulation's too, so they can differ from a plain call in the l
 bits.
 """
 
+def _rollout_direct(params: Params, static: Static) -> RolloutResult:
+    if static.integrator not in INTEGRATORS:
+        raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
+    if static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
+        return _rollout_fast(params, static)
+    return _rollout_reference(params, static)
+
+
+rollout_direct = jax.jit(_rollout_direct, static_argnames="static")
+rollout_direct.__doc__ = """`rollout` whose derivatives come from differentiating the fast formulation itself, for forward
+mode: `rollout_direct(params: Params, static: Static) -> RolloutResult`, the same values as `rollout`.
+
+Forward mode (jax.jvp, jax.jacfwd) through the fast formulation's scalar code is cheaper than through
+the straightforward one for a few tangents: `fatjax bench` prints the gradient with respect to one gain
+by jvp at about 2.5x a forward pass, against 3.7x through `rollout` (measured in docs/performance.md,
+"Forward-mode sensitivities"). Reverse mode (jax.grad) is cheaper through `rollout`, whose derivatives
+come from the straightforward formulation's checkpointed scan; use this one for forward mode only.
+"""
+
 rollout_reference = jax.jit(_rollout_reference, static_argnames="static")
 rollout_reference.__doc__ = """`rollout` by the straightforward formulation (flat state, generic integrator, the
 controller's step): slower; equal to `rollout` up to rounding (a test checks 1e-12)."""

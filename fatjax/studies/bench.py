@@ -302,13 +302,14 @@ def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...]) -
 
 
 def gradients(repeats: int, batch: int) -> dict[str, Any]:
-    """d(mean mse_task over `batch` payload masses)/d(Kp): fatjax reverse mode, fatjax's forward
-    pass of the same batch, diffrax's default adjoint (Tsit5 rtol 1e-4)."""
+    """d(mean mse_task over `batch` payload masses)/d(Kp) (one scalar, both joints' Kp): fatjax reverse mode,
+    fatjax forward mode (jax.jvp through rollout_direct: what tune.mode = "auto" takes for one tuned
+    scalar), fatjax's forward pass of the same batch, diffrax's default adjoint (Tsit5 rtol 1e-4)."""
     import jax
     import jax.numpy as jnp
 
     from fatjax.runs.batch import replace
-    from fatjax.sim.rollout import rollout
+    from fatjax.sim.rollout import rollout, rollout_direct
     from fatjax.studies.peers import diffrax_solve
 
     params, static = _problem()
@@ -320,13 +321,19 @@ def gradients(repeats: int, batch: int) -> dict[str, Any]:
     def obj_fatjax(kp):
         return jnp.mean(jax.vmap(lambda p: rollout(with_kp(p, kp), static).metrics.mse_task)(pb))
 
+    def obj_direct(kp):
+        return jnp.mean(jax.vmap(lambda p: rollout_direct(with_kp(p, kp), static).metrics.mse_task)(pb))
+
+    def grad_forward_mode(kp):
+        return jax.jvp(obj_direct, (kp,), (jnp.ones_like(kp),))[1]
+
     def obj_diffrax(kp):
         return jnp.mean(jax.vmap(lambda p: diffrax_solve(with_kp(p, kp), static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])(pb))
 
     kp0 = params.controller.gains.Kp[0]
     out: dict[str, Any] = {"batch": batch}
     for name, fn in (("fatjax_forward", jax.jit(obj_fatjax)), ("fatjax_grad", jax.jit(jax.grad(obj_fatjax))),
-                     ("diffrax_grad", jax.jit(jax.grad(obj_diffrax)))):
+                     ("fatjax_jvp", jax.jit(grad_forward_mode)), ("diffrax_grad", jax.jit(jax.grad(obj_diffrax)))):
         t0 = time.perf_counter()
         first = float(jax.block_until_ready(fn(kp0)))
         comp = time.perf_counter() - t0
@@ -534,6 +541,11 @@ def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str,
         "grad_vs_diffrax_cpu": g["diffrax_grad"]["cpu_s"] / g["fatjax_grad"]["cpu_s"],
         "grad_over_forward": g["fatjax_grad"]["wall_s"] / g["fatjax_forward"]["wall_s"],
         "grad_over_forward_cpu": g["fatjax_grad"]["cpu_s"] / g["fatjax_forward"]["cpu_s"],
+        # forward mode (a bench.json from before it was measured has no such row)
+        "jvp_over_forward": g["fatjax_jvp"]["wall_s"] / g["fatjax_forward"]["wall_s"] if "fatjax_jvp" in g else None,
+        "jvp_over_forward_cpu": g["fatjax_jvp"]["cpu_s"] / g["fatjax_forward"]["cpu_s"] if "fatjax_jvp" in g else None,
+        "jvp_vs_diffrax": g["diffrax_grad"]["wall_s"] / g["fatjax_jvp"]["wall_s"] if "fatjax_jvp" in g else None,
+        "jvp_vs_diffrax_cpu": g["diffrax_grad"]["cpu_s"] / g["fatjax_jvp"]["cpu_s"] if "fatjax_jvp" in g else None,
     }
     r["met"] = {
         "single_vs_diffrax": equal and r["single_vs_diffrax"] >= TARGETS["single_vs_diffrax"],
@@ -541,6 +553,8 @@ def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str,
         "batch_us_per_scenario_step": r["batch_us_per_scenario_step"] <= TARGETS["batch_us_per_scenario_step"],
         "grad_vs_diffrax": r["grad_vs_diffrax"] >= TARGETS["grad_vs_diffrax"],
         "grad_over_forward": r["grad_over_forward"] <= TARGETS["grad_over_forward"],
+        "jvp_over_forward": None if r["jvp_over_forward"] is None else r["jvp_over_forward"] <= TARGETS["grad_over_forward"],
+        "jvp_vs_diffrax": None if r["jvp_vs_diffrax"] is None else r["jvp_vs_diffrax"] >= TARGETS["grad_vs_diffrax"],
     }
     return r
 
@@ -601,7 +615,7 @@ def _gradient_lines(g: dict[str, Any], unit: str = "") -> list[str]:
     """The gradient rows (`gradients`' result) of the report, per scenario."""
     return [f"  {label:<28} {_t(g[key]['per_scenario_s'], g[key]['per_scenario_cpu_s'])}{unit}   first call incl. compile {g[key]['first_call_s']:.1f} s"
             for key, label in (("fatjax_forward", "fatjax forward (value only)"), ("fatjax_grad", "fatjax reverse mode"),
-                               ("diffrax_grad", "diffrax default adjoint"))]
+                               ("fatjax_jvp", "fatjax forward mode (jvp)"), ("diffrax_grad", "diffrax default adjoint")) if key in g]
 
 
 def _mark(ok: bool | None) -> str:
@@ -702,8 +716,16 @@ def report(res: dict[str, Any]) -> str:
               f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
               f"  batch, per scenario-step       {rt['batch_us_per_scenario_step']:9.2f} us ({rt['batch_scenario_steps_per_s']:.3g} scenario-steps/s, "
               f"B = {b['fatjax']['batch']})  target <= 0.5 us: {_mark(met['batch_us_per_scenario_step'])}",
-              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}",
-              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"]
+              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}"
+              "   (reverse mode)",
+              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"
+              "   (reverse mode)"]
+    if rt.get("jvp_vs_diffrax") is not None:
+        lines.append(f"  gradient vs diffrax            {rt['jvp_vs_diffrax']:9.1f}x  (cpu {rt['jvp_vs_diffrax_cpu']:.1f}x)  target >= 10x: "
+                     f"{_mark(met['jvp_vs_diffrax'])}   (forward mode)")
+    if rt.get("jvp_over_forward") is not None:
+        lines.append(f"  gradient / own forward         {rt['jvp_over_forward']:9.2f}x  (cpu {rt['jvp_over_forward_cpu']:.2f}x)  target <= 3x: "
+                     f"{_mark(met['jvp_over_forward'])}   (forward mode: tune.mode = \"auto\" for this one tuned scalar)")
     if rt.get("fast_over_straightforward") is not None:
         lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  (cpu {rt['fast_over_straightforward_cpu']:.2f}x)  "
                      "kept while >= 2x (it must pay for itself)")
@@ -719,8 +741,12 @@ def report(res: dict[str, Any]) -> str:
                   f"target >= 10x: {_mark(om['batch_vs_diffrax'])}",
                   f"    batch, per scenario-step     {o['batch_us_per_scenario_step']:9.2f} us  target <= 0.5 us: "
                   f"{_mark(om['batch_us_per_scenario_step'])}",
-                  f"    gradient vs diffrax          {o['grad_vs_diffrax']:9.1f}x  target >= 10x: {_mark(om['grad_vs_diffrax'])}",
-                  f"    gradient / own forward       {o['grad_over_forward']:9.2f}x  target <= 3x: {_mark(om['grad_over_forward'])}",
+                  f"    gradient vs diffrax          {o['grad_vs_diffrax']:9.1f}x  target >= 10x: {_mark(om['grad_vs_diffrax'])}   (reverse mode)",
+                  *([f"    gradient vs diffrax          {o['jvp_vs_diffrax']:9.1f}x  target >= 10x: {_mark(om['jvp_vs_diffrax'])}   (forward mode)"]
+                    if o.get("jvp_vs_diffrax") is not None else []),
+                  f"    gradient / own forward       {o['grad_over_forward']:9.2f}x  target <= 3x: {_mark(om['grad_over_forward'])}   (reverse mode)",
+                  *([f"    gradient / own forward       {o['jvp_over_forward']:9.2f}x  target <= 3x: {_mark(om['jvp_over_forward'])}   (forward mode)"]
+                    if o.get("jvp_over_forward") is not None else []),
                   f"    fast / straightforward       {o['fast_over_straightforward']:9.2f}x  (the fast formulation must pay for itself: >= 2x)"]
     if met.get("tuning_grid") is not None:
         lines.append(f"  tuning configs' grid, objective {rt['tuning_grid_worst']:8.1e}    target <= 1e-4: {_mark(met['tuning_grid'])}"
