@@ -17,6 +17,7 @@ the closed loop both formulations share fatjax.sim.loop; they are re-exported he
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import jax
 from jax import Array
@@ -68,12 +69,17 @@ def _rollout_fast_jvp(static: Static, primals: tuple[Params], tangents: tuple[Pa
 _rollout_fast_primal.defjvp(_rollout_fast_jvp, symbolic_zeros=True)
 
 
-def _rollout(params: Params, static: Static) -> RolloutResult:
+def _dispatch(params: Params, static: Static, fast: Callable[[Params, Static], RolloutResult]) -> RolloutResult:
+    """`fast` where the controller has a LinearForm and the integrator a tableau, else the straightforward formulation."""
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
     if static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
-        return _rollout_fast_primal(params, static)
+        return fast(params, static)
     return _rollout_reference(params, static)
+
+
+def _rollout(params: Params, static: Static) -> RolloutResult:
+    return _dispatch(params, static, _rollout_fast_primal)
 
 
 rollout = jax.jit(_rollout, static_argnames="static")
@@ -92,12 +98,10 @@ straightforward formulation's too, so they can differ from a plain call in the l
 bits.
 """
 
+
+
 def _rollout_direct(params: Params, static: Static) -> RolloutResult:
-    if static.integrator not in INTEGRATORS:
-        raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
-    if static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
-        return _rollout_fast(params, static)
-    return _rollout_reference(params, static)
+    return _dispatch(params, static, _rollout_fast)
 
 
 rollout_direct = jax.jit(_rollout_direct, static_argnames="static")
