@@ -238,3 +238,24 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
     text = "\n".join(ev.evaluate_lines(r))
     assert "25.0 s wall" in text and "(target ≤ 20 s: NOT met)" in text and "(target ≤ 0.1: met)" in text
     assert "(target ≤ 1.1: NOT met)" in text and "setup 5 s" in text and "imports and outputs 12 s" in text
+
+
+def test_each_gradient_mode_runs_through_its_rollout(problem):
+    """Forward mode differentiates the fast formulation (rollout_direct), reverse mode goes through
+    rollout's custom_jvp (the straightforward formulation): in the traced programs, not only by name."""
+    import dataclasses
+    import re
+
+    from fatjax.sim.rollout import rollout, rollout_direct
+    from tuning.objective import make_value_and_grad, rollout_for
+
+    theta = initial_theta(problem.params, problem.spec)
+    args = (problem.params, problem.train, problem.train_limits)
+    programs = {}
+    for mode in ("forward", "reverse"):
+        spec = dataclasses.replace(problem.spec, mode=mode)
+        assert rollout_for(theta, spec) is (rollout_direct if mode == "forward" else rollout)
+        text = str(jax.make_jaxpr(make_value_and_grad(problem.static, spec))(theta, *args))
+        programs[mode] = set(re.findall(r"name=(\w+)", text))  # the jitted functions the program calls
+    assert "_rollout_direct" in programs["forward"] and "_rollout" not in programs["forward"]
+    assert "_rollout" in programs["reverse"] and "_rollout_direct" not in programs["reverse"]

@@ -77,7 +77,7 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 def multi_start_costs(pb: Problem, starts: int, reps: int = 3) -> dict[str, Any]:
-    """lbfgsb's batched value-and-gradient (reverse mode) at 1 and at `starts` points x the training set:
+    """lbfgsb's batched value-and-gradient (by tune.mode) at 1 and at `starts` points x the training set:
     (first-call s, median wall s, median CPU s) each, so that K can be chosen by what a batch costs here."""
     import numpy as np
 
@@ -90,7 +90,8 @@ def multi_start_costs(pb: Problem, starts: int, reps: int = 3) -> dict[str, Any]
     z0 = np.clip(box.from_theta(theta0), 0.0, 1.0)
     out: dict[str, Any] = {}
     for k in (1, starts):
-        out[k] = _cpu_timed(batched_value_and_grad(obj, box, "reverse", k), np.tile(z0, (k, 1)), obj.data, reps=reps)
+        # tune.mode, as lbfgsb runs it (its loss's rollout follows the same mode: tuning.objective.rollout_for)
+        out[k] = _cpu_timed(batched_value_and_grad(obj, box, pb.spec.mode, k), np.tile(z0, (k, 1)), obj.data, reps=reps)
     return out
 
 

@@ -75,7 +75,9 @@ def setup(config: Config) -> Problem:
 
 _EVALUATORS: dict[tuple, Callable[..., Any]] = {}
 
-_LOSS_FIELDS = ("controller", "gains", "objective", "cvar_alpha", "weight_current", "weight_effort", "hinge", "hinge_sharpness", "effort", "divergence_loss")
+# mode: the loss's rollout follows it (tuning.objective.rollout_for: rollout_direct in forward mode).
+_LOSS_FIELDS = ("controller", "gains", "objective", "cvar_alpha", "weight_current", "weight_effort", "hinge", "hinge_sharpness", "effort",
+                "divergence_loss", "mode")
 
 
 def loss_key(static: Static, spec: TuneSpec) -> tuple:

@@ -10,7 +10,8 @@ the single jit boundary; vmap it at the outermost level for batches:
 
 This module is the dispatch: values from the fast formulation (fatjax.sim.fast) where the
 controller has a LinearForm and the integrator a tableau, derivatives (a custom_jvp) and every
-other case from the straightforward one (fatjax.sim.reference). The types are fatjax.sim.types,
+other case from the straightforward one (fatjax.sim.reference); `rollout_direct` is the same dispatch with
+the fast formulation's own derivatives, for forward mode. The types are fatjax.sim.types,
 the closed loop both formulations share fatjax.sim.loop; they are re-exported here.
 """
 
@@ -99,7 +100,6 @@ bits.
 """
 
 
-
 def _rollout_direct(params: Params, static: Static) -> RolloutResult:
     return _dispatch(params, static, _rollout_fast)
 
@@ -109,10 +109,14 @@ rollout_direct.__doc__ = """`rollout` whose derivatives come from differentiatin
 mode: `rollout_direct(params: Params, static: Static) -> RolloutResult`, the same values as `rollout`.
 
 Forward mode (jax.jvp, jax.jacfwd) through the fast formulation's scalar code is cheaper than through
-the straightforward one for a few tangents: `fatjax bench` prints the gradient with respect to one gain
-by jvp at about 2.5x a forward pass, against 3.7x through `rollout` (measured in docs/performance.md,
-"Forward-mode sensitivities"). Reverse mode (jax.grad) is cheaper through `rollout`, whose derivatives
-come from the straightforward formulation's checkpointed scan; use this one for forward mode only.
+the straightforward one for a few tangents: `python docs/probes/forward_mode.py` printed the gradient
+with respect to one gain at 2.7x a forward pass this way, against 3.7x through `rollout`
+(docs/performance.md, "Forward-mode sensitivities"). For reverse mode (jax.grad) use `rollout`: the
+straightforward formulation's checkpointed scan compiles much faster backwards (docs/tuning.md).
+Where the fast formulation does not apply (a controller without a LinearForm, such as the nominal
+one, or an integrator without a tableau) both are the straightforward formulation. Under
+differentiation `rollout` returns the straightforward formulation's values alongside the derivatives,
+this one the fast formulation's: they agree to rounding.
 """
 
 rollout_reference = jax.jit(_rollout_reference, static_argnames="static")
