@@ -240,6 +240,7 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
     assert "(target ≤ 1.1: NOT met)" in text and "setup 5 s" in text and "imports and outputs 12 s" in text
 
 
+@pytest.mark.slow  # two traces of the value-and-gradient (~15 s)
 def test_each_gradient_mode_runs_through_its_rollout(problem):
     """Forward mode differentiates the fast formulation (rollout_direct), reverse mode goes through
     rollout's custom_jvp (the straightforward formulation): in the traced programs, not only by name."""
