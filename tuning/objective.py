@@ -96,11 +96,16 @@ def rollout_for(theta: Theta, spec: TuneSpec) -> Callable[..., Any]:
     return rollout_direct if pick_mode(spec.mode, theta) == "forward" else rollout
 
 
+def scenario_metrics(theta: Theta, params: Params, scenario: Mapping[str, Array], static: Static, spec: TuneSpec) -> Any:
+    """One scenario's Metrics at the gains exp(theta), through rollout_for's rollout."""
+    return rollout_for(theta, spec)(replace(with_gains(params, theta, static.controller), scenario), static).metrics
+
+
 def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, tuple[Array, Any]]]:
     """loss(theta, params, scenarios, limits) -> (batch loss, (per-scenario losses (B,), Metrics (B,)))."""
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Any]:
-        m = rollout_for(theta, spec)(replace(with_gains(params, theta, static.controller), scenario), static).metrics
+        m = scenario_metrics(theta, params, scenario, static, spec)
         penalty = jnp.square(hinge(effort_of(m, spec) / limit - 1.0, spec))
         loss = m.mse_task + spec.weight_current * m.mse_current + spec.weight_effort * penalty
         return jnp.where(m.diverged, spec.divergence_loss, loss), m
@@ -129,7 +134,7 @@ def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Arra
         raise ValueError(f"tune.objective: {spec.objective!r} does not split per scenario (sqp needs \"mean\")")
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:
-        m = rollout_for(theta, spec)(replace(with_gains(params, theta, static.controller), scenario), static).metrics
+        m = scenario_metrics(theta, params, scenario, static, spec)
         smooth = m.mse_task + spec.weight_current * m.mse_current
         c = effort_of(m, spec) / limit - 1.0
         # A diverged scenario's limit: far inside (hinge 0 under relu and, to rounding, under softplus).

@@ -318,11 +318,10 @@ def gradients(repeats: int, batch: int) -> dict[str, Any]:
     def with_kp(p, kp):
         return replace(p, {"proposed.Kp": kp})
 
-    def obj_fatjax(kp):
-        return jnp.mean(jax.vmap(lambda p: rollout(with_kp(p, kp), static).metrics.mse_task)(pb))
+    def mean_mse_task(run):
+        return lambda kp: jnp.mean(jax.vmap(lambda p: run(with_kp(p, kp), static).metrics.mse_task)(pb))
 
-    def obj_direct(kp):
-        return jnp.mean(jax.vmap(lambda p: rollout_direct(with_kp(p, kp), static).metrics.mse_task)(pb))
+    obj_fatjax, obj_direct = mean_mse_task(rollout), mean_mse_task(rollout_direct)
 
     def grad_forward_mode(kp):
         return jax.jvp(obj_direct, (kp,), (jnp.ones_like(kp),))[1]
