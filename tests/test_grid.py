@@ -102,8 +102,8 @@ SHIPPED = [
     pytest.param("configs/circle_payload.toml", "standard", marks=pytest.mark.exhaustive),
     ("configs/square_payload.toml", "proposed"),
     pytest.param("configs/square_payload.toml", "standard", marks=pytest.mark.exhaustive),
-    # The 3-link arm hand-sets dt_max = 1e-4 s, REFERENCE's own: against it this row checks the initial
-    # transient's steps only, for 42 CPU s (`fatjax bench` prints it against its converged run).
+    # The 3-link arm's grid is fitted to its simulation.tolerance (finer than REFERENCE at the anchors):
+    # tests/test_tolerance.py holds it against the converged grid in the full run; `fatjax bench` prints it.
     pytest.param("configs/circle_3link.toml", "proposed", marks=pytest.mark.exhaustive),
     pytest.param("configs/circle_payload.toml", "nominal", marks=pytest.mark.exhaustive),
 ]

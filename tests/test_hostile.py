@@ -44,6 +44,7 @@ def no_work(monkeypatch):
                          ("studies.reproduce", "rollout"), ("studies.scaling", "run_scaling"), ("studies.bench", "run")):
         monkeypatch.setattr(importlib.import_module(f"fatjax.{module}"), name, boom)
     monkeypatch.setattr(importlib.import_module("tuning.train"), "setup", boom)
+    monkeypatch.setattr(importlib.import_module("fatjax.sim.tolerance"), "fit_grid", boom)  # simulation.tolerance's pilot rollouts
 
 
 def _tree(root: Path) -> dict[str, int]:
@@ -119,6 +120,11 @@ CLI_CASES = [
     ("simulate-figure-is-dir", lambda d: ["simulate", CIRCLE, "--out", _dir_with("circle_proposed_path.png")(d)], "--out"),
     ("simulate-standard-figure-is-dir", lambda d: ["simulate", CIRCLE, "--set", "controller.kind=standard", "--out", _dir_with("circle_standard_f.png")(d)], "--out"),
     ("simulate-too-long-for-memory", lambda d: ["simulate", CIRCLE, "--set", "simulation.duration=1e6", "--out", str(d / "o")], "simulation.duration"),
+    ("simulate-tolerance-out-of-range", lambda d: ["simulate", CIRCLE, "--set", "simulation.tolerance=0.5"], "simulation.tolerance"),
+    ("simulate-tolerance-on-a-uniform-grid", lambda d: ["simulate", CIRCLE, "--set", "simulation.tolerance=1e-5", "--set", "simulation.dt=1e-4"], "simulation.tolerance"),
+    ("simulate-tolerance-beyond-budget", lambda d: ["simulate", CIRCLE, "--set", "simulation.tolerance=1e-5", "--set", "simulation.duration=2000",
+                                                    "--set", "simulation.dt_min=1e-5",
+                                                    "--out", str(d / "o")], "with simulation.tolerance"),
     ("simulate-precision-bogus", lambda d: ["simulate", CIRCLE, "--set", "simulation.precision=float16"], "simulation.precision"),
     ("simulate-missing-config", lambda d: ["simulate", str(d / "nope.toml")], "nope.toml"),
     ("simulate-bad-set", lambda d: ["simulate", CIRCLE, "--set", "payload.mass"], "payload.mass"),

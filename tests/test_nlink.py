@@ -255,7 +255,7 @@ def test_fastest_mode_estimate_matches_the_linearised_loop(path, kind):
     from fatjax.sim.loop import N_INTEGRANDS, closed_loop, reference_at
 
     cfg = load_config(path, {"controller.kind": kind})
-    params, static = build(cfg, save_every=0)
+    params, static = build(cfg, save_every=0, fitted=False)  # the field only: no pilot runs for a grid
     y0, field, _ = closed_loop(params, static)
     ref0 = reference_at(params, static, 0.0)
     k = y0.shape[0] - N_INTEGRANDS

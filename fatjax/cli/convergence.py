@@ -43,16 +43,18 @@ def run(args: argparse.Namespace) -> int:
     dt_maxes, growths, uniforms = _floats(args.dt_max, "--dt-max"), _floats(args.growth, "--growth"), _floats(args.uniform, "--uniform")
     base = load_config(args.config, args.overrides)  # every config error before any compilation
     variants: list[tuple[str, dict]] = [("the config's grid", {})]
-    variants += [(f"graded dt_max {v:g}", {"simulation.grid": "graded", "simulation.dt_max": v}) for v in dt_maxes]
-    variants += [(f"graded growth {g:g}", {"simulation.grid": "graded", "simulation.growth": g}) for g in growths]
-    variants += [(f"uniform dt {u:g}", {"simulation.dt": u}) for u in uniforms]
+    # The other grids set their steps, so a config's simulation.tolerance does not apply to them.
+    unfit = {"simulation.tolerance": None}
+    variants += [(f"graded dt_max {v:g}", {"simulation.grid": "graded", "simulation.dt_max": v, **unfit}) for v in dt_maxes]
+    variants += [(f"graded growth {g:g}", {"simulation.grid": "graded", "simulation.growth": g, **unfit}) for g in growths]
+    variants += [(f"uniform dt {u:g}", {"simulation.dt": u, **unfit}) for u in uniforms]
     configs = []
     for label, over in variants:
         try:
             configs.append((label, base.with_values(over)))
         except ConfigError as err:  # e.g. beyond the stability limit: report, do not run
             configs.append((label, str(err)))
-    fine = base.with_values(CONVERGED_GRID)
+    fine = base.with_values({**CONVERGED_GRID, **unfit})
     from fatjax.runs.memory import check_run
 
     check_run(fine)  # the converged reference is the longest run: its steps bound the command's work
@@ -71,6 +73,10 @@ def run(args: argparse.Namespace) -> int:
         return static, {k: float(getattr(m, k)) for k in (*METRICS, "diverged")}
 
     print(f"{args.config}: controller {base['controller']['kind']}; reference: {CONVERGED_GRID}", file=sys.stderr)
+    if base["simulation"]["tolerance"] is not None:  # the fit's own estimate, beside the measured error below
+        from fatjax.config.load import grid_fit
+
+        print(f"the config's grid: {grid_fit(base).describe()}")
     fstatic, ref = metrics(fine)
     jax.clear_caches()
     print(f"converged run ({fstatic.n_steps} steps): mse_task {ref['mse_task']:.10g}, mse_current {ref['mse_current']:.10g}, "

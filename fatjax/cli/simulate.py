@@ -39,6 +39,10 @@ def _steps(cfg) -> str:
         from fatjax.config.load import time_grid
     except ImportError:
         return f"dt {cfg['simulation']['dt']} s"
+    if cfg["simulation"].get("tolerance") is not None:  # the fitted grid, and its estimated error
+        from fatjax.config.load import grid_fit
+
+        return grid_fit(cfg).describe()
     return time_grid(cfg).describe()
 
 

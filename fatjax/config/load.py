@@ -15,9 +15,12 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from fatjax.sim.tolerance import GridFit
 
 from fatjax.controllers import registry
 from fatjax.util.schema import ConfigError, Field, check_value, number, suggest, vector
@@ -31,6 +34,9 @@ DT_MAX_CAP = 1e-3
 # Overrides for a converged reference run (the own scheme, 50x finer than the defaults in the
 # flat parts, 10x at the anchors): `fatjax bench` and `fatjax convergence` measure errors against it.
 CONVERGED_GRID = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
+# simulation.tolerance: below 1e-7 no check is possible (CONVERGED_GRID is held to diffrax's and scipy's
+# solutions at 1e-7, tests/test_peers.py); above 1e-2 a metric is hardly computed at all.
+TOLERANCE_RANGE = (1e-7, 1e-2)
 
 # The tables of the plant, task and simulation; each registered controller adds its own (schema()).
 SCHEMA: dict[str, dict[str, Field]] = {
@@ -43,6 +49,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "dt_max": Field("float", None, "positive", doc="s, graded grid: the largest step; default a share of the integrator's "
                         "stability limit of the fastest closed-loop mode (the check simulation.dt gets), the share declared by "
                         f"the controller (its dt_max_share), at most {DT_MAX_CAP:g} s"),
+        "tolerance": Field("float", None, "positive", doc="graded grid: fit the steps to this relative error of mse_task and "
+                           "mse_current (two pilot rollouts before the run, fatjax.sim.tolerance; docs/performance.md) instead of "
+                           f"setting dt_max, between {TOLERANCE_RANGE[0]:g} and {TOLERANCE_RANGE[1]:g}"),
         "dt_min": number(1e-6, "positive", "s, graded grid: the first step after t = 0 and after each payload switch"),
         "growth": number(1.05, "positive", "graded grid: ratio of consecutive steps while they grow, 1 < growth <= 2"),
         "integrator": Field("str", "rk4", choices=("rk4", "etd4", "lawson4", "euler"),
@@ -259,6 +268,11 @@ def _resolve_grid(sim: dict[str, Any]) -> dict[str, Any]:
             "simulation.dt: sets a uniform step, but simulation.grid = \"graded\" takes its steps from dt_min, dt_max "
             "and growth (remove dt, or set grid = \"uniform\")"
         )
+    if sim.get("tolerance") is not None:
+        if sim["grid"] == "uniform":
+            raise ConfigError("simulation.tolerance: fits a graded grid's steps; this grid is uniform (remove dt, or tolerance)")
+        if sim.get("dt_max") is not None:
+            raise ConfigError("simulation.tolerance: sets dt_max from an error estimate; remove simulation.dt_max (or tolerance)")
     return sim
 
 
@@ -268,6 +282,18 @@ def _layer_simulation(base: dict[str, Any], top: Mapping[str, Any]) -> None:
         base.pop("grid", None)
     if top.get("grid") == "graded" and "dt" not in top:
         base.pop("dt", None)
+    # A step (dt_max, a uniform dt) and a tolerance are two ways of setting the steps: the later
+    # layer's wins (a None sets nothing). A tolerance fits a graded grid, so it drops an earlier dt too.
+    def sets(key: str) -> bool:
+        return top.get(key) is not None
+
+    if (sets("dt_max") or sets("dt") or top.get("grid") == "uniform") and not sets("tolerance"):
+        base.pop("tolerance", None)
+    if sets("tolerance") and not (sets("dt_max") or sets("dt")):
+        base.pop("dt_max", None)
+        base.pop("dt", None)
+        if "grid" not in top:
+            base.pop("grid", None)
 
 
 def _resize(default: list[float], length: int) -> list[float]:
@@ -311,6 +337,9 @@ def _check_physics(cfg: Config) -> None:
             raise ConfigError(f"simulation.dt_min: {sim['dt_min']} exceeds simulation.dt_max {dt}")
         if not 1.0 < sim["growth"] <= 2.0:
             raise ConfigError(f"simulation.growth: must lie in (1, 2] (the ratio of consecutive steps), got {sim['growth']}")
+        tol = sim["tolerance"]
+        if tol is not None and not TOLERANCE_RANGE[0] <= tol <= TOLERANCE_RANGE[1]:
+            raise ConfigError(f"simulation.tolerance: must lie in [{TOLERANCE_RANGE[0]:g}, {TOLERANCE_RANGE[1]:g}] (a relative error), got {tol!r}")
         if sim["dt_min"] < 1e-9 * duration:
             raise ConfigError(f"simulation.dt_min: {sim['dt_min']} s is below 1e-9 of simulation.duration (no accuracy to gain there)")
     from fatjax.sim.integrator import STABILITY_LIMIT
@@ -347,10 +376,13 @@ def _check_plausible(cfg: Config) -> None:
         raise ConfigError(f"{flag.key}: {cfg.get(flag.key)!r} is {flag.reason}")
 
 
-def time_grid(cfg: Config):
+def time_grid(cfg: Config, fitted: bool = True):
     """The rollout's static fatjax.sim.grid.TimeGrid from [simulation] (graded: anchored at t = 0 and
     at the payload switch times inside (0, T), whatever the payload mass, so a batch over
-    masses shares one grid)."""
+    masses shares one grid). With simulation.tolerance the grid is fitted by two pilot rollouts
+    (grid_fit; memoised) unless fitted=False, which gives the unfitted default the pilots start from."""
+    if fitted and cfg["simulation"]["tolerance"] is not None:
+        return grid_fit(cfg).grid
     from fatjax.sim.grid import TimeGrid
 
     sim, pay = cfg["simulation"], cfg["payload"]
@@ -358,6 +390,18 @@ def time_grid(cfg: Config):
         return TimeGrid.uniform(sim["dt"], sim["duration"])
     anchors = tuple(sorted({0.0, *(t for t in (pay["t_on"], pay["t_off"]) if 0.0 < t < sim["duration"])}))
     return TimeGrid(duration=sim["duration"], dt_max=graded_dt_max(cfg), dt_min=sim["dt_min"], growth=sim["growth"], anchors=anchors)
+
+
+def grid_fit(cfg: Config) -> GridFit:
+    """fatjax.sim.tolerance.GridFit of a config with simulation.tolerance: its own scenario run on its
+    default graded grid and on that grid's half (memoised on the parameters). ValueError without a tolerance."""
+    tol = cfg["simulation"]["tolerance"]
+    if tol is None:
+        raise ValueError("grid_fit: the config sets no simulation.tolerance")
+    from fatjax.sim.tolerance import fit_grid
+
+    params, static = build(cfg, save_every=0, fitted=False)
+    return fit_grid(params, static, tol)
 
 
 def graded_dt_max(cfg: Config) -> float:
@@ -536,10 +580,12 @@ def use_precision(cfg: Config) -> None:
         jax.config.update("jax_enable_x64", want)
 
 
-def build(cfg: Config, save_every: int | None = None):
+def build(cfg: Config, save_every: int | None = None, fitted: bool = True):
     """Convert a validated Config into the rollout's (Params, Static).
 
-    save_every: override simulation.save_every (0 records no trajectory).
+    save_every: override simulation.save_every (0 records no trajectory). fitted: with
+    simulation.tolerance, fit the grid (two pilot rollouts the first time, grid_fit); False
+    leaves the default grid the pilots start from (what needs no accurate run: the field, a budget).
     The controller's model (J's link lengths, H) is the config's nominal plant, so a
     batch that perturbs the true plant leaves the controller unchanged.
     """
@@ -588,8 +634,17 @@ def build(cfg: Config, save_every: int | None = None):
         options=tuple(sorted((k, cfg[kind][k]) for k in spec.options)),
         trajectory=cfg["trajectory"]["kind"],
         integrator=sim["integrator"],
-        grid=time_grid(cfg),
+        grid=time_grid(cfg, fitted=False),
         save_every=sim["save_every"] if save_every is None else save_every,
         divergence_threshold=sim["divergence_threshold"],
     )
+    if fitted and sim["tolerance"] is not None:
+        from fatjax.sim.tolerance import fit_grid
+
+        fit = fit_grid(params, static, sim["tolerance"])
+        if not fit.met:  # every command builds through here: none runs an unmet fit without saying so
+            import warnings
+
+            warnings.warn(fit.describe(), RuntimeWarning, stacklevel=2)
+        static = dataclasses.replace(static, grid=fit.grid)
     return params, static

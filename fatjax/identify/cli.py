@@ -207,7 +207,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
     spec = spec.with_initial(initial)
     from fatjax.config.load import time_grid
 
-    grid, every = time_grid(cfg), cfg["simulation"]["save_every"]
+    # The unfitted grid (simulation.tolerance: no pilot before the checks): a fitted one only refines it,
+    # so a window the default grid's samples cover is covered.
+    grid, every = time_grid(cfg, fitted=False), cfg["simulation"]["save_every"]
     _check_windows(cfg, spec, np.asarray(grid.times(np.arange(0, grid.n_steps - grid.n_steps % every, every)), float))
     with run_dir(out, "--out", f"fatjax-identify calibrate {args.config}"):
         _say(f"{PROG} calibrate: simulating {cfg.source} ({cfg['simulation']['duration']:g} s) for the record")

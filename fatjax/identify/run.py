@@ -69,7 +69,7 @@ def make_problem(cfg: Config, spec: IdentifySpec, rec: Record) -> Problem:
         weight = win.weight.copy()
         weight[:, 0, first] = 0.0
         win = win._replace(weight=weight)
-    params, _ = build(cfg)
+    params, _ = build(cfg, fitted=False)  # the parameters only: no grid fit
     from fatjax.runs.memory import check_limit
 
     substeps = substeps_for(win, spec.max_step)  # unrolled when traced: bounded before anything compiles

@@ -368,7 +368,7 @@ def simulate_batch(
     if not isinstance(scenarios, Mapping):
         raise ConfigError(f"scenarios: expected a mapping {{dotted key: values}}, got {type(scenarios).__name__}")
     use_precision(config)
-    params, static = build(config, save_every=0)
+    params, static = build(config, save_every=0, fitted=False)  # simulation.tolerance's pilots after the checks
     check_keys(scenarios, static.controller)
     values, size = scenario_arrays(params, scenarios)
     check_values(values)
@@ -376,6 +376,8 @@ def simulate_batch(
     check_run(config, size, 1, "scenarios")
     check_batch(config, size, c, sum(int(np.prod(v.shape[1:])) for v in values.values()), keys=("scenarios", "chunk"))
     bad, _ = infeasible_scenarios(config, values, size)
+    if config["simulation"]["tolerance"] is not None:
+        static = build(config, save_every=0)[1]  # the fitted grid, shared by the batch
     m = batched_metrics(params, static, values, c, progress)
     out = {name: np.asarray(getattr(m, name), bool if name == "diverged" else float) for name in METRIC_NAMES}
     for name in METRIC_NAMES:

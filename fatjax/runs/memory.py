@@ -60,12 +60,18 @@ def _itemsize(cfg: Config) -> int:
 
 
 def n_steps(cfg: Config) -> int:
-    """Rollout steps of the config (its time grid's, uniform or graded)."""
+    """Rollout steps of the config (its time grid's, uniform or graded). With simulation.tolerance:
+    the most its fit may take (the default grid at fatjax.sim.tolerance.MIN_SCALE), a bound known
+    before the pilot rollouts run."""
     try:
         from fatjax.config.load import time_grid
     except ImportError:  # a config module without graded grids
         sim = cfg["simulation"]
         return round(sim["duration"] / sim["dt"])
+    if cfg["simulation"].get("tolerance") is not None:
+        from fatjax.sim.tolerance import MIN_SCALE
+
+        return int(time_grid(cfg, fitted=False).scaled(MIN_SCALE).n_steps)
     return int(time_grid(cfg).n_steps)
 
 
@@ -193,6 +199,8 @@ def _steps_key(cfg: Config) -> str:
     sim = cfg["simulation"]
     if sim["grid"] == "uniform":
         return "simulation.duration (with simulation.dt)"
+    if sim.get("tolerance") is not None:
+        return "simulation.duration (with simulation.tolerance: the finest grid its fit may take)"
     return "simulation.duration (with simulation.dt_min, dt_max, growth)"
 
 

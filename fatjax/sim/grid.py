@@ -83,6 +83,19 @@ class TimeGrid:
             return self.duration
         return float(self._times(np.asarray(self.n_steps), np))
 
+    def scaled(self, s: float) -> TimeGrid:
+        """The graded grid with every step about s times as long at the same time: dt_min and dt_max
+        times s, growth 1 + s (growth - 1) (the geometric part's step grows at rate growth - 1 per
+        unit of elapsed time, so its step at time t scales by s too). fatjax.sim.tolerance halves
+        it to estimate its error. A uniform grid has no such family: ValueError."""
+        if self.is_uniform:
+            raise ValueError("TimeGrid.scaled: a uniform grid (scale simulation.dt instead)")
+        if self.limit is not None:
+            raise ValueError("TimeGrid.scaled: a truncated grid (scale the full grid, then truncate it)")
+        if not s > 0:
+            raise ValueError(f"TimeGrid.scaled: the scale must be positive, got {s}")
+        return dataclasses.replace(self, dt_max=self.dt_max * s, dt_min=self.dt_min * s, growth=1.0 + s * (self.growth - 1.0))
+
     def truncated(self, n_steps: int) -> TimeGrid:
         """The same grid, run for its first n_steps steps only."""
         return dataclasses.replace(self, limit=n_steps)
