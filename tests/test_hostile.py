@@ -45,6 +45,7 @@ def no_work(monkeypatch):
         monkeypatch.setattr(importlib.import_module(f"fatjax.{module}"), name, boom)
     monkeypatch.setattr(importlib.import_module("tuning.train"), "setup", boom)
     monkeypatch.setattr(importlib.import_module("fatjax.sim.tolerance"), "fit_grid", boom)  # simulation.tolerance's pilot rollouts
+    monkeypatch.setattr(importlib.import_module("fatjax.sim.events"), "contact_fit", boom)  # simulation.events' pilot rollout
 
 
 def _tree(root: Path) -> dict[str, int]:
@@ -125,6 +126,7 @@ CLI_CASES = [
     ("simulate-tolerance-beyond-budget", lambda d: ["simulate", CIRCLE, "--set", "simulation.tolerance=1e-5", "--set", "simulation.duration=2000",
                                                     "--set", "simulation.dt_min=1e-5",
                                                     "--out", str(d / "o")], "with simulation.tolerance"),
+    ("simulate-events-on-a-uniform-grid", lambda d: ["simulate", CIRCLE, "--set", "simulation.events='contact'", "--set", "simulation.dt=1e-4"], "simulation.events"),
     ("simulate-precision-bogus", lambda d: ["simulate", CIRCLE, "--set", "simulation.precision=float16"], "simulation.precision"),
     ("simulate-missing-config", lambda d: ["simulate", str(d / "nope.toml")], "nope.toml"),
     ("simulate-bad-set", lambda d: ["simulate", CIRCLE, "--set", "payload.mass"], "payload.mass"),

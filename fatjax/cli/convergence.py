@@ -73,10 +73,10 @@ def run(args: argparse.Namespace) -> int:
         return static, {k: float(getattr(m, k)) for k in (*METRICS, "diverged")}
 
     print(f"{args.config}: controller {base['controller']['kind']}; reference: {CONVERGED_GRID}", file=sys.stderr)
-    if base["simulation"]["tolerance"] is not None:  # the fit's own estimate, beside the measured error below
-        from fatjax.config.load import grid_fit
+    if base["simulation"]["tolerance"] is not None or base["simulation"]["events"] != "none":
+        from fatjax.config.load import grid_report  # the pilots' findings, beside the measured errors below
 
-        print(f"the config's grid: {grid_fit(base).describe()}")
+        print(f"the config's grid: {grid_report(base)}")
     fstatic, ref = metrics(fine)
     jax.clear_caches()
     print(f"converged run ({fstatic.n_steps} steps): mse_task {ref['mse_task']:.10g}, mse_current {ref['mse_current']:.10g}, "

@@ -36,14 +36,10 @@ def format_metrics(metrics: dict) -> str:
 def _steps(cfg) -> str:
     """The time grid in words (uniform dt, or the graded grid's description)."""
     try:
-        from fatjax.config.load import time_grid
+        from fatjax.config.load import grid_report
     except ImportError:
         return f"dt {cfg['simulation']['dt']} s"
-    if cfg["simulation"].get("tolerance") is not None:  # the fitted grid, and its estimated error
-        from fatjax.config.load import grid_fit
-
-        return grid_fit(cfg).describe()
-    return time_grid(cfg).describe()
+    return grid_report(cfg)  # with what simulation.events' and simulation.tolerance's pilots found
 
 
 def run(args: argparse.Namespace) -> int:

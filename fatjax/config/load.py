@@ -52,6 +52,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "tolerance": Field("float", None, "positive", doc="graded grid: fit the steps to this relative error of mse_task and "
                            "mse_current (two pilot rollouts before the run, fatjax.sim.tolerance; docs/performance.md) instead of "
                            f"setting dt_max, between {TOLERANCE_RANGE[0]:g} and {TOLERANCE_RANGE[1]:g}"),
+        "events": Field("str", "none", choices=("none", "contact"),
+                        doc="graded grid: contact restarts the steps at dt_min just before each wall contact and release, "
+                            "located by a pilot rollout of the config's scenario (fatjax.sim.events; docs/performance.md)"),
         "dt_min": number(1e-6, "positive", "s, graded grid: the first step after t = 0 and after each payload switch"),
         "growth": number(1.05, "positive", "graded grid: ratio of consecutive steps while they grow, 1 < growth <= 2"),
         "integrator": Field("str", "rk4", choices=("rk4", "etd4", "lawson4", "euler"),
@@ -268,6 +271,8 @@ def _resolve_grid(sim: dict[str, Any]) -> dict[str, Any]:
             "simulation.dt: sets a uniform step, but simulation.grid = \"graded\" takes its steps from dt_min, dt_max "
             "and growth (remove dt, or set grid = \"uniform\")"
         )
+    if sim.get("events") not in (None, "none") and sim["grid"] == "uniform":
+        raise ConfigError("simulation.events: refines a graded grid at the contacts; this grid is uniform (remove dt, or events)")
     if sim.get("tolerance") is not None:
         if sim["grid"] == "uniform":
             raise ConfigError("simulation.tolerance: fits a graded grid's steps; this grid is uniform (remove dt, or tolerance)")
@@ -381,8 +386,8 @@ def time_grid(cfg: Config, fitted: bool = True):
     at the payload switch times inside (0, T), whatever the payload mass, so a batch over
     masses shares one grid). With simulation.tolerance the grid is fitted by two pilot rollouts
     (grid_fit; memoised) unless fitted=False, which gives the unfitted default the pilots start from."""
-    if fitted and cfg["simulation"]["tolerance"] is not None:
-        return grid_fit(cfg).grid
+    if fitted and (cfg["simulation"]["tolerance"] is not None or cfg["simulation"]["events"] != "none"):
+        return build(cfg, save_every=0)[1].grid
     from fatjax.sim.grid import TimeGrid
 
     sim, pay = cfg["simulation"], cfg["payload"]
@@ -390,6 +395,18 @@ def time_grid(cfg: Config, fitted: bool = True):
         return TimeGrid.uniform(sim["dt"], sim["duration"])
     anchors = tuple(sorted({0.0, *(t for t in (pay["t_on"], pay["t_off"]) if 0.0 < t < sim["duration"])}))
     return TimeGrid(duration=sim["duration"], dt_max=graded_dt_max(cfg), dt_min=sim["dt_min"], growth=sim["growth"], anchors=anchors)
+
+
+def grid_report(cfg: Config) -> str:
+    """The config's grid in words, with what its pilot runs found (simulation.events, tolerance)."""
+    sim = cfg["simulation"]
+    parts = []
+    if sim["events"] == "contact":
+        from fatjax.sim.events import contact_fit
+
+        parts.append(contact_fit(*build(cfg, save_every=0, fitted=False)).describe())
+    parts.append(grid_fit(cfg).describe() if sim["tolerance"] is not None else time_grid(cfg).describe())
+    return "; ".join(parts)
 
 
 def grid_fit(cfg: Config) -> GridFit:
@@ -401,6 +418,10 @@ def grid_fit(cfg: Config) -> GridFit:
     from fatjax.sim.tolerance import fit_grid
 
     params, static = build(cfg, save_every=0, fitted=False)
+    if cfg["simulation"]["events"] == "contact":
+        from fatjax.sim.events import contact_fit
+
+        static = dataclasses.replace(static, grid=contact_fit(params, static).grid)
     return fit_grid(params, static, tol)
 
 
@@ -584,8 +605,10 @@ def build(cfg: Config, save_every: int | None = None, fitted: bool = True):
     """Convert a validated Config into the rollout's (Params, Static).
 
     save_every: override simulation.save_every (0 records no trajectory). fitted: with
-    simulation.tolerance, fit the grid (two pilot rollouts the first time, grid_fit); False
-    leaves the default grid the pilots start from (what needs no accurate run: the field, a budget).
+    simulation.events = "contact", restart the grid at the pilot's wall contacts (contact_fit), then
+    with simulation.tolerance, fit its steps (two pilot rollouts the first time, grid_fit); each
+    memoised. False leaves the default grid the pilots start from (what needs no accurate run: the
+    field, a budget).
     The controller's model (J's link lengths, H) is the config's nominal plant, so a
     batch that perturbs the true plant leaves the controller unchanged.
     """
@@ -638,6 +661,10 @@ def build(cfg: Config, save_every: int | None = None, fitted: bool = True):
         save_every=sim["save_every"] if save_every is None else save_every,
         divergence_threshold=sim["divergence_threshold"],
     )
+    if fitted and sim["events"] == "contact":  # first: the tolerance's pilots then run on the refined grid
+        from fatjax.sim.events import contact_fit
+
+        static = dataclasses.replace(static, grid=contact_fit(params, static).grid)
     if fitted and sim["tolerance"] is not None:
         from fatjax.sim.tolerance import fit_grid
 

@@ -68,11 +68,20 @@ def n_steps(cfg: Config) -> int:
     except ImportError:  # a config module without graded grids
         sim = cfg["simulation"]
         return round(sim["duration"] / sim["dt"])
-    if cfg["simulation"].get("tolerance") is not None:
-        from fatjax.sim.tolerance import MIN_SCALE
+    sim = cfg["simulation"]
+    if sim.get("tolerance") is None and sim.get("events", "none") == "none":
+        return int(time_grid(cfg).n_steps)
+    # Fitted grids: a bound known before any pilot runs. Contact events add at most MAX_EVENTS
+    # anchors, each a ramp from dt_min as long as the one after t = 0; a tolerance at most 1/MIN_SCALE
+    # times the steps.
+    from fatjax.sim.events import MAX_EVENTS
+    from fatjax.sim.tolerance import MIN_SCALE
 
-        return int(time_grid(cfg, fitted=False).scaled(MIN_SCALE).n_steps)
-    return int(time_grid(cfg).n_steps)
+    grid = time_grid(cfg, fitted=False)
+    if sim.get("tolerance") is not None:
+        grid = grid.scaled(MIN_SCALE)
+    ramp = grid.steps_after_anchor() if sim.get("events", "none") != "none" else 0
+    return int(grid.n_steps + MAX_EVENTS * ramp)
 
 
 def trajectory_bytes(cfg: Config, save_every: int | None = None) -> int:
@@ -201,6 +210,8 @@ def _steps_key(cfg: Config) -> str:
         return "simulation.duration (with simulation.dt)"
     if sim.get("tolerance") is not None:
         return "simulation.duration (with simulation.tolerance: the finest grid its fit may take)"
+    if sim.get("events", "none") != "none":
+        return "simulation.duration (with simulation.events: the most anchors its pilot may add)"
     return "simulation.duration (with simulation.dt_min, dt_max, growth)"
 
 
@@ -213,6 +224,12 @@ def check_run(cfg: Config, scenarios: int = 1, evaluations: int = 1, scenarios_k
         check_limit("basis_terms", terms, f"{kind}.basis_terms", "a basis of")
     steps = n_steps(cfg)
     check_limit("steps", steps, _steps_key(cfg), "a rollout of")
+    if cfg["simulation"].get("events", "none") != "none":  # the contact pilot records every step
+        need, have = trajectory_bytes(cfg, 1), available_bytes()
+        if need > have:
+            raise ConfigError(f"simulation.events: locating the contacts records every step of a pilot run ({steps:.4g} steps, "
+                              f"about {_gb(need)}), more than the {_gb(have)} of memory available; shorten simulation.duration "
+                              "or set events = \"none\"")
     check_limit("scenario_steps", float(steps) * scenarios * evaluations, scenarios_key,
                 f"{scenarios} scenario(s) x {evaluations} evaluation(s) x {steps} steps =")
     return steps

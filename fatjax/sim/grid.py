@@ -96,6 +96,10 @@ class TimeGrid:
             raise ValueError(f"TimeGrid.scaled: the scale must be positive, got {s}")
         return dataclasses.replace(self, dt_max=self.dt_max * s, dt_min=self.dt_min * s, growth=1.0 + s * (self.growth - 1.0))
 
+    def steps_after_anchor(self) -> int:
+        """The geometric steps a segment starts with (dt_min growing to dt_max), as after t = 0."""
+        return _segments(dataclasses.replace(self, anchors=(0.0,), limit=None))[0].n_grow
+
     def truncated(self, n_steps: int) -> TimeGrid:
         """The same grid, run for its first n_steps steps only."""
         return dataclasses.replace(self, limit=n_steps)

@@ -36,7 +36,8 @@ What the estimate assumes, and where it fails:
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -48,6 +49,7 @@ ORDER = {"rk4": 4, "etd4": 4, "lawson4": 4, "euler": 1}
 PILOT = 0.5  # the second pilot's scale
 SAFETY = 0.8  # s* = SAFETY (tolerance / E)^(1/p): a margin for the estimate itself
 MIN_SCALE = 1.0 / 16  # at most 16x the default grid's steps (fatjax.runs.memory bounds the run by it)
+T = TypeVar("T")
 
 
 class GridFit(NamedTuple):
@@ -103,17 +105,26 @@ def choose_scale(pilot_error: float, tolerance: float, order: int) -> float:
     return float(min(1.0, max(MIN_SCALE, SAFETY * (tolerance / pilot_error) ** (1.0 / order))))
 
 
-def _key(params: Params, static: Static, tolerance: float) -> tuple:
-    """The memo key: the structure (save_every zeroed: the pilots record nothing, so build() and
-    build(save_every=0) share a fit), the tolerance, and every parameter leaf's dtype, shape and bytes."""
+def _key(kind: str, params: Params, static: Static, extra: tuple) -> tuple:
+    """The memo key: what is fitted, the structure (save_every zeroed: it does not change the pilots'
+    metrics, so build() and build(save_every=0) share a fit), `extra`, and every parameter leaf's
+    dtype, shape and bytes."""
     import jax
 
     leaves, treedef = jax.tree_util.tree_flatten(params)
     data = tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in leaves)
-    return (dataclasses.replace(static, save_every=0), float(tolerance), treedef, data)
+    return (kind, dataclasses.replace(static, save_every=0), extra, treedef, data)
 
 
-_FITS: dict[tuple, GridFit] = {}  # a memo of fit_grid (pure in its inputs): build() asks again for every batch and command
+_MEMO: dict[tuple, Any] = {}  # pilot results, pure in their inputs: build() asks again for every batch and command
+
+
+def memo(kind: str, params: Params, static: Static, extra: tuple, compute: Callable[[], T]) -> T:
+    """compute(), once per (kind, params, static, extra): the pilot runs' memo (concrete params only)."""
+    key = _key(kind, params, static, extra)
+    if key not in _MEMO:
+        _MEMO[key] = compute()
+    return _MEMO[key]
 
 
 def fit_grid(params: Params, static: Static, tolerance: float) -> GridFit:
@@ -121,9 +132,10 @@ def fit_grid(params: Params, static: Static, tolerance: float) -> GridFit:
     pilot rollouts on static.grid (the default grid, s = 1) and its half. Memoised on the inputs."""
     if static.grid.is_uniform:
         raise ValueError("simulation.tolerance: fits a graded grid; this one is uniform")
-    key = _key(params, static, tolerance)
-    if key in _FITS:
-        return _FITS[key]
+    return memo("tolerance", params, static, (float(tolerance),), lambda: _fit(params, static, tolerance))
+
+
+def _fit(params: Params, static: Static, tolerance: float) -> GridFit:
     from fatjax.sim.rollout import rollout
 
     p = order_of(static.integrator)
@@ -136,7 +148,5 @@ def fit_grid(params: Params, static: Static, tolerance: float) -> GridFit:
     pilot_error = float("nan") if (m1["diverged"] or m2["diverged"]) else richardson(m1, m2, p)
     scale = choose_scale(pilot_error, tolerance, p)
     error = pilot_error * scale**p
-    fit = GridFit(static.grid.scaled(scale) if scale != 1.0 else static.grid, scale, pilot_error, error,
-                  bool(error <= tolerance), (n1, n2), float(tolerance))
-    _FITS[key] = fit
-    return fit
+    return GridFit(static.grid.scaled(scale) if scale != 1.0 else static.grid, scale, pilot_error, error,
+                   bool(error <= tolerance), (n1, n2), float(tolerance))
