@@ -18,9 +18,12 @@ def test_secant_locates_the_crossings_of_a_smooth_penetration():
     """On a sampled smooth penetration (2.5e-4 s samples) the secant finds every sign change, entering
     and leaving alternately, to O(h^2): within 1e-8 s here."""
     t = np.arange(0.0, 2.0, 2.5e-4)
-    pen = 0.01 * np.sin(2 * np.pi * (t - 0.3) / 1.2)  # crossings at 0.3 + 0.6 k
+    t0 = 0.30013  # off the samples: a formula returning either neighbouring sample is 1.2e-4 s off
+    pen = 0.01 * np.sin(2 * np.pi * (t - t0) / 1.2)  # crossings at t0 + 0.6 k: entering, leaving, entering
     found = events.crossings(t, pen)
-    np.testing.assert_allclose(found, [0.3, 0.9, 1.5], atol=1e-8)
+    np.testing.assert_allclose(found, [t0, t0 + 0.6, t0 + 1.2], atol=1e-8)
+    after = np.interp(found + 1e-6, t, pen)
+    assert after[0] > 0 > after[1] and after[2] > 0  # entries and exits alternate
     assert events.crossings(t, -1.0 - t).size == 0  # never touching: none
     assert events.crossings(np.array([0.0, 1.0]), np.array([-1.0, 3.0]))[0] == 0.25
 
@@ -45,7 +48,29 @@ def test_events_key_is_checked_at_load_and_bounds_the_budget():
         load_config("configs/circle.toml", {"simulation.events": "walls"})
     cfg = load_config("configs/circle.toml", {"simulation.events": "contact"})
     plain = time_grid(cfg, fitted=False)
-    assert n_steps(cfg) == plain.n_steps + events.MAX_EVENTS * plain.steps_after_anchor()  # before any pilot
+    # the bound, known before any pilot, holds the most anchors a pilot may add, wherever they fall
+    spread = np.linspace(0.05, 1.95, events.MAX_EVENTS) + events.LEAD
+    assert n_steps(cfg) >= events.anchored(plain, spread).n_steps > plain.n_steps
+
+
+def test_a_batch_runs_on_the_contact_grid(monkeypatch):
+    """simulate_batch (and so every sweep) takes the anchored grid, as one rollout does (the pilot
+    replaced by a fixed answer, the batch by a probe of its static)."""
+    import fatjax.runs.batch as batch
+
+    cfg = load_config("configs/circle.toml", {"simulation.events": "contact"})
+    want = events.anchored(time_grid(cfg, fitted=False), np.array([0.3]))
+    monkeypatch.setattr(events, "contact_fit", lambda params, static: events.ContactFit(want, (0.3,), 1, False))
+    seen = []
+
+    def probe(params, static, *a, **k):
+        seen.append(static.grid)
+        raise RuntimeError("probed")
+
+    monkeypatch.setattr(batch, "batched_metrics", probe)
+    with pytest.raises(RuntimeError, match="probed"):
+        batch.simulate_batch(cfg, {"payload.mass": [0.0, 1.0]})
+    assert seen == [want]
 
 
 @pytest.mark.slow

@@ -126,7 +126,7 @@ CLI_CASES = [
     ("simulate-tolerance-beyond-budget", lambda d: ["simulate", CIRCLE, "--set", "simulation.tolerance=1e-5", "--set", "simulation.duration=2000",
                                                     "--set", "simulation.dt_min=1e-5",
                                                     "--out", str(d / "o")], "with simulation.tolerance"),
-    ("simulate-events-on-a-uniform-grid", lambda d: ["simulate", CIRCLE, "--set", "simulation.events='contact'", "--set", "simulation.dt=1e-4"], "simulation.events"),
+    ("simulate-events-on-a-uniform-grid", lambda d: ["simulate", CIRCLE, "--set", "simulation.events='contact'", "--set", "simulation.dt=1e-4"], "refines a graded grid"),
     ("simulate-precision-bogus", lambda d: ["simulate", CIRCLE, "--set", "simulation.precision=float16"], "simulation.precision"),
     ("simulate-missing-config", lambda d: ["simulate", str(d / "nope.toml")], "nope.toml"),
     ("simulate-bad-set", lambda d: ["simulate", CIRCLE, "--set", "payload.mass"], "payload.mass"),

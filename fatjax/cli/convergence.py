@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     unfit = {"simulation.tolerance": None}
     variants += [(f"graded dt_max {v:g}", {"simulation.grid": "graded", "simulation.dt_max": v, **unfit}) for v in dt_maxes]
     variants += [(f"graded growth {g:g}", {"simulation.grid": "graded", "simulation.growth": g, **unfit}) for g in growths]
-    variants += [(f"uniform dt {u:g}", {"simulation.dt": u, **unfit}) for u in uniforms]
+    variants += [(f"uniform dt {u:g}", {"simulation.dt": u, "simulation.events": "none", **unfit}) for u in uniforms]
     configs = []
     for label, over in variants:
         try:

@@ -384,8 +384,9 @@ def _check_plausible(cfg: Config) -> None:
 def time_grid(cfg: Config, fitted: bool = True):
     """The rollout's static fatjax.sim.grid.TimeGrid from [simulation] (graded: anchored at t = 0 and
     at the payload switch times inside (0, T), whatever the payload mass, so a batch over
-    masses shares one grid). With simulation.tolerance the grid is fitted by two pilot rollouts
-    (grid_fit; memoised) unless fitted=False, which gives the unfitted default the pilots start from."""
+    masses shares one grid). With simulation.events = "contact" it restarts at the wall contacts a
+    pilot rollout locates, with simulation.tolerance its steps are fitted by two more (build;
+    memoised), unless fitted=False, which gives the unfitted default the pilots start from."""
     if fitted and (cfg["simulation"]["tolerance"] is not None or cfg["simulation"]["events"] != "none"):
         return build(cfg, save_every=0)[1].grid
     from fatjax.sim.grid import TimeGrid

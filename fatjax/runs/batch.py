@@ -376,8 +376,8 @@ def simulate_batch(
     check_run(config, size, 1, "scenarios")
     check_batch(config, size, c, sum(int(np.prod(v.shape[1:])) for v in values.values()), keys=("scenarios", "chunk"))
     bad, _ = infeasible_scenarios(config, values, size)
-    if config["simulation"]["tolerance"] is not None:
-        static = build(config, save_every=0)[1]  # the fitted grid, shared by the batch
+    if config["simulation"]["tolerance"] is not None or config["simulation"]["events"] != "none":
+        static = build(config, save_every=0)[1]  # the fitted grid (contact anchors, tolerance), shared by the batch
     m = batched_metrics(params, static, values, c, progress)
     out = {name: np.asarray(getattr(m, name), bool if name == "diverged" else float) for name in METRIC_NAMES}
     for name in METRIC_NAMES:

@@ -80,8 +80,16 @@ def n_steps(cfg: Config) -> int:
     grid = time_grid(cfg, fitted=False)
     if sim.get("tolerance") is not None:
         grid = grid.scaled(MIN_SCALE)
-    ramp = grid.steps_after_anchor() if sim.get("events", "none") != "none" else 0
+    # + 2: an anchor also splits a uniform stretch in two, whose step counts round up
+    ramp = grid.steps_after_anchor() + 2 if sim.get("events", "none") != "none" else 0
     return int(grid.n_steps + MAX_EVENTS * ramp)
+
+
+def events_pilot_steps(cfg: Config) -> int:
+    """Steps of simulation.events' pilot rollout: the unfitted grid, without the anchors it finds."""
+    from fatjax.config.load import time_grid
+
+    return int(time_grid(cfg, fitted=False).n_steps)
 
 
 def trajectory_bytes(cfg: Config, save_every: int | None = None) -> int:
@@ -89,10 +97,12 @@ def trajectory_bytes(cfg: Config, save_every: int | None = None) -> int:
     every = cfg["simulation"]["save_every"] if save_every is None else save_every
     if not every:
         return 0
-    records = n_steps(cfg) // every + 1
-    n = cfg.n_links
-    per_record = (1 + 15 * n) * _itemsize(cfg) + 1
-    return TRAJECTORY_COPIES * records * per_record
+    return TRAJECTORY_COPIES * (n_steps(cfg) // every + 1) * record_bytes(cfg)
+
+
+def record_bytes(cfg: Config) -> int:
+    """Bytes of one recorded trajectory sample (fatjax.sim.types.Sample)."""
+    return (1 + 15 * cfg.n_links) * _itemsize(cfg) + 1
 
 
 def scenario_bytes(cfg: Config) -> int:
@@ -224,10 +234,11 @@ def check_run(cfg: Config, scenarios: int = 1, evaluations: int = 1, scenarios_k
         check_limit("basis_terms", terms, f"{kind}.basis_terms", "a basis of")
     steps = n_steps(cfg)
     check_limit("steps", steps, _steps_key(cfg), "a rollout of")
-    if cfg["simulation"].get("events", "none") != "none":  # the contact pilot records every step
-        need, have = trajectory_bytes(cfg, 1), available_bytes()
+    if cfg["simulation"].get("events", "none") != "none":  # the contact pilot records every step of the unfitted grid
+        pilot = events_pilot_steps(cfg)
+        need, have = TRAJECTORY_COPIES * (pilot + 1) * record_bytes(cfg), available_bytes()
         if need > have:
-            raise ConfigError(f"simulation.events: locating the contacts records every step of a pilot run ({steps:.4g} steps, "
+            raise ConfigError(f"simulation.events: locating the contacts records every step of a pilot run ({pilot:.4g} steps, "
                               f"about {_gb(need)}), more than the {_gb(have)} of memory available; shorten simulation.duration "
                               "or set events = \"none\"")
     check_limit("scenario_steps", float(steps) * scenarios * evaluations, scenarios_key,

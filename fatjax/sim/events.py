@@ -39,8 +39,9 @@ MAX_EVENTS = 32
 
 class ContactFit(NamedTuple):
     """grid: the grid with the contact anchors; crossings: (k,) s, the located crossing times (entry
-    and exit alternate; all of them, even beyond MAX_EVENTS); taken: how many became anchors;
-    diverged: the pilot diverged (no anchors then)."""
+    and exit alternate; all of them, even beyond MAX_EVENTS); taken: how many were used (the first
+    MAX_EVENTS; one within LEAD of t = 0 adds no anchor); diverged: the pilot diverged (its crossings
+    before the divergence are used)."""
 
     grid: TimeGrid
     crossings: tuple[float, ...]
@@ -49,12 +50,13 @@ class ContactFit(NamedTuple):
 
     def describe(self) -> str:
         """One line for a terminal."""
-        if self.diverged:
-            return "simulation.events contact: the pilot run diverged, so no contact was located"
+        if self.diverged and not self.crossings:
+            return "simulation.events contact: the pilot run diverged before any wall contact (grid unchanged)"
         if not self.crossings:
             return "simulation.events contact: no wall contact in the pilot run (grid unchanged)"
         shown = ", ".join(f"{t:.6g}" for t in self.crossings[:6]) + (", ..." if len(self.crossings) > 6 else "")
         more = f" (the first {self.taken} taken)" if self.taken < len(self.crossings) else ""
+        more += " (the pilot diverged after them)" if self.diverged else ""
         return f"simulation.events contact: the grid restarts before the wall crossings at t = {shown} s{more}"
 
 
@@ -85,12 +87,14 @@ def contact_fit(params: Params, static: Static) -> ContactFit:
         from fatjax.sim.rollout import rollout
 
         res = rollout(params, dataclasses.replace(static, save_every=1))
-        if bool(res.metrics.diverged):
-            return ContactFit(static.grid, (), 0, True)
         tr = res.trajectory
-        pen = np.asarray(tr.h)[:, 0] - float(np.asarray(params.plant.wall.position))
-        found = crossings(np.asarray(tr.t), pen)
+        t, pen = np.asarray(tr.t), np.asarray(tr.h)[:, 0] - float(np.asarray(params.plant.wall.position))
+        diverged = bool(res.metrics.diverged)
+        if diverged:  # the crossings before the divergence stand; after it the recorded state is frozen
+            keep = t < float(res.metrics.divergence_time)
+            t, pen = t[keep], pen[keep]
+        found = crossings(t, pen)
         taken = found[:MAX_EVENTS]
-        return ContactFit(anchored(static.grid, taken) if len(taken) else static.grid, tuple(float(x) for x in found), len(taken), False)
+        return ContactFit(anchored(static.grid, taken) if len(taken) else static.grid, tuple(float(x) for x in found), len(taken), diverged)
 
     return memo("contact", params, static, (), compute)
