@@ -124,6 +124,25 @@ def test_batch_per_scenario_step_and_tuning_grid_targets():
     assert "per scenario-step" in text and "tuning configs' grid" in text and "NOT met" in text
 
 
+def test_shared_batch_rows_their_targets_and_an_old_json_without_them():
+    """The batch as fatjax.simulate_batch runs it (only the varied leaf batched): its own ratio
+    against diffrax's shared batch and its own per-scenario-step mark; a bench.json from before the
+    rows has None for them and a report without their lines."""
+    res = _fake()
+    assert res["ratios"]["batch_shared_vs_diffrax"] is None and res["ratios"]["met"]["batch_shared_vs_diffrax"] is None
+    assert "only the mass batched" not in report(res)
+    res["batch"]["fatjax_shared"] = {"batch": 1024, "per_rollout_s": 0.0004, "per_rollout_cpu_s": 0.0008, "wall_s": 0.4, "first_call_s": 1.0}
+    res["batch"]["diffrax_shared"] = [{"batch": 64, "per_rollout_s": 0.002, "per_rollout_cpu_s": 0.004}]
+    res["batch"]["diffrax_shared_best"] = res["batch"]["diffrax_shared"][0]
+    r = ratios(res)
+    assert abs(r["batch_shared_vs_diffrax"] - 5.0) < 1e-9 and r["met"]["batch_shared_vs_diffrax"] is False
+    assert abs(r["batch_shared_us_per_scenario_step"] - 0.4) < 1e-9 and r["met"]["batch_shared_us_per_scenario_step"] is True
+    assert r["batch_shared_diffrax_best"] == 64 and abs(r["batch_vs_diffrax"] - 15.0) < 1e-9  # the other row unchanged
+    res["ratios"] = r
+    text = report(res)
+    assert "only the mass batched" in text and "5.0x" in text
+
+
 def test_batch_floor_counts_the_step_and_measures_a_peak():
     """The floor's parts are real: XLA's flop count of a step (thousands for the 2-link closed loop)
     and a measured matmul throughput; the floor is their quotient."""

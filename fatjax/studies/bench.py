@@ -273,31 +273,51 @@ def _payload_batch(params, batch: int):
     return jax.vmap(lambda m: replace(params, {"payload.mass": m}))(masses)
 
 
-def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...]) -> dict[str, Any]:
-    """Per-rollout time in vmapped batches over payload masses 0..4 kg."""
+def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...], shared: bool = False) -> dict[str, Any]:
+    """Per-rollout time in vmapped batches over payload masses 0..4 kg, every parameter leaf batched
+    (the whole Params repeated per scenario); with `shared`, also as fatjax.simulate_batch runs a
+    batch, only the varied leaf (payload.mass) batched and the rest shared by the scenarios (under
+    "fatjax_shared", "diffrax_shared", "diffrax_shared_best"), for both solvers."""
     import jax
+    import jax.numpy as jnp
 
+    from fatjax.runs.batch import replace
     from fatjax.sim.rollout import rollout
     from fatjax.studies.peers import diffrax_solve
 
     params, static = _problem()
-    pb = _payload_batch(params, fatjax_batch)
-    fj = jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task))
-    t0 = time.perf_counter()
-    jax.block_until_ready(fj(pb))
-    compile_s = time.perf_counter() - t0
-    t = timed(lambda: fj(pb), repeats, warmup=0)
-    out: dict[str, Any] = {"fatjax": {"batch": fatjax_batch, "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": compile_s,
-                                      "per_rollout_s": t["wall_s"] / fatjax_batch, "per_rollout_cpu_s": t["cpu_s"] / fatjax_batch}}
-    rows = []
-    for b in diffrax_batches:
-        db = _payload_batch(params, b)
-        fd = jax.jit(jax.vmap(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5")[0]["mse_task"]))
-        td = timed(lambda f=fd, x=db: f(x), max(1, repeats - 1))
-        rows.append({"batch": b, "wall_s": td["wall_s"], "cpu_s": td["cpu_s"], "per_rollout_s": td["wall_s"] / b,
-                     "per_rollout_cpu_s": td["cpu_s"] / b})
-    out["diffrax"] = rows
-    out["diffrax_best"] = min(rows, key=lambda r: r["per_rollout_s"])
+
+    def fatjax_row(fn, x, b):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        compile_s = time.perf_counter() - t0
+        t = timed(lambda: fn(x), repeats, warmup=0)
+        return {"batch": b, "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": compile_s,
+                "per_rollout_s": t["wall_s"] / b, "per_rollout_cpu_s": t["cpu_s"] / b}
+
+    def diffrax_rows(fn, batch_of):
+        rows = []
+        for b in diffrax_batches:
+            x = batch_of(b)
+            td = timed(lambda x=x: fn(x), max(1, repeats - 1))
+            rows.append({"batch": b, "wall_s": td["wall_s"], "cpu_s": td["cpu_s"], "per_rollout_s": td["wall_s"] / b,
+                         "per_rollout_cpu_s": td["cpu_s"] / b})
+        return rows
+
+    out: dict[str, Any] = {"fatjax": fatjax_row(jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task)),
+                                                _payload_batch(params, fatjax_batch), fatjax_batch)}
+    out["diffrax"] = diffrax_rows(jax.jit(jax.vmap(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])),
+                                  lambda b: _payload_batch(params, b))
+    out["diffrax_best"] = min(out["diffrax"], key=lambda r: r["per_rollout_s"])
+    if shared:
+        def masses(b):
+            return jnp.linspace(0.0, 4.0, b)
+
+        out["fatjax_shared"] = fatjax_row(jax.jit(jax.vmap(lambda m: rollout(replace(params, {"payload.mass": m}), static).metrics.mse_task)),
+                                          masses(fatjax_batch), fatjax_batch)
+        out["diffrax_shared"] = diffrax_rows(jax.jit(jax.vmap(
+            lambda m: diffrax_solve(replace(params, {"payload.mass": m}), static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])), masses)
+        out["diffrax_shared_best"] = min(out["diffrax_shared"], key=lambda r: r["per_rollout_s"])
     return out
 
 
@@ -487,7 +507,7 @@ def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | Non
     points += scipy_points(ref, 1, (("RK45", 1e-6),) if quick else (("RK45", 1e-6), ("DOP853", 1e-8), ("LSODA", 1e-6)))
     res["points"] = points
     say("batches ...")
-    res["batch"] = batches(max(1, r - 2), 256 if quick else 1024, (16,) if quick else (16, 64))
+    res["batch"] = batches(max(1, r - 2), 256 if quick else 1024, (16,) if quick else (16, 64), shared=True)
     res["floor"] = batch_floor()
     say("gradients ...")
     res["gradient"] = gradients(max(1, r - 2), 8)
@@ -546,6 +566,12 @@ def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str,
         "jvp_vs_diffrax": g["diffrax_grad"]["wall_s"] / g["fatjax_jvp"]["wall_s"] if "fatjax_jvp" in g else None,
         "jvp_vs_diffrax_cpu": g["diffrax_grad"]["cpu_s"] / g["fatjax_jvp"]["cpu_s"] if "fatjax_jvp" in g else None,
     }
+    # The batch as fatjax.simulate_batch runs it (only the varied leaf batched; a bench.json from before has none)
+    bs = b.get("fatjax_shared")
+    r["batch_shared_vs_diffrax"] = None if bs is None else b["diffrax_shared_best"]["per_rollout_s"] / bs["per_rollout_s"]
+    r["batch_shared_vs_diffrax_cpu"] = None if bs is None else b["diffrax_shared_best"]["per_rollout_cpu_s"] / bs["per_rollout_cpu_s"]
+    r["batch_shared_diffrax_best"] = None if bs is None else b["diffrax_shared_best"]["batch"]
+    r["batch_shared_us_per_scenario_step"] = None if bs is None else 1e6 * bs["per_rollout_s"] / steps
     r["met"] = {
         "single_vs_diffrax": equal and r["single_vs_diffrax"] >= TARGETS["single_vs_diffrax"],
         "batch_vs_diffrax": equal and r["batch_vs_diffrax"] >= TARGETS["batch_vs_diffrax"],
@@ -554,6 +580,8 @@ def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str,
         "grad_over_forward": r["grad_over_forward"] <= TARGETS["grad_over_forward"],
         "jvp_over_forward": None if r["jvp_over_forward"] is None else r["jvp_over_forward"] <= TARGETS["grad_over_forward"],
         "jvp_vs_diffrax": None if r["jvp_vs_diffrax"] is None else r["jvp_vs_diffrax"] >= TARGETS["grad_vs_diffrax"],
+        "batch_shared_vs_diffrax": None if bs is None else equal and r["batch_shared_vs_diffrax"] >= TARGETS["batch_vs_diffrax"],
+        "batch_shared_us_per_scenario_step": None if bs is None else r["batch_shared_us_per_scenario_step"] <= TARGETS["batch_us_per_scenario_step"],
     }
     return r
 
@@ -660,11 +688,18 @@ def report(res: dict[str, Any]) -> str:
         n = f"{p['steps']:>6} steps" if "steps" in p else f"{p['nfev']:>6} f-evals"
         lines.append(f"  {p['method']:<30} {n}  {_t(p['wall_s'], p['cpu_s'])}   task {p['errors']['mse_task']:.1e}  current {p['errors']['mse_current']:.1e}")
     b = res["batch"]
-    lines += ["", "batches (vmap over payload masses 0-4 kg), per rollout",
+    lines += ["", "batches (vmap over payload masses 0-4 kg), per rollout; every parameter batched (the whole Params per scenario)",
               f"  fatjax  B={b['fatjax']['batch']:<5} {_t(b['fatjax']['per_rollout_s'], b['fatjax']['per_rollout_cpu_s'])}"
               f"   (whole batch {b['fatjax']['wall_s']:.2f} s, first call incl. compile {b['fatjax']['first_call_s']:.1f} s)"]
     for row in b["diffrax"]:
         lines.append(f"  diffrax B={row['batch']:<4} {_t(row['per_rollout_s'], row['per_rollout_cpu_s'])}   (Tsit5 rtol 1e-4)")
+    if b.get("fatjax_shared"):
+        fs = b["fatjax_shared"]
+        lines += ["  only the mass batched, the rest shared by the scenarios (as fatjax.simulate_batch and the sweeps run a batch):",
+                  f"  fatjax  B={fs['batch']:<5} {_t(fs['per_rollout_s'], fs['per_rollout_cpu_s'])}"
+                  f"   (whole batch {fs['wall_s']:.2f} s, first call incl. compile {fs['first_call_s']:.1f} s)"]
+        for row in b["diffrax_shared"]:
+            lines.append(f"  diffrax B={row['batch']:<4} {_t(row['per_rollout_s'], row['per_rollout_cpu_s'])}   (Tsit5 rtol 1e-4)")
     fl = res.get("floor")
     if fl:
         lines.append(f"  floor: {fl['flops_per_step']:.0f} flops a step (XLA's count, one straightforward RK4 step) / "
@@ -715,6 +750,11 @@ def report(res: dict[str, Any]) -> str:
               f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
               f"  batch, per scenario-step       {rt['batch_us_per_scenario_step']:9.2f} us ({rt['batch_scenario_steps_per_s']:.3g} scenario-steps/s, "
               f"B = {b['fatjax']['batch']})  target <= 0.5 us: {_mark(met['batch_us_per_scenario_step'])}",
+              *([f"  batch per rollout vs diffrax   {rt['batch_shared_vs_diffrax']:9.1f}x  (cpu {rt['batch_shared_vs_diffrax_cpu']:.1f}x)  target >= 10x: "
+                 f"{_mark(met['batch_shared_vs_diffrax'])}   (only the mass batched; diffrax's best B = {rt['batch_shared_diffrax_best']})",
+                 f"  batch, per scenario-step       {rt['batch_shared_us_per_scenario_step']:9.2f} us  target <= 0.5 us: "
+                 f"{_mark(met['batch_shared_us_per_scenario_step'])}   (only the mass batched)"]
+                if rt.get("batch_shared_vs_diffrax") is not None else []),
               f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}"
               "   (reverse mode)",
               f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"

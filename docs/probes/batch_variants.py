@@ -1,0 +1,71 @@
+"""Probe: variants of the fast formulation's step under a batch, each in fresh processes, alternated.
+
+    python docs/probes/batch_variants.py [ROUNDS]
+
+Each variant patches fatjax.sim.fast in a subprocess (nothing in the package changes) and times the bench's
+case, one rollout (median of 9) and a B = 1024 batch over payload masses with only the mass batched (median
+of 3), and prints the last digits of both results (the variants must agree to rounding):
+- base: the shipped code;
+- chunks1: the small state in vectors of 1 instead of 8 (fatjax.sim.scalar.chunks);
+- barrier: the divergence flag through an optimization barrier instead of `once`'s reduction;
+- noguard-once: the flag used directly (no `once`);
+- dot: the weights' projections on the next step's regressor as jnp.dot instead of multiply-and-sum.
+ROUNDS (default 1) repeats the whole alternation.
+"""
+
+import subprocess
+import sys
+
+VARIANTS = ("base", "chunks1", "barrier", "noguard-once", "dot")
+CODE = r'''
+import sys
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from fatjax.util.xla import use_cpu_defaults
+use_cpu_defaults()
+import fatjax.sim.fast as fa
+import fatjax.sim.rollout as ro
+import fatjax.sim.scalar as sc
+v = sys.argv[1]
+if v == "chunks1":
+    orig = sc.chunks
+    fa.chunks = sc.chunks = lambda entries, size=8: orig(entries, 1)
+elif v == "barrier":
+    fa.once = lambda flag, dtype: jax.lax.optimization_barrier(flag)
+elif v == "noguard-once":
+    fa.once = lambda flag, dtype: flag
+elif v == "dot":
+    old = "jnp.sum(wn[:, None, :] * zs_next[None, :, :], axis=-1)"
+    src = open(fa.__file__).read()
+    assert old in src
+    exec(compile(src.replace(old, "jnp.dot(wn, zs_next.T)"), fa.__file__, "exec"), fa.__dict__)
+    ro._rollout_fast = fa.rollout_fast
+from fatjax.runs.batch import replace
+from fatjax.studies.bench import _problem
+from fatjax.util.timing import timed
+params, static = _problem()
+one = jax.jit(lambda m: ro.rollout(replace(params, {"payload.mass": m}), static).metrics.mse_task)
+t1 = timed(lambda: one(jnp.asarray(4.0)), 9)
+many = jax.jit(jax.vmap(lambda m: ro.rollout(replace(params, {"payload.mass": m}), static).metrics.mse_task))
+x = jnp.linspace(0.0, 4.0, 1024)
+tb = timed(lambda: many(x), 3)
+per = 1e6 / (1024 * static.n_steps)
+print("ROW", t1["wall_s"], tb["wall_s"] * per, tb["cpu_s"] * per, repr(float(t1["value"])), repr(float(tb["value"][-1])))
+'''
+
+
+def main() -> None:
+    import os
+
+    rounds = int(sys.argv[1]) if len(sys.argv) > 1 else 1
+    env = {**os.environ, "FATJAX_CACHE_DIR": "off"}
+    for r in range(rounds):
+        for v in VARIANTS:
+            out = subprocess.run([sys.executable, "-c", CODE, v], capture_output=True, text=True, env=env, check=True).stdout
+            one, us, us_cpu, a, b = next(ln for ln in out.splitlines() if ln.startswith("ROW")).split()[1:]
+            print(f"round {r + 1} {v:<13} one rollout {1e3 * float(one):6.1f} ms   B=1024 {float(us):.3f} us a scenario-step "
+                  f"(cpu {float(us_cpu):.3f})   {a} {b}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
