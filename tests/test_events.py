@@ -99,3 +99,25 @@ def test_contact_anchors_remove_the_standard_laws_step_sensitivity():
     p, s = build(load_config("configs/circle_payload.toml", {**over, "simulation.dt_max": 2.5e-4}), save_every=0)
     err_plain = abs(float(rollout(p, s).metrics.mse_current) / float(ref.mse_current) - 1.0)
     assert err_plain > 5e-5, err_plain  # what the anchors removed (the measurement above would otherwise prove nothing)
+
+
+@pytest.mark.slow
+def test_gradient_on_the_contact_grid_matches_central_differences():
+    """The standard controller pressing on the wall (0.5 s: the contact begins at 0.274 s and lasts),
+    on the grid restarted at the located contact: jax.grad of mse_task with respect to its gains Lam
+    and Kd against central differences (the grid is static: the anchors stay where the pilot put them)."""
+    from fdcheck import fd_check
+
+    from fatjax import replace
+
+    cfg = load_config("configs/circle_payload.toml", {"controller.kind": "standard", "simulation.duration": 0.5,
+                                                       "payload.t_on": 0.1, "payload.t_off": 0.2, "simulation.events": "contact"})
+    params, static = build(cfg, save_every=0)
+    fit = events.contact_fit(*build(cfg, save_every=0, fitted=False))
+    assert fit.taken == 1 and static.grid.anchors == tuple(sorted((0.0, 0.1, 0.2, fit.crossings[0] - events.LEAD)))
+    gains = params.controller.gains
+
+    def loss(x):
+        return rollout(replace(params, {f"standard.{k}": v for k, v in x.items()}), static).metrics.mse_task
+
+    fd_check(loss, {"Lam": gains.Lam, "Kd": gains.Kd})

@@ -1,22 +1,24 @@
 """Probe: variants of the fast formulation's step under a batch, each in fresh processes, alternated.
 
-    python docs/probes/batch_variants.py [ROUNDS]
+    python docs/probes/batch_variants.py [ROUNDS] [VARIANT,VARIANT,...]
 
 Each variant patches fatjax.sim.fast in a subprocess (nothing in the package changes) and times the bench's
 case, one rollout (median of 9) and a B = 1024 batch over payload masses with only the mass batched (median
 of 3), and prints the last digits of both results (the variants must agree to rounding):
-- base: the shipped code;
+- base: the shipped code (the weights' projections, fatjax.sim.scalar.project, a multiply-and-sum for one
+  scenario and one dot under vmap);
 - chunks1: the small state in vectors of 1 instead of 8 (fatjax.sim.scalar.chunks);
 - barrier: the divergence flag through an optimization barrier instead of `once`'s reduction;
 - noguard-once: the flag used directly (no `once`);
-- dot: the weights' projections on the next step's regressor as jnp.dot instead of multiply-and-sum.
-ROUNDS (default 1) repeats the whole alternation.
+- sum: the projections a multiply-and-sum under vmap too (the code before 2026-12-22);
+- dot: the projections jnp.dot for one scenario too.
+ROUNDS (default 1) repeats the whole alternation; the second argument picks variants (default all).
 """
 
 import subprocess
 import sys
 
-VARIANTS = ("base", "chunks1", "barrier", "noguard-once", "dot")
+VARIANTS = ("base", "chunks1", "barrier", "noguard-once", "sum", "dot")
 CODE = r'''
 import sys
 import jax, jax.numpy as jnp
@@ -34,12 +36,10 @@ elif v == "barrier":
     fa.once = lambda flag, dtype: jax.lax.optimization_barrier(flag)
 elif v == "noguard-once":
     fa.once = lambda flag, dtype: flag
+elif v == "sum":
+    fa.project = lambda w, z: jnp.sum(w[:, None, :] * z[None, :, :], axis=-1)
 elif v == "dot":
-    old = "jnp.sum(wn[:, None, :] * zs_next[None, :, :], axis=-1)"
-    src = open(fa.__file__).read()
-    assert old in src
-    exec(compile(src.replace(old, "jnp.dot(wn, zs_next.T)"), fa.__file__, "exec"), fa.__dict__)
-    ro._rollout_fast = fa.rollout_fast
+    fa.project = lambda w, z: jnp.dot(w, z.T)
 from fatjax.runs.batch import replace
 from fatjax.studies.bench import _problem
 from fatjax.util.timing import timed
@@ -58,9 +58,13 @@ def main() -> None:
     import os
 
     rounds = int(sys.argv[1]) if len(sys.argv) > 1 else 1
+    chosen = sys.argv[2].split(",") if len(sys.argv) > 2 else list(VARIANTS)
+    unknown = sorted(set(chosen) - set(VARIANTS))
+    if unknown:
+        sys.exit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
     env = {**os.environ, "FATJAX_CACHE_DIR": "off"}
     for r in range(rounds):
-        for v in VARIANTS:
+        for v in chosen:
             out = subprocess.run([sys.executable, "-c", CODE, v], capture_output=True, text=True, env=env, check=True).stdout
             one, us, us_cpu, a, b = next(ln for ln in out.splitlines() if ln.startswith("ROW")).split()[1:]
             print(f"round {r + 1} {v:<13} one rollout {1e3 * float(one):6.1f} ms   B=1024 {float(us):.3f} us a scenario-step "

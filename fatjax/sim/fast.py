@@ -51,7 +51,7 @@ from fatjax.physics.trajectory import Desired
 from fatjax.sim.integrator import TABLEAUS, ExpCoefficients, Tableau, exp_coefficients
 from fatjax.sim.loop import closed_loop, current_decay, reference_signals, sample_of, scan_steps, select
 from fatjax.sim.metrics import finalize, initial_peaks, integrand_values, peak_inputs, update_peaks
-from fatjax.sim.scalar import all_finite, barrier, chunks, combine, once, scalars
+from fatjax.sim.scalar import all_finite, barrier, chunks, combine, once, project, scalars
 from fatjax.sim.types import Params, RolloutResult, Sample, Static
 from fatjax.util.lanes import Lanes, as_array, as_arrays, lane_max_abs
 
@@ -260,7 +260,7 @@ def _step_weights(fx: _Fast, wt_in: tuple, alpha_new: Array, c_new: dict[int, Ar
         for x, cx in c_new.items():
             wn = wn + cx[a:b, None] * zs[x][None, :]
         wt_new.append(wn)
-        proj_new.append(jnp.sum(wn[:, None, :] * zs_next[None, :, :], axis=-1))  # (rows, 3), next step
+        proj_new.append(project(wn, zs_next))  # (rows, 3), next step (under vmap one dot for the batch)
     return wt_new, jnp.concatenate(proj_new, axis=0)
 
 

@@ -66,6 +66,40 @@ def once(flag: Array, dtype: Any) -> Array:
     return jnp.max(jnp.stack([flag.astype(dtype), jnp.zeros((), dtype)])) > 0.5
 
 
+@jax.custom_batching.custom_vmap
+def _project_dispatch(w: Array, z: Array) -> Array:
+    return jnp.sum(w[:, None, :] * z[None, :, :], axis=-1)
+
+
+@_project_dispatch.def_vmap
+def _project_batched(axis_size: int, in_batched: list[bool], w: Array, z: Array) -> tuple[Array, bool]:
+    wb, zb = in_batched
+    spec = {(True, False): "brk,mk->brm", (True, True): "brk,bmk->brm", (False, True): "rk,bmk->brm"}.get((wb, zb))
+    if spec is None:  # nothing batched (a rule is only called with something batched)
+        return jnp.sum(w[:, None, :] * z[None, :, :], axis=-1), False
+    return jnp.einsum(spec, w, z, precision=jax.lax.Precision.HIGHEST), True
+
+
+@jax.custom_jvp
+def project(w: Array, z: Array) -> Array:
+    """w z^T, (rows, m) from w (rows, K) and z (m, K): the weights' products with the regressor.
+
+    One scenario: a multiply-and-sum, which XLA:CPU fuses with its neighbours (a dot of these small
+    sizes is a kernel of its own, and was slower). Under jax.vmap (custom_vmap): one dot over the whole
+    batch, a single matrix product when z is shared (time-only), which XLA:CPU runs faster than the
+    multiply-and-sum it hands to its YNNPACK library with z broadcast to the batch
+    (`python docs/probes/batch_variants.py 3 base,dot`; docs/performance.md). The two round
+    differently in the last bits. Derivatives (custom_jvp): the bilinear identity, as multiply-and-sums."""
+    return _project_dispatch(w, z)
+
+
+@project.defjvp
+def _project_jvp(primals: tuple[Array, Array], tangents: tuple[Array, Array]) -> tuple[Array, Array]:
+    (w, z), (dw, dz) = primals, tangents
+    dout = jnp.sum(dw[:, None, :] * z[None, :, :], axis=-1) + jnp.sum(w[:, None, :] * dz[None, :, :], axis=-1)
+    return project(w, z), dout
+
+
 def all_finite(xs: list[Array]) -> Array:
     """True (0-d) when every 0-d array of xs is finite, as a chain of ands (no stack)."""
     acc = jnp.isfinite(xs[0])
