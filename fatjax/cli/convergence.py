@@ -4,7 +4,9 @@ Runs the config on its own grid, on the graded grid with other largest steps (an
 rates), and on uniform grids, and prints each run's relative error of mse_task and
 mse_current against a converged run of the same config (a graded grid 50x finer in its flat
 parts). Use it before trusting a config whose gains, plant or controller differ from the
-shipped ones: the default dt_max is a share of an approximate stability estimate.
+shipped ones: the default dt_max is a share of an approximate stability estimate. A config with
+simulation.tolerance or simulation.events prints what its pilot runs found first (the fitted grid's
+estimated error beside the measured one).
 """
 
 from __future__ import annotations
