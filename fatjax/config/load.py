@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from fatjax.sim.events import ContactFit
     from fatjax.sim.tolerance import GridFit
 
 from fatjax.controllers import registry
@@ -400,30 +401,18 @@ def time_grid(cfg: Config, fitted: bool = True):
 
 def grid_report(cfg: Config) -> str:
     """The config's grid in words, with what its pilot runs found (simulation.events, tolerance)."""
-    sim = cfg["simulation"]
-    parts = []
-    if sim["events"] == "contact":
-        from fatjax.sim.events import contact_fit
-
-        parts.append(contact_fit(*build(cfg, save_every=0, fitted=False)).describe())
-    parts.append(grid_fit(cfg).describe() if sim["tolerance"] is not None else time_grid(cfg).describe())
+    static, contact, fit = _fit_static(*build(cfg, save_every=0, fitted=False), cfg["simulation"])
+    parts = [] if contact is None else [contact.describe()]
+    parts.append(static.grid.describe() if fit is None else fit.describe())
     return "; ".join(parts)
 
 
 def grid_fit(cfg: Config) -> GridFit:
     """fatjax.sim.tolerance.GridFit of a config with simulation.tolerance: its own scenario run on its
     default graded grid and on that grid's half (memoised on the parameters). ValueError without a tolerance."""
-    tol = cfg["simulation"]["tolerance"]
-    if tol is None:
+    if cfg["simulation"]["tolerance"] is None:
         raise ValueError("grid_fit: the config sets no simulation.tolerance")
-    from fatjax.sim.tolerance import fit_grid
-
-    params, static = build(cfg, save_every=0, fitted=False)
-    if cfg["simulation"]["events"] == "contact":
-        from fatjax.sim.events import contact_fit
-
-        static = dataclasses.replace(static, grid=contact_fit(params, static).grid)
-    return fit_grid(params, static, tol)
+    return _fit_static(*build(cfg, save_every=0, fitted=False), cfg["simulation"])[2]
 
 
 def graded_dt_max(cfg: Config) -> float:
@@ -662,17 +651,28 @@ def build(cfg: Config, save_every: int | None = None, fitted: bool = True):
         save_every=sim["save_every"] if save_every is None else save_every,
         divergence_threshold=sim["divergence_threshold"],
     )
-    if fitted and sim["events"] == "contact":  # first: the tolerance's pilots then run on the refined grid
-        from fatjax.sim.events import contact_fit
-
-        static = dataclasses.replace(static, grid=contact_fit(params, static).grid)
-    if fitted and sim["tolerance"] is not None:
-        from fatjax.sim.tolerance import fit_grid
-
-        fit = fit_grid(params, static, sim["tolerance"])
-        if not fit.met:  # every command builds through here: none runs an unmet fit without saying so
+    if fitted:
+        static, _, fit = _fit_static(params, static, sim)
+        if fit is not None and not fit.met:  # every command builds through here: none runs an unmet fit without saying so
             import warnings
 
             warnings.warn(fit.describe(), RuntimeWarning, stacklevel=2)
-        static = dataclasses.replace(static, grid=fit.grid)
     return params, static
+
+
+def _fit_static(params: Any, static: Any, sim: Mapping[str, Any]) -> tuple[Any, ContactFit | None, GridFit | None]:
+    """The static with the pilots' grid, and what they found: simulation.events' contact anchors
+    first (the tolerance's pilots then run on the refined grid), then simulation.tolerance's fit;
+    None for what the config does not ask. Both memoised, so every caller shares one set of pilots."""
+    contact = fit = None
+    if sim["events"] == "contact":
+        from fatjax.sim.events import contact_fit
+
+        contact = contact_fit(params, static)
+        static = dataclasses.replace(static, grid=contact.grid)
+    if sim["tolerance"] is not None:
+        from fatjax.sim.tolerance import fit_grid
+
+        fit = fit_grid(params, static, sim["tolerance"])
+        static = dataclasses.replace(static, grid=fit.grid)
+    return static, contact, fit

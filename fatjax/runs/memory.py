@@ -85,24 +85,14 @@ def n_steps(cfg: Config) -> int:
     return int(grid.n_steps + MAX_EVENTS * ramp)
 
 
-def events_pilot_steps(cfg: Config) -> int:
-    """Steps of simulation.events' pilot rollout: the unfitted grid, without the anchors it finds."""
-    from fatjax.config.load import time_grid
-
-    return int(time_grid(cfg, fitted=False).n_steps)
-
-
-def trajectory_bytes(cfg: Config, save_every: int | None = None) -> int:
-    """Bytes of the trajectory one rollout records (times TRAJECTORY_COPIES); 0 when save_every is 0."""
+def trajectory_bytes(cfg: Config, save_every: int | None = None, steps: int | None = None) -> int:
+    """Bytes of the trajectory one rollout records (times TRAJECTORY_COPIES); 0 when save_every is 0.
+    steps: the rollout's steps (default the config's, n_steps)."""
     every = cfg["simulation"]["save_every"] if save_every is None else save_every
     if not every:
         return 0
-    return TRAJECTORY_COPIES * (n_steps(cfg) // every + 1) * record_bytes(cfg)
-
-
-def record_bytes(cfg: Config) -> int:
-    """Bytes of one recorded trajectory sample (fatjax.sim.types.Sample)."""
-    return (1 + 15 * cfg.n_links) * _itemsize(cfg) + 1
+    records = (n_steps(cfg) if steps is None else steps) // every + 1
+    return TRAJECTORY_COPIES * records * ((1 + 15 * cfg.n_links) * _itemsize(cfg) + 1)
 
 
 def scenario_bytes(cfg: Config) -> int:
@@ -235,8 +225,10 @@ def check_run(cfg: Config, scenarios: int = 1, evaluations: int = 1, scenarios_k
     steps = n_steps(cfg)
     check_limit("steps", steps, _steps_key(cfg), "a rollout of")
     if cfg["simulation"].get("events", "none") != "none":  # the contact pilot records every step of the unfitted grid
-        pilot = events_pilot_steps(cfg)
-        need, have = TRAJECTORY_COPIES * (pilot + 1) * record_bytes(cfg), available_bytes()
+        from fatjax.config.load import time_grid
+
+        pilot = time_grid(cfg, fitted=False).n_steps
+        need, have = trajectory_bytes(cfg, 1, pilot), available_bytes()
         if need > have:
             raise ConfigError(f"simulation.events: locating the contacts records every step of a pilot run ({pilot:.4g} steps, "
                               f"about {_gb(need)}), more than the {_gb(have)} of memory available; shorten simulation.duration "

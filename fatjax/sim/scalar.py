@@ -66,18 +66,22 @@ def once(flag: Array, dtype: Any) -> Array:
     return jnp.max(jnp.stack([flag.astype(dtype), jnp.zeros((), dtype)])) > 0.5
 
 
+def _multiply_sum(w: Array, z: Array) -> Array:
+    return jnp.sum(w[:, None, :] * z[None, :, :], axis=-1)
+
+
 @jax.custom_batching.custom_vmap
 def _project_dispatch(w: Array, z: Array) -> Array:
-    return jnp.sum(w[:, None, :] * z[None, :, :], axis=-1)
+    return _multiply_sum(w, z)
+
+
+# einsum specs by which of (w, z) carry the batch axis (a vmap rule is called only when one does)
+_BATCHED_SPECS = {(True, False): "brk,mk->brm", (True, True): "brk,bmk->brm", (False, True): "rk,bmk->brm"}
 
 
 @_project_dispatch.def_vmap
 def _project_batched(axis_size: int, in_batched: list[bool], w: Array, z: Array) -> tuple[Array, bool]:
-    wb, zb = in_batched
-    spec = {(True, False): "brk,mk->brm", (True, True): "brk,bmk->brm", (False, True): "rk,bmk->brm"}.get((wb, zb))
-    if spec is None:  # nothing batched (a rule is only called with something batched)
-        return jnp.sum(w[:, None, :] * z[None, :, :], axis=-1), False
-    return jnp.einsum(spec, w, z, precision=jax.lax.Precision.HIGHEST), True
+    return jnp.einsum(_BATCHED_SPECS[tuple(in_batched)], w, z, precision=jax.lax.Precision.HIGHEST), True
 
 
 @jax.custom_jvp
@@ -96,7 +100,7 @@ def project(w: Array, z: Array) -> Array:
 @project.defjvp
 def _project_jvp(primals: tuple[Array, Array], tangents: tuple[Array, Array]) -> tuple[Array, Array]:
     (w, z), (dw, dz) = primals, tangents
-    dout = jnp.sum(dw[:, None, :] * z[None, :, :], axis=-1) + jnp.sum(w[:, None, :] * dz[None, :, :], axis=-1)
+    dout = _multiply_sum(dw, z) + _multiply_sum(w, dz)
     return project(w, z), dout
 
 

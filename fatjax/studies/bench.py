@@ -536,9 +536,14 @@ def _point(res: dict[str, Any], method: str) -> dict[str, Any]:
     return next(p for p in res["points"] if p["method"] == method)
 
 
+def _us_per_step(row: dict[str, Any], steps: int) -> float:
+    """A batch row's wall time per scenario and step (us)."""
+    return 1e6 * row["per_rollout_s"] / steps
+
+
 def batch_us_per_scenario_step(res: dict[str, Any]) -> float:
     """The batch's wall time per scenario and step (us), on the default graded grid's steps."""
-    return 1e6 * res["batch"]["fatjax"]["per_rollout_s"] / _point(res, "fatjax graded (default)")["steps"]
+    return _us_per_step(res["batch"]["fatjax"], _point(res, "fatjax graded (default)")["steps"])
 
 
 def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str, Any] | None, batch: dict[str, Any],
@@ -554,7 +559,7 @@ def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str,
         "batch_vs_diffrax": b["diffrax_best"]["per_rollout_s"] / b["fatjax"]["per_rollout_s"],
         "batch_vs_diffrax_cpu": b["diffrax_best"]["per_rollout_cpu_s"] / b["fatjax"]["per_rollout_cpu_s"],
         "batch_diffrax_best": b["diffrax_best"]["batch"],
-        "batch_us_per_scenario_step": 1e6 * b["fatjax"]["per_rollout_s"] / steps,
+        "batch_us_per_scenario_step": _us_per_step(b["fatjax"], steps),
         "batch_scenario_steps_per_s": steps / b["fatjax"]["per_rollout_s"],
         "grad_vs_diffrax": g["diffrax_grad"]["wall_s"] / g["fatjax_grad"]["wall_s"],
         "grad_vs_diffrax_cpu": g["diffrax_grad"]["cpu_s"] / g["fatjax_grad"]["cpu_s"],
@@ -571,7 +576,7 @@ def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str,
     r["batch_shared_vs_diffrax"] = None if bs is None else b["diffrax_shared_best"]["per_rollout_s"] / bs["per_rollout_s"]
     r["batch_shared_vs_diffrax_cpu"] = None if bs is None else b["diffrax_shared_best"]["per_rollout_cpu_s"] / bs["per_rollout_cpu_s"]
     r["batch_shared_diffrax_best"] = None if bs is None else b["diffrax_shared_best"]["batch"]
-    r["batch_shared_us_per_scenario_step"] = None if bs is None else 1e6 * bs["per_rollout_s"] / steps
+    r["batch_shared_us_per_scenario_step"] = None if bs is None else _us_per_step(bs, steps)
     r["met"] = {
         "single_vs_diffrax": equal and r["single_vs_diffrax"] >= TARGETS["single_vs_diffrax"],
         "batch_vs_diffrax": equal and r["batch_vs_diffrax"] >= TARGETS["batch_vs_diffrax"],
