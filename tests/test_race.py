@@ -171,7 +171,10 @@ BAD_CONFIG = [
     ({"tune.sqp": {"explore": -1}}, "tune.sqp.explore: must be at least 0, got -1"),
     ({"tune.sqp": {"radius": 0.0}}, "tune.sqp.radius: must lie in (0, 1]"),
     ({"tune.sqp": {"radius": 1.5}}, "tune.sqp.radius: must lie in (0, 1]"),
-    ({"tune.sqp": {"trust": 0.1}}, "tune.sqp.trust: unknown key (known: explore, radius)"),
+    ({"tune.sqp": {"peaks": -1}}, "tune.sqp.peaks: must be at least 0, got -1"),
+    ({"tune.sqp": {"peaks": 17}}, "tune.sqp.peaks: at most 16 candidate peaks a scenario, got 17"),
+    ({"tune.sqp": {"peaks": 2}, "tune.effort": "rms"}, "tune.sqp.peaks: candidate peaks model the peak voltage; tune.effort is 'rms' (set peaks = 0)"),
+    ({"tune.sqp": {"trust": 0.1}}, "tune.sqp.trust: unknown key (known: explore, radius, peaks, exact_model, correct)"),
     ({"tune.method": "sqp", "tune.objective": "cvar"}, "tune.objective: 'cvar' does not split per scenario; method \"sqp\" needs \"mean\""),
     ({"tune.method": "sqp", "tune.iterations": 8}, "tune.sqp.explore: 8 CMA-ES generations leave no SQP iteration within tune.iterations = 8"),
     ({"tune.gauss_newton": {"damping": 0.0}}, "tune.gauss_newton.damping: must be positive, got 0.0"),
@@ -715,6 +718,66 @@ def test_sqp_model_is_the_loss_at_zero_and_its_gradient_matches_central_differen
     np.testing.assert_allclose(g, fd, rtol=1e-7, atol=1e-9)
 
 
+def test_sqp_model_with_candidate_peaks_takes_each_scenarios_largest_linearisation(spec):
+    """Two scenarios, two candidates each (rows: smooth, c_1, c_2, then c_1's candidates, c_2's): at d = 0
+    the model is the loss (the candidates lie below their c_i); at a step where a candidate's linearisation
+    exceeds its c_i's, the model's limit for that scenario is the candidate's; its gradient matches central
+    differences away from the switch."""
+    from tuning.methods import sqp_loss, sqp_model
+
+    rng = np.random.default_rng(9)
+    d = 3
+    m = rng.normal(size=(d, d))
+    h = m @ m.T + np.eye(d)
+    u = np.array([0.5, 0.02, -0.01, -0.05, -0.4, -0.03, -0.2])
+    jac = rng.normal(size=(7, d))
+    w = float(spec.weight_effort)
+    assert sqp_model(np.zeros(d), u, jac, h, w, spec, 2)[0] == pytest.approx(sqp_loss(u, w, spec, 2), rel=1e-15)
+    assert sqp_loss(u, w, spec, 2) == pytest.approx(0.5 + w / 2 * 0.02**2, rel=1e-15)
+    jac[3] = jac[1] + np.array([10.0, 0.0, 0.0])  # scenario 1's first candidate rises faster along d_0
+    x = np.array([0.05, 0.0, 0.0])
+    lin = u + jac @ x
+    assert lin[3] > lin[1]
+    smooth = u[0] + jac[0] @ x + 0.5 * x @ h @ x
+    c2 = max(lin[2], lin[5], lin[6])
+    expect = smooth + w / 2 * (max(lin[3], 0.0) ** 2 + max(c2, 0.0) ** 2)
+    assert sqp_model(x, u, jac, h, w, spec, 2)[0] == pytest.approx(expect, rel=1e-14)
+    assert sqp_model(x, u, jac, h, w, spec)[0] != pytest.approx(expect, rel=1e-6)  # limits=None: every row a c_i
+    g = sqp_model(x, u, jac, h, w, spec, 2)[1]
+    step = 1e-6
+    fd = [(sqp_model(x + step * e, u, jac, h, w, spec, 2)[0] - sqp_model(x - step * e, u, jac, h, w, spec, 2)[0]) / (2 * step) for e in np.eye(d)]
+    np.testing.assert_allclose(g, fd, rtol=1e-7, atol=1e-9)
+
+
+def test_sqp_penalty_qp_satisfies_the_models_optimality_conditions_where_a_descent_solve_stalls(spec):
+    """A model as stiff as the shipped jobs' (BFGS eigenvalues 1e-7 .. 1e-3, penalty curvature ~1e2, two
+    scenarios with a candidate each, one limit slightly past): sqp_penalty_qp's step satisfies the
+    model's bound-constrained optimality conditions (the projected gradient vanishes to 1e-8 of the
+    smooth gradient's scale), and its model value is at or below scipy L-BFGS-B's on the same model."""
+    from scipy.optimize import minimize
+
+    from tuning.methods import sqp_model, sqp_penalty_qp
+
+    rng = np.random.default_rng(21)
+    d = 6
+    q, _ = np.linalg.qr(rng.normal(size=(d, d)))
+    h = q @ np.diag(np.logspace(-7, -3, d)) @ q.T
+    u = np.array([2.9e-5, 2e-8, -0.01, -0.2, -0.004])  # smooth, c_1, c_2, c_1's candidate, c_2's
+    jac = np.vstack([rng.normal(size=d) * 1e-6, rng.normal(size=(4, d)) * 5.0])
+    w = float(spec.weight_effort)
+    lo, hi = np.full(d, -1e-2), np.full(d, 1e-2)
+    x = sqp_penalty_qp(u, jac, h, w, 2, lo, hi)
+    m, g = sqp_model(x, u, jac, h, w, spec, 2)
+    scale = np.abs(jac[0]).max()
+    free = (x > lo + 1e-12) & (x < hi - 1e-12)
+    assert np.all(np.abs(g[free]) <= 1e-8 * scale)  # BVLS's own tolerance: ~3e-9 of the scale here
+    assert np.all(g[x <= lo + 1e-12] >= -1e-8 * scale) and np.all(g[x >= hi - 1e-12] <= 1e-8 * scale)
+    assert m < sqp_model(np.zeros(d), u, jac, h, w, spec, 2)[0]
+    res = minimize(sqp_model, np.zeros(d), args=(u, jac, h, w, spec, 2), jac=True, method="L-BFGS-B",
+                   bounds=list(zip(lo, hi, strict=True)), options={"ftol": 1e-15, "gtol": 1e-14, "maxiter": 500})
+    assert m <= res.fun + 1e-18
+
+
 def test_sqp_reaches_the_penalised_minimum_of_a_quadratic_with_linear_limits():
     """Explore off: the trust-region SQP from the config's gains lands on the closed-form minimiser of a
     quadratic plus the relu^2 penalty of two active linear limits, and stops (done)."""
@@ -725,6 +788,53 @@ def test_sqp_reaches_the_penalised_minimum_of_a_quadratic_with_linear_limits():
     x = box.from_theta(m.point(state)) * box.width + box.lo
     np.testing.assert_allclose(x, x_pen, rtol=0, atol=1e-6)
     assert infos[-1].done and len(infos) < 200
+
+
+@pytest.mark.parametrize("opts", [{"exact_model": True}, {"exact_model": True, "correct": True}], ids=["exact", "exact-correct"])
+def test_sqp_with_the_exact_model_and_correction_reaches_the_minimum_under_a_curved_limit(opts):
+    """A quadratic under two curved limits c_i = l_i + 4 l_i^2 (l_i linear; past the limit at the
+    unconstrained minimum), the limits given from the forward call too (value_limits, as the tuning
+    objective gives them): sqp with the exact model solve, and with the second-order correction, lands on
+    the penalised minimum that scipy's BFGS finds on the same loss, and the correction is taken at least
+    once (a trial whose limit its linearisation under-predicted)."""
+    import jax
+    from jax.flatten_util import ravel_pytree
+    from scipy.optimize import minimize
+
+    s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.1, **opts}}))
+    w = float(s.weight_effort)
+    base, box, x_star, th0 = quadratic(s)
+    rng = np.random.default_rng(13)
+    a = rng.normal(size=(2, box.dim))
+    b = a @ x_star - np.array([0.3, 0.2])  # both limits past at the quadratic's own minimum
+    a_j, b_j = jnp.asarray(a), jnp.asarray(b)
+
+    def parts(theta, data):
+        lin = a_j @ ravel_pytree(theta)[0] - b_j
+        return base.loss(theta, data), lin + 4.0 * lin**2
+
+    def loss(theta, data):
+        smooth, c = parts(theta, data)
+        return smooth + w / 2 * jnp.sum(jnp.square(jnp.maximum(c, 0.0)))
+
+    def value_limits(theta, data):
+        return loss(theta, data), parts(theta, data)[1]
+
+    obj = Objective(loss, (), 2, parts=parts, value_limits=value_limits)
+    m = make_method("sqp", s, obj, th0)
+    corrections = []
+    step = m.model_step
+    m.model_step = lambda st, u=None: (corrections.append(u is not None), step(st, u))[1]
+    state, infos = _run(m, th0, 300)
+    x = box.from_theta(m.point(state)) * box.width + box.lo
+    f = jax.jit(lambda v: loss(box.to_theta((v - box.lo) / box.width), ()))
+    g = jax.jit(jax.grad(lambda v: loss(box.to_theta((v - box.lo) / box.width), ())))
+    ref = minimize(lambda v: float(f(v)), x, jac=lambda v: np.asarray(g(v)), method="BFGS", options={"gtol": 1e-13})
+    assert float(f(x)) <= ref.fun * (1 + 1e-9)
+    np.testing.assert_allclose(x, ref.x, rtol=0, atol=1e-5)
+    assert infos[-1].done and len(infos) < 300
+    if opts.get("correct"):
+        assert any(corrections)
 
 
 def test_sqp_explores_with_cmaes_then_resumes_exactly_in_either_phase():

@@ -72,6 +72,60 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
 
 
 @pytest.mark.slow
+def test_candidate_peaks_are_the_other_local_maxima_with_rows_matching_central_differences():
+    """make_batch_parts_jacobian with peaks = 2 (tune.sqp.peaks): its first 1 + B rows are those of
+    peaks = 0; each scenario's candidates are local maxima in time of the step-start samples
+    |u_j| / limit - 1, the two highest below its c_i (the largest sample); forward and reverse modes
+    agree to 1e-9; a candidate's row is the gradient of its sample, checked by central differences."""
+    import dataclasses
+
+    from jax.flatten_util import ravel_pytree
+
+    from fatjax.runs.batch import replace
+    from fatjax.sim.rollout import rollout
+    from tuning.objective import make_batch_parts_jacobian, with_gains
+
+    pb = setup(short_tune())
+    theta = initial_theta(pb.params, pb.spec)
+    args = (pb.params, pb.train, pb.train_limits)
+    b, k = pb.spec.train_samples, 2
+    fwd_spec = parse_tune(short_tune(**{"tune.mode": "forward"}))
+    u0, j0 = (np.asarray(x) for x in jax.jit(make_batch_parts_jacobian(pb.static, pb.spec))(theta, *args))
+    u, jac = (np.asarray(x) for x in jax.jit(make_batch_parts_jacobian(pb.static, pb.spec, k))(theta, *args))
+    uf, jf = (np.asarray(x) for x in jax.jit(make_batch_parts_jacobian(pb.static, fwd_spec, k))(theta, *args))
+    assert u.shape == (1 + b + b * k,) and jac.shape == (1 + b + b * k, j0.shape[1])
+    np.testing.assert_allclose(u[:1 + b], u0, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(jac[:1 + b], j0, rtol=1e-12, atol=1e-14 * np.abs(j0).max())
+    np.testing.assert_allclose(uf, u, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(jf, jac, rtol=1e-9, atol=1e-12 * np.abs(jac).max())
+
+    recorded = dataclasses.replace(pb.static, save_every=1)
+
+    def samples(th, i):
+        p = replace(with_gains(pb.params, th, pb.static.controller), {key: v[i] for key, v in pb.train.items()})
+        return jnp.abs(rollout(p, recorded).trajectory.voltage) / pb.train_limits[i] - 1.0  # (N, n)
+
+    for i in (0, b - 1):
+        v = np.asarray(samples(theta, i))
+        assert float(v.max()) == pytest.approx(float(u[1 + i]), abs=1e-15)  # c_i is the largest sample
+        is_max = (v >= np.vstack([np.full((1, v.shape[1]), -np.inf), v[:-1]])) & (v >= np.vstack([v[1:], np.full((1, v.shape[1]), -np.inf)]))
+        expect = np.sort(v[is_max])[::-1][1:1 + k]  # the highest local maxima after the largest
+        cand = u[1 + b + i * k:1 + b + (i + 1) * k]
+        np.testing.assert_allclose(cand, expect, rtol=0, atol=1e-15)
+        assert np.all(cand <= u[1 + i])
+        where = np.unravel_index(int(np.argmin(np.abs(v - cand[0]))), v.shape)
+        x0, unravel = ravel_pytree(theta)
+        one = jax.jit(lambda x, i=i, where=where, unravel=unravel: samples(unravel(x), i)[where])
+        fd = []
+        for e in np.eye(x0.size):
+            h = 1e-5 * max(abs(float(x0 @ e)), 1.0)
+            fd.append((float(one(x0 + h * e)) - float(one(x0 - h * e))) / (2 * h))
+        row = jac[1 + b + i * k]
+        assert np.abs(row).max() > 0  # the candidate moves with the gains: the check is not vacuous
+        np.testing.assert_allclose(row, fd, rtol=1e-5, atol=1e-7 * np.abs(row).max())
+
+
+@pytest.mark.slow
 def test_a_few_steps_lower_the_loss(problem, tmp_path):
     res = train(problem.config, tmp_path, progress=False, problem=problem)
     losses = [r["loss"] for r in res.history if r["step"] > 0]

@@ -90,7 +90,8 @@ class Objective:
     (tuning.objective.make_batch_parts; sqp models the two apart; None: all of loss is smooth);
     parts_jacobian(theta, data) -> (u, du / dx): optional, [smooth, c...] and its Jacobian in the flat
     log-gains, built per scenario (tuning.objective.make_batch_parts_jacobian; None: sqp takes the
-    Jacobian of parts by forward mode).
+    Jacobian of parts by forward mode); value_limits(theta, data) -> (loss, c (B,)): optional, value's loss
+    and each scenario's limit c_i of parts from the same compiled call (sqp's second-order correction).
     """
 
     loss: Callable[[Theta, Any], jax.Array]
@@ -102,6 +103,7 @@ class Objective:
     residuals: Callable[[Theta, Any], jax.Array] | None = None
     parts: Callable[[Theta, Any], tuple[jax.Array, jax.Array]] | None = None
     parts_jacobian: Callable[[Theta, Any], tuple[jax.Array, jax.Array]] | None = None
+    value_limits: Callable[[Theta, Any], tuple[Any, Any]] | None = None
 
 
 @dataclasses.dataclass
@@ -869,13 +871,13 @@ class GaussNewton(_NumpyStateMethod):
 
 
 
-def limit_jacobian(obj: Objective, box: Box, mode: str = "auto") -> Callable[..., tuple[np.ndarray, np.ndarray]]:
+def limit_jacobian(obj: Objective, box: Box, mode: str = "auto", peaks: int = 0) -> Callable[..., tuple[np.ndarray, np.ndarray]]:
     """(z (d,) in [0, 1], data) -> (u, J): u = [smooth, c_1 .. c_B] (the objective's parts; [loss] when it
     has none) and J = du/dz (1 + B, d): the objective's parts_jacobian (per scenario, by tune.mode) times
     the box's widths, or else forward mode through parts (one tangent per tuned scalar, one pass)."""
     if obj.parts_jacobian is not None:
-        # mode: the parts_jacobian's own mode (tune.mode, which the objective's key does not hold)
-        pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac", mode), lambda: jax.jit(obj.parts_jacobian))
+        # mode and peaks: the parts_jacobian's own (tune.mode, tune.sqp.peaks, which the objective's key does not hold)
+        pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac", mode, peaks), lambda: jax.jit(obj.parts_jacobian))
         width = box.width
 
         def fast(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -914,26 +916,64 @@ def _hinge_np(x: np.ndarray, spec: TuneSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.logaddexp(0.0, s * x) / s, 0.5 * (1.0 + np.tanh(0.5 * s * x))
 
 
-def sqp_model(d: np.ndarray, u: np.ndarray, jac: np.ndarray, h: np.ndarray, weight: float, spec: TuneSpec) -> tuple[float, np.ndarray]:
+def sqp_model(d: np.ndarray, u: np.ndarray, jac: np.ndarray, h: np.ndarray, weight: float, spec: TuneSpec,
+              limits: int | None = None) -> tuple[float, np.ndarray]:
     """The sqp model of the loss at z + d and its gradient in d: u[0] + J[0] d + d H d / 2 (the smooth part,
-    H its BFGS matrix) + (weight / B) sum_i hinge(u_i + J_i d)^2 (each scenario's limit linearised)."""
+    H its BFGS matrix) + (weight / B) sum_i hinge(c_i(d))^2 over the B = `limits` scenarios (None: every row
+    after the first is a c_i). Rows 1 .. B are the limits c_i, then (tuning.objective.make_batch_parts_jacobian
+    with peaks = K) K candidate peaks per scenario, scenario by scenario; c_i(d) is the largest of the
+    linearisations of c_i and of its candidates (the peak is the largest sample, so at d = 0 it is c_i: the
+    model equals the loss there)."""
     m = float(u[0] + jac[0] @ d + 0.5 * d @ h @ d)
     grad = jac[0] + h @ d
     if len(u) > 1:
-        c = u[1:] + jac[1:] @ d
-        hv, slope = _hinge_np(c, spec)
-        scale = weight / (len(u) - 1)
+        b = len(u) - 1 if limits is None else limits
+        lin = u[1:] + jac[1:] @ d
+        rows = np.concatenate([np.arange(1, 1 + b)[:, None], (1 + b + np.arange(len(u) - 1 - b)).reshape(b, -1)], axis=1)
+        pick = np.argmax(lin[rows - 1], axis=1)  # each scenario's largest linearised row
+        top = rows[np.arange(b), pick]
+        hv, slope = _hinge_np(lin[top - 1], spec)
+        scale = weight / b
         m += scale * float(hv @ hv)
-        grad = grad + 2.0 * scale * (jac[1:].T @ (hv * slope))
+        grad = grad + 2.0 * scale * (jac[top].T @ (hv * slope))
     return m, grad
 
 
-def sqp_loss(u: np.ndarray, weight: float, spec: TuneSpec) -> float:
-    """The loss from the parts u = [smooth, c...]: what the model equals at d = 0."""
+def sqp_penalty_qp(u: np.ndarray, jac: np.ndarray, h: np.ndarray, weight: float, limits: int | None,
+                   lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """A step for sqp_model (tune.hinge = "relu") over the box lo <= d <= hi, solved exactly: the model with
+    every limit and candidate row k penalised, u[0] + g d + d H d / 2 + (weight / B) sum_k relu(u_k + J_k d)^2,
+    is a bounded least-squares problem in (d, t), since relu(x)^2 = min over t >= 0 of (x + t)^2:
+
+        minimise 1/2 |L^T d + L^-1 g|^2 + 1/2 sum_k (s (u_k + J_k d) + t_k)^2,  lo <= d <= hi, t >= 0,
+
+    H = L L^T, s = sqrt(2 weight / B), one call of scipy's BVLS (convex: its minimum is the model's). It
+    counts a scenario's rows past the limit one by one where sqp_model takes their largest: the same while
+    at most one row of a scenario is past, as near the wall. The model is stiff (the penalty's curvature
+    2 weight / B |J_k|^2 ~ 1e2 against the BFGS eigenvalues ~1e-7 .. 1e-3 of the shipped jobs), where a
+    descent solve of it (L-BFGS-B) stops after steps of ~1e-9 of the box (docs/tuning.md, "Peaks as
+    candidates, and the model solved exactly")."""
+    from scipy.linalg import cholesky, solve_triangular
+    from scipy.optimize import lsq_linear
+
+    b = len(u) - 1 if limits is None else limits
+    n, m = len(lo), len(u) - 1
+    lower = cholesky(h, lower=True)
+    s = math.sqrt(2.0 * weight / b)
+    a = np.block([[lower.T, np.zeros((n, m))], [s * jac[1:], np.eye(m)]])
+    r = np.concatenate([-solve_triangular(lower, jac[0], lower=True), -s * u[1:]])
+    x = lsq_linear(a, r, bounds=(np.concatenate([lo, np.zeros(m)]), np.concatenate([hi, np.full(m, np.inf)])), method="bvls").x
+    return np.clip(x[:n], lo, hi)
+
+
+def sqp_loss(u: np.ndarray, weight: float, spec: TuneSpec, limits: int | None = None) -> float:
+    """The loss from the parts u = [smooth, c_1 .. c_B, candidates...] (B = limits; None: every row after
+    the first is a c_i): what the model equals at d = 0."""
     if len(u) == 1:
         return float(u[0])
-    hv, _ = _hinge_np(u[1:], spec)
-    return float(u[0] + weight / (len(u) - 1) * (hv @ hv))
+    n = len(u) - 1 if limits is None else limits
+    hv, _ = _hinge_np(u[1:1 + n], spec)
+    return float(u[0] + weight / n * (hv @ hv))
 
 
 def damped_bfgs(h: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -979,7 +1019,8 @@ class Sqp(_NumpyStateMethod):
         self.explore, self.radius0 = int(o["explore"]), float(o["radius"])
         self.weight = float(spec.weight_effort)
         self.cma = Cmaes(spec, objective, seed, box) if self.explore else None
-        self._jac = limit_jacobian(objective, box, spec.mode)
+        self.peaks, self.exact, self.correct = int(o["peaks"]), bool(o["exact_model"]), bool(o["correct"])
+        self._jac = limit_jacobian(objective, box, spec.mode, self.peaks)
         self._losses = _batched_losses(self, box) if objective.value is None else None
 
     def init(self, theta0: Theta) -> Any:
@@ -993,17 +1034,22 @@ class Sqp(_NumpyStateMethod):
         }
 
     # A Jacobian of the two parts of each scenario counts as two scenario-gradients (reverse mode: two
-    # backward passes; docs/probes/sqp_jacobian.py measured it at 2.3x a value-and-gradient), so the race's
-    # rollout-equivalents charge it at twice the measured gradient cost.
+    # backward passes; docs/probes/sqp_jacobian.py measured it at 2.3x a value-and-gradient), and each
+    # candidate peak's row as one more (its own backward pass), so the race's rollout-equivalents charge
+    # it at 2 + peaks times the measured gradient cost.
     JACOBIAN_GRADIENTS = 2
+
+    @property
+    def jacobian_gradients(self) -> int:
+        return self.JACOBIAN_GRADIENTS + self.peaks
 
     def _info(self, st: dict[str, Any], forward: int, jacobians: int) -> StepInfo:
         """StepInfo after `forward` forward evaluations and `jacobians` Jacobians of the training set;
         grad_norm: the loss's gradient at the current point (the model's at d = 0)."""
-        n, g = self.obj.n, self.JACOBIAN_GRADIENTS
+        n, g = self.obj.n, self.jacobian_gradients
         gnorm = math.nan
         if len(st["u"]):
-            gnorm = float(np.linalg.norm(sqp_model(np.zeros(self.box.dim), st["u"], st["jac"], st["h"], self.weight, self.spec)[1]))
+            gnorm = float(np.linalg.norm(sqp_model(np.zeros(self.box.dim), st["u"], st["jac"], st["h"], self.weight, self.spec, self.obj.n)[1]))
         return StepInfo(float(st["best_f"]), gnorm, n * (forward + g * jacobians), n * g * jacobians, int(st["skipped"]),
                         done=bool(st["done"]))
 
@@ -1020,7 +1066,7 @@ class Sqp(_NumpyStateMethod):
             return st, info
         if int(st["phase"]) == 1:  # the model's first point: the start
             u, jac = self._jac(st["z"], self.obj.data)
-            f = sqp_loss(u, self.weight, self.spec)
+            f = sqp_loss(u, self.weight, self.spec, self.obj.n)
             if not (math.isfinite(f) and np.all(np.isfinite(jac))):
                 st["skipped"], st["done"] = np.asarray(int(st["skipped"]) + 1), np.asarray(True)
                 return st, self._info(st, 0, 1)
@@ -1034,7 +1080,7 @@ class Sqp(_NumpyStateMethod):
         st, forward, jacobians = self._trial(st)
         return st, self._info(st, forward, jacobians)
 
-    def model_step(self, st: dict[str, Any]) -> np.ndarray:
+    def model_step(self, st: dict[str, Any], u: np.ndarray | None = None) -> np.ndarray:
         """The step d minimising the model over box and trust region (infinity norm, radius r).
 
         Solved by scipy's L-BFGS-B on the model; if that finds no descent (its line search failed at
@@ -1044,7 +1090,7 @@ class Sqp(_NumpyStateMethod):
         from scipy.optimize import minimize
 
         z, r = st["z"], float(st["radius"])
-        args = (st["u"], st["jac"], st["h"], self.weight, self.spec)
+        args = (st["u"] if u is None else u, st["jac"], st["h"], self.weight, self.spec, self.obj.n)
         m0, g0 = sqp_model(np.zeros_like(z), *args)
         lo, hi = (np.maximum(0.0, z - r) - z) / r, (np.minimum(1.0, z + r) - z) / r
         scale = max(r * float(np.linalg.norm(g0)), 1e-300)
@@ -1058,6 +1104,11 @@ class Sqp(_NumpyStateMethod):
         res = minimize(sqp_model, np.zeros_like(z), args=args, jac=True, method="L-BFGS-B", bounds=list(zip(r * lo, r * hi, strict=True)),
                        options={"ftol": 1e-15, "gtol": 1e-14, "maxiter": 500})
         x = np.clip(res.x / r, lo, hi)
+        if self.exact and self.spec.hinge == "relu":
+            # The penalty model solved exactly (sqp_penalty_qp): kept when it is lower than the descent solve's.
+            xq = np.clip(sqp_penalty_qp(args[0], args[1], args[2], self.weight, self.obj.n, r * lo, r * hi) / r, lo, hi)
+            if scaled(xq)[0] < scaled(x)[0]:
+                x = xq
         if scaled(x)[0] < 0.0:
             return r * x
         res = minimize(scaled, np.zeros_like(z), jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi, strict=True)),
@@ -1078,7 +1129,7 @@ class Sqp(_NumpyStateMethod):
         evaluations, Jacobians): (0, 0) when the model had no descent (the region shrank, nothing ran)."""
         z, r, f = st["z"], float(st["radius"]), float(st["f"])
         d = self.model_step(st)
-        pred = f - sqp_model(d, st["u"], st["jac"], st["h"], self.weight, self.spec)[0]
+        pred = f - sqp_model(d, st["u"], st["jac"], st["h"], self.weight, self.spec, self.obj.n)[0]
         if not pred > 0.0 or float(np.max(np.abs(d))) <= 1e-14:
             # No descent of the model inside box and trust region: shrink the region, no evaluation; a
             # region shrunk to rounding means a stationary point of the model (the method stops).
@@ -1086,14 +1137,31 @@ class Sqp(_NumpyStateMethod):
             st["done"] = np.asarray(0.25 * r < self.MIN_RADIUS)
             return st, 0, 0
         zt = z + d
-        ft = self._cost(zt)
+        ft, ct = self._cost_limits(zt)
         rho = (f - ft) / pred if math.isfinite(ft) else -1.0
         taken = rho > self.ACCEPT
-        jacobians = 0
+        forward, jacobians = 1, 0
+        if not taken and self.correct and ct is not None and math.isfinite(ft):
+            # Second-order correction (Nocedal & Wright 18.3): the limits' curvature, which their
+            # linearisation misses, measured at the trial by its own forward call; the model solved again
+            # with each c_i raised by what it under-predicted there, and that step tried once, judged
+            # against the first step's predicted decrease.
+            b = self.obj.n
+            short = np.maximum(ct - (st["u"][1:1 + b] + st["jac"][1:1 + b] @ d), 0.0)
+            if float(np.max(short)) > 0.0:
+                u2 = st["u"].copy()
+                u2[1:1 + b] += short
+                d2 = self.model_step(st, u2)
+                if float(np.max(np.abs(d2))) > 1e-14:
+                    f2, _ = self._cost_limits(z + d2)
+                    forward += 1
+                    rho2 = (f - f2) / pred if math.isfinite(f2) else -1.0
+                    if rho2 > self.ACCEPT:
+                        d, zt, ft, rho, taken = d2, z + d2, f2, rho2, True
         if taken:
             u, jac = self._jac(zt, self.obj.data)
             jacobians = 1
-            if not (math.isfinite(sqp_loss(u, self.weight, self.spec)) and np.all(np.isfinite(jac))):
+            if not (math.isfinite(sqp_loss(u, self.weight, self.spec, self.obj.n)) and np.all(np.isfinite(jac))):
                 taken, rho = False, -1.0
         if rho == -1.0:
             st["skipped"] = np.asarray(int(st["skipped"]) + 1)
@@ -1110,13 +1178,21 @@ class Sqp(_NumpyStateMethod):
                 # Phua; Nocedal & Wright eq. 6.20): the start's |g| / radius is a guess of the step, not of curvature.
                 st["h"], st["scaled"] = np.eye(len(d)) * (float(y @ y) / float(d @ y)), np.asarray(True)
             st["h"] = damped_bfgs(st["h"], d, y)
-            ft = sqp_loss(u, self.weight, self.spec)  # the model's constant: the loss from its own parts
+            ft = sqp_loss(u, self.weight, self.spec, self.obj.n)  # the model's constant: the loss from its own parts
             st["z"], st["u"], st["jac"], st["f"] = zt, u, jac, np.asarray(ft)
             if ft < float(st["best_f"]):
                 st["best_z"], st["best_f"] = zt.copy(), np.asarray(ft)
         if r < self.MIN_RADIUS:
             st["done"] = np.asarray(True)
-        return st, 1, jacobians
+        return st, forward, jacobians
+
+    def _cost_limits(self, z: np.ndarray) -> tuple[float, np.ndarray | None]:
+        """The training loss at z, forward only, and each scenario's limit c_i when the objective gives
+        them from the same call (Objective.value_limits), else None."""
+        if self.obj.value_limits is None:
+            return self._cost(z), None
+        f, c = self.obj.value_limits(self.box.host_theta(z), self.obj.data)
+        return float(f), np.asarray(c, np.float64)
 
     def dump(self, state: Any) -> Any:
         blob = {k: np.array(v, copy=True) for k, v in state.items() if k != "cma"}

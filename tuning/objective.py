@@ -14,6 +14,7 @@ or CVaR_alpha: the mean of the worst ceil((1 - alpha) B) scenario losses.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -147,37 +148,73 @@ def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Arra
     return parts
 
 
-def make_batch_parts_jacobian(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, Array]]:
-    """jac(theta, params, scenarios, limits) -> (u (1 + B,), J (1 + B, d)): u = [smooth, c_1 .. c_B] of
-    make_batch_parts and J = du / dx, x = ravel_pytree(theta) (the flat log-gains, jax.flatten_util's
-    order). Scenario i's c_i depends on its own rollout only, so J is built per scenario: the
-    Jacobian of (smooth_i, c_i) by reverse mode (one backward pass per output, 2 per scenario) or by
-    forward mode (one tangent per tuned scalar), by spec.mode (pick_mode: "auto" takes reverse above
-    FORWARD_MAX_SCALARS), then J's first row is the mean over scenarios of the smooth rows."""
+def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0) -> Callable[..., tuple[Array, Array]]:
+    """jac(theta, params, scenarios, limits) -> (u (1 + B + B peaks,), J (1 + B + B peaks, d)): u = [smooth,
+    c_1 .. c_B] of make_batch_parts, then (peaks > 0) each scenario's `peaks` other candidate peaks, and
+    J = du / dx, x = ravel_pytree(theta) (the flat log-gains, jax.flatten_util's order). Scenario i's rows
+    depend on its own rollout only, so J is built per scenario: by reverse mode (one backward pass per
+    row: 2 + peaks a scenario) or by forward mode (one tangent per tuned scalar), by spec.mode (pick_mode:
+    "auto" takes reverse above FORWARD_MAX_SCALARS); J's first row is the mean of the smooth rows.
+
+    The candidates (effort = "peak" only): c_i is the largest step-start sample of |u_j| / limit_i - 1
+    over the steps t_k and joints j. Where two local maxima of that sample in time are near each other
+    in height (the initial transient's peaks at t = 0 and at ~1 ms, the tuned gains' optimum balances
+    them), c_i is the maximum of smooth functions with a kink where they cross, and its linearisation
+    alone holds over ~1e-3 of the box (docs/tuning.md, "Peaks as candidates"). Rows 1 + B + i peaks + j
+    are the j-th highest of scenario i's other local maxima (the global one, c_i itself, excluded), each
+    |u_j(t_k)| / limit_i - 1 at its own sample: the sqp model bounds each of them, so its prediction of
+    c_i is the largest of several linearisations. A scenario with fewer local maxima repeats its lowest
+    one; a diverged scenario's candidates are DIVERGED_LIMIT with zero rows, as its c_i."""
     from jax.flatten_util import ravel_pytree
 
+    if peaks and spec.effort != "peak":
+        raise ValueError(f"tune.sqp.peaks: candidate peaks need tune.effort = \"peak\", got {spec.effort!r}")
     parts = make_batch_parts(static, spec)
+    recorded = dataclasses.replace(static, save_every=1)  # every step start: the samples the peak is taken over
+
+    def candidates(v: Array) -> Array:
+        """Indices into the flat (N x n) samples v of the `peaks` highest local maxima in time below the highest."""
+        s = v.reshape(-1, static.n_links)
+        low = jnp.full((1, static.n_links), -jnp.inf, s.dtype)
+        is_max = (s >= jnp.concatenate([low, s[:-1]])) & (s >= jnp.concatenate([s[1:], low]))
+        _, idx = jax.lax.top_k(jnp.where(is_max, s, -jnp.inf).ravel(), peaks + 1)
+        keep = jnp.minimum(jnp.arange(1, peaks + 1), jnp.maximum(jnp.sum(is_max) - 1, 1))  # fewer maxima: repeat the lowest
+        return idx[keep]
 
     def jac(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, Array]:
         flat, unravel = ravel_pytree(theta)
 
         def u_one(x: Array, scenario: Mapping[str, Array], limit: Array) -> Array:
-            one = {k: v[None] for k, v in scenario.items()}
-            smooth, c = parts(unravel(x), params, one, limit[None])
-            return jnp.concatenate([smooth[None], c])  # (2,): this scenario's smooth part and limit
+            """[smooth, c] of this scenario; with peaks, then every sample |u_j(t_k)| / limit - 1 (N n)."""
+            if not peaks:
+                smooth, c = parts(unravel(x), params, {k: v[None] for k, v in scenario.items()}, limit[None])
+                return jnp.concatenate([smooth[None], c])
+            th = unravel(x)
+            res = rollout_for(th, spec)(replace(with_gains(params, th, static.controller), scenario), recorded)
+            m = res.metrics
+            smooth = jnp.where(m.diverged, spec.divergence_loss, m.mse_task + spec.weight_current * m.mse_current)
+            c = jnp.where(m.diverged, DIVERGED_LIMIT, effort_of(m, spec) / limit - 1.0)
+            samples = jnp.where(m.diverged, DIVERGED_LIMIT, jnp.abs(res.trajectory.voltage) / limit - 1.0)
+            return jnp.concatenate([smooth[None], c[None], samples.ravel()])
 
         def value_and_jacobian(scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:
             if pick_mode(spec.mode, theta) == "reverse":
                 u, pullback = jax.vjp(lambda x: u_one(x, scenario, limit), flat)
-                return u, jax.vmap(lambda ct: pullback(ct)[0])(jnp.eye(2, dtype=u.dtype))
+                rows = jnp.arange(2) if not peaks else jnp.concatenate([jnp.arange(2), 2 + candidates(u[2:])])
+                return u[rows], jax.vmap(lambda r: pullback(jax.nn.one_hot(r, u.shape[0], dtype=u.dtype))[0])(rows)
             jacobian, u = jax.jacfwd(lambda x: (u_one(x, scenario, limit),) * 2, has_aux=True)(flat)
-            return u, jacobian
+            if not peaks:
+                return u, jacobian
+            rows = jnp.concatenate([jnp.arange(2), 2 + candidates(u[2:])])
+            return u[rows], jacobian[rows]
 
-        u, jacobian = jax.vmap(value_and_jacobian)(scenarios, limits)  # (B, 2), (B, 2, d)
-        return (jnp.concatenate([jnp.mean(u[:, 0])[None], u[:, 1]]),
-                jnp.concatenate([jnp.mean(jacobian[:, 0], axis=0)[None], jacobian[:, 1]]))
+        u, jacobian = jax.vmap(value_and_jacobian)(scenarios, limits)  # (B, 2 + peaks), (B, 2 + peaks, d)
+        return (jnp.concatenate([jnp.mean(u[:, 0])[None], u[:, 1], u[:, 2:].ravel()]),
+                jnp.concatenate([jnp.mean(jacobian[:, 0], axis=0)[None], jacobian[:, 1],
+                                 jacobian[:, 2:].reshape(-1, flat.shape[0])]))
 
     return jac
+
 
 def make_batch_residuals(static: Static, spec: TuneSpec) -> Callable[..., Array]:
     """residuals(theta, params, scenarios, limits) -> r (B * (M + 1),): the batch loss as a sum of

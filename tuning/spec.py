@@ -42,6 +42,9 @@
     [tune.sqp]                     # trust-region SQP: BFGS on the tracking loss, each voltage limit linearised
     explore = 8                    # >= 0: CMA-ES generations ([tune.cmaes]) first; SQP starts from their best
     radius = 0.1                   # in (0, 1]: the initial trust-region radius, a fraction of the box
+    peaks = 0                      # 0-16: other local maxima of each scenario's voltage linearised beside its peak
+    exact_model = false            # also solve the model exactly (bounded least squares), keep the lower step
+    correct = false                # retry a rejected trial once with the limits' observed curvature (second-order correction)
     [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
     memory_size = 10               # >= 1: curvature pairs kept
     max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
@@ -125,6 +128,12 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
     "sqp": {
         "explore": Field("int", 8, "min:0", doc="CMA-ES generations ([tune.cmaes]) before SQP starts from their best point"),
         "radius": Field("float", 0.1, "frac", doc="the initial trust-region radius (infinity norm), a fraction of the box"),
+        "peaks": Field("int", 0, "min:0", doc="candidate peaks: each scenario's highest other local maxima in time of "
+                       "|u_j| (step-start samples) linearised beside its peak, the model's limit their largest (at most 16)"),
+        "exact_model": Field("bool", False, doc="also solve the model exactly (active-set sweeps of bounded least squares; "
+                             "tune.hinge = \"relu\") and take the lower of that and the descent solve"),
+        "correct": Field("bool", False, doc="a rejected trial is retried once with the model's limits raised by what "
+                         "their linearisation under-predicted there (a second-order correction: one more forward call)"),
     },
     "cmaes": {"population": Field("int", 0, "min:2"), "sigma0": Field("float", 0.2, "frac")},
     "random": {"population": Field("int", 0, "min:1")},
@@ -296,6 +305,11 @@ def parse_tune(cfg: Config) -> TuneSpec:
         explore = method_options("sqp", t["sqp"])["explore"]
         if explore >= t["iterations"]:
             raise ConfigError(f"tune.sqp.explore: {explore} CMA-ES generations leave no SQP iteration within tune.iterations = {t['iterations']}")
+    peaks = method_options("sqp", t.get("sqp", {}))["peaks"]
+    if peaks > 16:
+        raise ConfigError(f"tune.sqp.peaks: at most 16 candidate peaks a scenario, got {peaks}")
+    if peaks and t["effort"] != "peak":
+        raise ConfigError(f"tune.sqp.peaks: candidate peaks model the peak voltage; tune.effort is {t['effort']!r} (set peaks = 0)")
     if t["seed"] == t["validation_seed"]:
         raise ConfigError("tune.validation_seed: must differ from tune.seed, so validation scenarios are held out")
     from fatjax.runs.batch import check_keys

@@ -20,6 +20,7 @@ from fatjax.sim.rollout import Params, Static
 from fatjax.studies.sweep import sample
 from tuning.methods import Method, Objective, StepInfo, make_method
 from tuning.objective import (
+    DIVERGED_LIMIT,
     Theta,
     aggregate,
     effort_of,
@@ -136,7 +137,7 @@ def objective_of(pb: Problem) -> Objective:
     parts = parts_jacobian = None
     if pb.spec.objective == "mean":
         batch_parts = make_batch_parts(pb.static, pb.spec)
-        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec)
+        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec, int(pb.spec.opts("sqp")["peaks"]))
 
         def parts(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
             return batch_parts(theta, *data)
@@ -144,9 +145,14 @@ def objective_of(pb: Problem) -> Objective:
         def parts_jacobian(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
             return batch_parts_jacobian(theta, *data)
 
+    def value_limits(theta: Theta, data: Any) -> tuple[Any, Any]:
+        loss_value, (_, m) = evaluate(theta, *data)
+        c = np.where(np.asarray(m.diverged), DIVERGED_LIMIT, np.asarray(effort_of(m, pb.spec)) / np.asarray(data[2]) - 1.0)
+        return loss_value, c
+
     return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset,
                      key=loss_key(pb.static, pb.spec), value=value, residuals=residuals, parts=parts,
-                     parts_jacobian=parts_jacobian)
+                     parts_jacobian=parts_jacobian, value_limits=value_limits)
 
 
 def problem_method(pb: Problem, name: str | None = None) -> Method:
