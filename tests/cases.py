@@ -20,13 +20,14 @@ TUNE_SHORT = {
     "tune.validate_every": 2,
     "tune.checkpoint_every": 2,
     "tune.learning_rate": 0.2,
-    "tune.sqp": {"explore": 2},  # two CMA-ES generations, then SQP: 4 iterations see both phases
+    "tune.sqp.explore": 2,  # two CMA-ES generations, then SQP: 4 iterations see both phases (the shipped peaks, exact_model kept)
 }
 
 
 def short_tune(**over):
     """configs/tune_proposed.toml cut to TUNE_SHORT, with dotted-key overrides."""
-    return load_config("configs/tune_proposed.toml", {**TUNE_SHORT, **over})
+    base = {k: v for k, v in TUNE_SHORT.items() if not any(k.startswith(f"{o}.") for o in over)}  # a table in `over` replaces its keys
+    return load_config("configs/tune_proposed.toml", {**base, **over})
 
 
 def passive_arm():

@@ -173,7 +173,8 @@ BAD_CONFIG = [
     ({"tune.sqp": {"radius": 1.5}}, "tune.sqp.radius: must lie in (0, 1]"),
     ({"tune.sqp": {"peaks": -1}}, "tune.sqp.peaks: must be at least 0, got -1"),
     ({"tune.sqp": {"peaks": 17}}, "tune.sqp.peaks: at most 16 candidate peaks a scenario, got 17"),
-    ({"tune.sqp": {"peaks": 2}, "tune.effort": "rms"}, "tune.sqp.peaks: candidate peaks model the peak voltage; tune.effort is 'rms' (set peaks = 0)"),
+    ({"tune.method": "sqp", "tune.sqp.peaks": 2, "tune.effort": "rms"}, "tune.sqp.peaks: candidate peaks model the peak voltage; tune.effort is 'rms' (set peaks = 0)"),
+    ({"tune.method": "sqp", "tune.sqp.exact_model": True, "tune.hinge": "softplus"}, 'tune.sqp.exact_model: the exact solve needs tune.hinge = "relu", got \'softplus\' (set exact_model = false)'),
     ({"tune.sqp": {"trust": 0.1}}, "tune.sqp.trust: unknown key (known: explore, radius, peaks, exact_model, correct)"),
     ({"tune.method": "sqp", "tune.objective": "cvar"}, "tune.objective: 'cvar' does not split per scenario; method \"sqp\" needs \"mean\""),
     ({"tune.method": "sqp", "tune.iterations": 8}, "tune.sqp.explore: 8 CMA-ES generations leave no SQP iteration within tune.iterations = 8"),
@@ -716,6 +717,19 @@ def test_sqp_model_is_the_loss_at_zero_and_its_gradient_matches_central_differen
     step = 1e-6
     fd = [(sqp_model(x + step * e, u, jac, h, w, spec)[0] - sqp_model(x - step * e, u, jac, h, w, spec)[0]) / (2 * step) for e in np.eye(d)]
     np.testing.assert_allclose(g, fd, rtol=1e-7, atol=1e-9)
+
+
+def test_sqp_model_options_are_checked_only_where_sqp_runs(tmp_path, capsys):
+    """The shipped tune_proposed sets tune.sqp.peaks = 3: another method with effort = "rms" is accepted,
+    while a race with sqp refuses it in one line, exit 2, before anything compiles."""
+    from tuning.cli import main as tune_main
+
+    assert parse_tune(load_config("configs/tune_proposed.toml", {"tune.effort": "rms"})).opts("sqp")["peaks"] == 3
+    argv = ["race", "configs/tune_proposed.toml", "--set", 'tune.effort="rms"', "--methods", "lbfgsb,sqp", "--out", str(tmp_path / "r")]
+    assert tune_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tune.sqp.peaks: candidate peaks model the peak voltage" in err[0]
+    assert not (tmp_path / "r").exists()
 
 
 def test_sqp_model_with_candidate_peaks_takes_each_scenarios_largest_linearisation(spec):

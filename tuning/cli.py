@@ -150,6 +150,10 @@ def run_race_cmd(args: argparse.Namespace) -> int:
         if args.methods != ",".join(METHODS):
             raise UsageError(f"--methods: {mean_only[0]} needs tune.objective = \"mean\" (a per-scenario sum); {args.config} has {race_spec.objective!r}")
         methods = [m for m in methods if m not in mean_only]  # the default list: race the others
+    if "sqp" in methods:
+        from tuning.spec import check_sqp_model
+
+        check_sqp_model(race_spec.opts("sqp"), race_spec.effort, race_spec.hinge)
     check_validation_set(race_spec)
     check_tune_budget(cfg, race_spec, tuple(methods))
     _need_cma(methods, race_spec)

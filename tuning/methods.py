@@ -872,9 +872,11 @@ class GaussNewton(_NumpyStateMethod):
 
 
 def limit_jacobian(obj: Objective, box: Box, mode: str = "auto", peaks: int = 0) -> Callable[..., tuple[np.ndarray, np.ndarray]]:
-    """(z (d,) in [0, 1], data) -> (u, J): u = [smooth, c_1 .. c_B] (the objective's parts; [loss] when it
-    has none) and J = du/dz (1 + B, d): the objective's parts_jacobian (per scenario, by tune.mode) times
-    the box's widths, or else forward mode through parts (one tangent per tuned scalar, one pass)."""
+    """(z (d,) in [0, 1], data) -> (u, J): u = [smooth, c_1 .. c_B, candidate peaks...] (the objective's
+    parts; [loss] when it has none) and J = du/dz (1 + B (1 + peaks), d): the objective's parts_jacobian
+    (per scenario, by tune.mode; its candidate rows as tuning.train.objective_of built it, `peaks` their
+    number, in the cache key) times the box's widths, or else forward mode through parts (one tangent per
+    tuned scalar, one pass; no candidates)."""
     if obj.parts_jacobian is not None:
         # mode and peaks: the parts_jacobian's own (tune.mode, tune.sqp.peaks, which the objective's key does not hold)
         pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac", mode, peaks), lambda: jax.jit(obj.parts_jacobian))
@@ -958,7 +960,10 @@ def sqp_penalty_qp(u: np.ndarray, jac: np.ndarray, h: np.ndarray, weight: float,
 
     b = len(u) - 1 if limits is None else limits
     n, m = len(lo), len(u) - 1
-    lower = cholesky(h, lower=True)
+    try:
+        lower = cholesky(h, lower=True)
+    except np.linalg.LinAlgError:  # H lost positive definiteness to rounding: no exact step (the descent solve's stands)
+        return np.zeros_like(lo)
     s = math.sqrt(2.0 * weight / b)
     a = np.block([[lower.T, np.zeros((n, m))], [s * jac[1:], np.eye(m)]])
     r = np.concatenate([-solve_triangular(lower, jac[0], lower=True), -s * u[1:]])
@@ -1019,7 +1024,9 @@ class Sqp(_NumpyStateMethod):
         self.explore, self.radius0 = int(o["explore"]), float(o["radius"])
         self.weight = float(spec.weight_effort)
         self.cma = Cmaes(spec, objective, seed, box) if self.explore else None
-        self.peaks, self.exact, self.correct = int(o["peaks"]), bool(o["exact_model"]), bool(o["correct"])
+        # The objective's parts_jacobian carries the candidates only for effort = "peak" (tuning.train.objective_of).
+        self.peaks = int(o["peaks"]) if spec.effort == "peak" else 0
+        self.exact, self.correct = bool(o["exact_model"]), bool(o["correct"])
         self._jac = limit_jacobian(objective, box, spec.mode, self.peaks)
         self._losses = _batched_losses(self, box) if objective.value is None else None
 
@@ -1034,14 +1041,18 @@ class Sqp(_NumpyStateMethod):
         }
 
     # A Jacobian of the two parts of each scenario counts as two scenario-gradients (reverse mode: two
-    # backward passes; docs/probes/sqp_jacobian.py measured it at 2.3x a value-and-gradient), and each
-    # candidate peak's row as one more (its own backward pass), so the race's rollout-equivalents charge
-    # it at 2 + peaks times the measured gradient cost.
+    # cotangents pulled back; docs/probes/sqp_jacobian.py measured it at 2.3x a value-and-gradient), and in
+    # reverse mode each candidate peak's row as one more (one more cotangent; not measured apart: the
+    # charge is the count of cotangents), so the race's rollout-equivalents charge it at 2 (+ peaks)
+    # times the measured gradient cost. Forward mode's tangents do not grow with the rows.
     JACOBIAN_GRADIENTS = 2
 
     @property
     def jacobian_gradients(self) -> int:
-        return self.JACOBIAN_GRADIENTS + self.peaks
+        from tuning.objective import pick_mode
+
+        reverse = pick_mode(self.spec.mode, {"x": np.zeros(self.box.dim)}) == "reverse"
+        return self.JACOBIAN_GRADIENTS + (self.peaks if reverse else 0)
 
     def _info(self, st: dict[str, Any], forward: int, jacobians: int) -> StepInfo:
         """StepInfo after `forward` forward evaluations and `jacobians` Jacobians of the training set;
@@ -1125,8 +1136,9 @@ class Sqp(_NumpyStateMethod):
 
     def _trial(self, st: dict[str, Any]) -> tuple[dict[str, Any], int, int]:
         """One trial: the model's step, its loss forward only, and the Jacobian there only if the loss
-        accepts it (a rejected trial costs a forward rollout, not a Jacobian). Returns (state, forward
-        evaluations, Jacobians): (0, 0) when the model had no descent (the region shrank, nothing ran)."""
+        accepts it (a rejected trial costs a forward rollout, not a Jacobian; two with `correct` when the
+        corrected step is tried). Returns (state, forward evaluations, Jacobians): (0, 0) when the model had
+        no descent (the region shrank, nothing ran)."""
         z, r, f = st["z"], float(st["radius"]), float(st["f"])
         d = self.model_step(st)
         pred = f - sqp_model(d, st["u"], st["jac"], st["h"], self.weight, self.spec, self.obj.n)[0]
@@ -1147,12 +1159,17 @@ class Sqp(_NumpyStateMethod):
             # with each c_i raised by what it under-predicted there, and that step tried once, judged
             # against the first step's predicted decrease.
             b = self.obj.n
-            short = np.maximum(ct - (st["u"][1:1 + b] + st["jac"][1:1 + b] @ d), 0.0)
+            u, jac = st["u"], st["jac"]
+            rows = np.concatenate([np.arange(1, 1 + b)[:, None], (1 + b + np.arange(len(u) - 1 - b)).reshape(b, -1)], axis=1)
+            predicted = (u[rows] + jac[rows] @ d).max(axis=1)  # the model's c_i at the trial: its largest row
+            short = np.maximum(ct - predicted, 0.0)
+            if self.spec.hinge == "relu":
+                short = np.where(ct > 0.0, short, 0.0)  # below the limit relu is flat: nothing to correct
             if float(np.max(short)) > 0.0:
-                u2 = st["u"].copy()
+                u2 = u.copy()
                 u2[1:1 + b] += short
                 d2 = self.model_step(st, u2)
-                if float(np.max(np.abs(d2))) > 1e-14:
+                if float(np.max(np.abs(d2 - d))) > 1e-14 and float(np.max(np.abs(d2))) > 1e-14:
                     f2, _ = self._cost_limits(z + d2)
                     forward += 1
                     rho2 = (f - f2) / pred if math.isfinite(f2) else -1.0

@@ -164,7 +164,7 @@ def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0) ->
     are the j-th highest of scenario i's other local maxima (the global one, c_i itself, excluded), each
     |u_j(t_k)| / limit_i - 1 at its own sample: the sqp model bounds each of them, so its prediction of
     c_i is the largest of several linearisations. A scenario with fewer local maxima repeats its lowest
-    one; a diverged scenario's candidates are DIVERGED_LIMIT with zero rows, as its c_i."""
+    one (with the peak its only one, as on a 1-link arm, some other sample: still below c_i); a diverged scenario's candidates are DIVERGED_LIMIT with zero rows, as its c_i."""
     from jax.flatten_util import ravel_pytree
 
     if peaks and spec.effort != "peak":

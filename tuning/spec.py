@@ -130,8 +130,8 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
         "radius": Field("float", 0.1, "frac", doc="the initial trust-region radius (infinity norm), a fraction of the box"),
         "peaks": Field("int", 0, "min:0", doc="candidate peaks: each scenario's highest other local maxima in time of "
                        "|u_j| (step-start samples) linearised beside its peak, the model's limit their largest (at most 16)"),
-        "exact_model": Field("bool", False, doc="also solve the model exactly (active-set sweeps of bounded least squares; "
-                             "tune.hinge = \"relu\") and take the lower of that and the descent solve"),
+        "exact_model": Field("bool", False, doc="also solve the model exactly (one bounded least-squares problem, "
+                             "scipy's BVLS; tune.hinge = \"relu\") and take the lower of that and the descent solve"),
         "correct": Field("bool", False, doc="a rejected trial is retried once with the model's limits raised by what "
                          "their linearisation under-predicted there (a second-order correction: one more forward call)"),
     },
@@ -238,6 +238,15 @@ def check_seed(value: Any, where: str) -> int:
     return value
 
 
+def check_sqp_model(opts: Mapping[str, Any], effort: str, hinge: str) -> None:
+    """The sqp model's options against the loss they model (checked where sqp will run: tune.method, or a
+    race's --methods): candidate peaks need the peak voltage as effort, the exact solve the relu hinge."""
+    if opts["peaks"] and effort != "peak":
+        raise ConfigError(f"tune.sqp.peaks: candidate peaks model the peak voltage; tune.effort is {effort!r} (set peaks = 0)")
+    if opts["exact_model"] and hinge != "relu":
+        raise ConfigError(f"tune.sqp.exact_model: the exact solve needs tune.hinge = \"relu\", got {hinge!r} (set exact_model = false)")
+
+
 def method_options(method: str, table: Any) -> dict[str, Any]:
     """The validated [tune.<method>] table with defaults filled in."""
     where = f"tune.{method}"
@@ -308,8 +317,8 @@ def parse_tune(cfg: Config) -> TuneSpec:
     peaks = method_options("sqp", t.get("sqp", {}))["peaks"]
     if peaks > 16:
         raise ConfigError(f"tune.sqp.peaks: at most 16 candidate peaks a scenario, got {peaks}")
-    if peaks and t["effort"] != "peak":
-        raise ConfigError(f"tune.sqp.peaks: candidate peaks model the peak voltage; tune.effort is {t['effort']!r} (set peaks = 0)")
+    if t["method"] == "sqp":
+        check_sqp_model(method_options("sqp", t.get("sqp", {})), t["effort"], t["hinge"])
     if t["seed"] == t["validation_seed"]:
         raise ConfigError("tune.validation_seed: must differ from tune.seed, so validation scenarios are held out")
     from fatjax.runs.batch import check_keys

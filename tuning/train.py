@@ -137,7 +137,9 @@ def objective_of(pb: Problem) -> Objective:
     parts = parts_jacobian = None
     if pb.spec.objective == "mean":
         batch_parts = make_batch_parts(pb.static, pb.spec)
-        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec, int(pb.spec.opts("sqp")["peaks"]))
+        # Candidate peaks model the peak voltage; with another effort sqp is refused before this (check_sqp_model).
+        peaks = int(pb.spec.opts("sqp")["peaks"]) if pb.spec.effort == "peak" else 0
+        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec, peaks)
 
         def parts(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
             return batch_parts(theta, *data)

@@ -43,8 +43,9 @@ for k in range(int(sys.argv[2])):
         break
 
 z, u, jac = st["z"], st["u"], st["jac"]
-hv, slope = _hinge_np(u[1:], m.spec)
-lam = 2.0 * m.weight / (len(u) - 1) * hv * slope
+b = obj.n  # rows 1 .. b are the limits c_i; any after them are candidate peaks (tune.sqp.peaks)
+hv, slope = _hinge_np(u[1:1 + b], m.spec)
+lam = 2.0 * m.weight / b * hv * slope
 eps, d = 1e-4, len(z)
 H = np.zeros((d, d))
 for i in range(d):
@@ -52,7 +53,7 @@ for i in range(d):
     zi = z.copy()
     zi[i] += step
     ji = m._jac(zi, obj.data)[1]
-    H[:, i] = ((ji[0] + lam @ ji[1:]) - (jac[0] + lam @ jac[1:])) / step
+    H[:, i] = ((ji[0] + lam @ ji[1:1 + b]) - (jac[0] + lam @ jac[1:1 + b])) / step
 w, V = np.linalg.eigh(0.5 * (H + H.T))
 print("BFGS matrix eigenvalues       ", np.array2string(np.linalg.eigvalsh(st["h"]), precision=2))
 print("Lagrangian Hessian eigenvalues", np.array2string(w, precision=2))
@@ -63,5 +64,5 @@ for r in (1e-3, 1e-2, 3e-2, 1e-1):
     step = m.model_step(s2)
     ut = m._jac(z + step, obj.data)[0]
     print(f"model step with that Hessian, radius {r:g}: |d| {np.max(np.abs(step)):.2e}  loss {m._cost(z + step):.10e} "
-          f"(model {sqp_model(step, u, jac, Hp, m.weight, m.spec)[0]:.10e}, at the point {f0:.10e}); "
-          f"max c there {np.max(ut[1:]):+.2e}, linearised {np.max(u[1:] + jac[1:] @ step):+.2e}; smooth part {ut[0] - u[0]:+.3e}")
+          f"(model {sqp_model(step, u, jac, Hp, m.weight, m.spec, b)[0]:.10e}, at the point {f0:.10e}); "
+          f"max c there {np.max(ut[1:1 + b]):+.2e}, linearised {np.max(u[1:1 + b] + jac[1:1 + b] @ step):+.2e}; smooth part {ut[0] - u[0]:+.3e}")
