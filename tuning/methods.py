@@ -918,6 +918,13 @@ def _hinge_np(x: np.ndarray, spec: TuneSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.logaddexp(0.0, s * x) / s, 0.5 * (1.0 + np.tanh(0.5 * s * x))
 
 
+def _limit_rows(n_u: int, limits: int | None) -> tuple[int, np.ndarray]:
+    """(B, rows (B, 1 + K)) of u's layout [smooth, c_1 .. c_B, K candidates of scenario 1, ...]: B = limits
+    (None: every row after the first is a c_i), row i the indices of scenario i's c_i and its candidates."""
+    b = n_u - 1 if limits is None else limits
+    return b, np.concatenate([np.arange(1, 1 + b)[:, None], (1 + b + np.arange(n_u - 1 - b)).reshape(b, -1)], axis=1)
+
+
 def sqp_model(d: np.ndarray, u: np.ndarray, jac: np.ndarray, h: np.ndarray, weight: float, spec: TuneSpec,
               limits: int | None = None) -> tuple[float, np.ndarray]:
     """The sqp model of the loss at z + d and its gradient in d: u[0] + J[0] d + d H d / 2 (the smooth part,
@@ -929,9 +936,8 @@ def sqp_model(d: np.ndarray, u: np.ndarray, jac: np.ndarray, h: np.ndarray, weig
     m = float(u[0] + jac[0] @ d + 0.5 * d @ h @ d)
     grad = jac[0] + h @ d
     if len(u) > 1:
-        b = len(u) - 1 if limits is None else limits
+        b, rows = _limit_rows(len(u), limits)
         lin = u[1:] + jac[1:] @ d
-        rows = np.concatenate([np.arange(1, 1 + b)[:, None], (1 + b + np.arange(len(u) - 1 - b)).reshape(b, -1)], axis=1)
         pick = np.argmax(lin[rows - 1], axis=1)  # each scenario's largest linearised row
         top = rows[np.arange(b), pick]
         hv, slope = _hinge_np(lin[top - 1], spec)
@@ -958,7 +964,7 @@ def sqp_penalty_qp(u: np.ndarray, jac: np.ndarray, h: np.ndarray, weight: float,
     from scipy.linalg import cholesky, solve_triangular
     from scipy.optimize import lsq_linear
 
-    b = len(u) - 1 if limits is None else limits
+    b, _ = _limit_rows(len(u), limits)
     n, m = len(lo), len(u) - 1
     try:
         lower = cholesky(h, lower=True)
@@ -976,7 +982,7 @@ def sqp_loss(u: np.ndarray, weight: float, spec: TuneSpec, limits: int | None = 
     the first is a c_i): what the model equals at d = 0."""
     if len(u) == 1:
         return float(u[0])
-    n = len(u) - 1 if limits is None else limits
+    n, _ = _limit_rows(len(u), limits)
     hv, _ = _hinge_np(u[1:1 + n], spec)
     return float(u[0] + weight / n * (hv @ hv))
 
@@ -1024,9 +1030,12 @@ class Sqp(_NumpyStateMethod):
         self.explore, self.radius0 = int(o["explore"]), float(o["radius"])
         self.weight = float(spec.weight_effort)
         self.cma = Cmaes(spec, objective, seed, box) if self.explore else None
-        # The objective's parts_jacobian carries the candidates only for effort = "peak" (tuning.train.objective_of).
-        self.peaks = int(o["peaks"]) if spec.effort == "peak" else 0
+        self.peaks = spec.sqp_peaks()  # the candidate rows tuning.train.objective_of gave the parts_jacobian
         self.exact, self.correct = bool(o["exact_model"]), bool(o["correct"])
+        from tuning.objective import pick_mode
+
+        reverse = pick_mode(spec.mode, {"x": np.zeros(box.dim)}) == "reverse"
+        self.jacobian_gradients = self.JACOBIAN_GRADIENTS + (self.peaks if reverse else 0)
         self._jac = limit_jacobian(objective, box, spec.mode, self.peaks)
         self._losses = _batched_losses(self, box) if objective.value is None else None
 
@@ -1045,14 +1054,7 @@ class Sqp(_NumpyStateMethod):
     # reverse mode each candidate peak's row as one more (one more cotangent; not measured apart: the
     # charge is the count of cotangents), so the race's rollout-equivalents charge it at 2 (+ peaks)
     # times the measured gradient cost. Forward mode's tangents do not grow with the rows.
-    JACOBIAN_GRADIENTS = 2
-
-    @property
-    def jacobian_gradients(self) -> int:
-        from tuning.objective import pick_mode
-
-        reverse = pick_mode(self.spec.mode, {"x": np.zeros(self.box.dim)}) == "reverse"
-        return self.JACOBIAN_GRADIENTS + (self.peaks if reverse else 0)
+    JACOBIAN_GRADIENTS = 2  # self.jacobian_gradients: this, + peaks in reverse mode
 
     def _info(self, st: dict[str, Any], forward: int, jacobians: int) -> StepInfo:
         """StepInfo after `forward` forward evaluations and `jacobians` Jacobians of the training set;
@@ -1158,9 +1160,8 @@ class Sqp(_NumpyStateMethod):
             # linearisation misses, measured at the trial by its own forward call; the model solved again
             # with each c_i raised by what it under-predicted there, and that step tried once, judged
             # against the first step's predicted decrease.
-            b = self.obj.n
             u, jac = st["u"], st["jac"]
-            rows = np.concatenate([np.arange(1, 1 + b)[:, None], (1 + b + np.arange(len(u) - 1 - b)).reshape(b, -1)], axis=1)
+            b, rows = _limit_rows(len(u), self.obj.n)
             predicted = (u[rows] + jac[rows] @ d).max(axis=1)  # the model's c_i at the trial: its largest row
             short = np.maximum(ct - predicted, 0.0)
             if self.spec.hinge == "relu":

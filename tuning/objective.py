@@ -107,9 +107,8 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Any]:
         m = scenario_metrics(theta, params, scenario, static, spec)
-        penalty = jnp.square(hinge(effort_of(m, spec) / limit - 1.0, spec))
-        loss = m.mse_task + spec.weight_current * m.mse_current + spec.weight_effort * penalty
-        return jnp.where(m.diverged, spec.divergence_loss, loss), m
+        smooth, c = parts_of(m, limit, spec)
+        return jnp.where(m.diverged, spec.divergence_loss, smooth + spec.weight_effort * jnp.square(hinge(c, spec))), m
 
     def batch_loss(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, tuple[Array, Any]]:
         losses, m = jax.vmap(per_scenario, in_axes=(None, None, 0, 0))(theta, params, scenarios, limits)
@@ -120,6 +119,15 @@ def make_batch_loss(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array
 
 
 DIVERGED_LIMIT = -1e6  # c of a diverged scenario in make_batch_parts: relu 0, softplus(-1e6 s) / s = 0 in float64
+
+
+def parts_of(m: Any, limit: Array, spec: TuneSpec) -> tuple[Array, Array]:
+    """(smooth, c) of one scenario's Metrics m (or of a batch's, limit (B,)): smooth = mse_task +
+    weight_current x mse_current, c = effort / limit - 1; a diverged scenario's: divergence_loss and
+    DIVERGED_LIMIT, a limit far inside (hinge 0 under relu and, to rounding, under softplus)."""
+    smooth = m.mse_task + spec.weight_current * m.mse_current
+    c = effort_of(m, spec) / limit - 1.0
+    return jnp.where(m.diverged, spec.divergence_loss, smooth), jnp.where(m.diverged, DIVERGED_LIMIT, c)
 
 
 def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Array, Array]]:
@@ -135,11 +143,7 @@ def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Arra
         raise ValueError(f"tune.objective: {spec.objective!r} does not split per scenario (sqp needs \"mean\")")
 
     def per_scenario(theta: Theta, params: Params, scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:
-        m = scenario_metrics(theta, params, scenario, static, spec)
-        smooth = m.mse_task + spec.weight_current * m.mse_current
-        c = effort_of(m, spec) / limit - 1.0
-        # A diverged scenario's limit: far inside (hinge 0 under relu and, to rounding, under softplus).
-        return jnp.where(m.diverged, spec.divergence_loss, smooth), jnp.where(m.diverged, DIVERGED_LIMIT, c)
+        return parts_of(scenario_metrics(theta, params, scenario, static, spec), limit, spec)
 
     def parts(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, Array]:
         smooth, c = jax.vmap(per_scenario, in_axes=(None, None, 0, 0))(theta, params, scenarios, limits)
@@ -191,10 +195,8 @@ def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0) ->
                 return jnp.concatenate([smooth[None], c])
             th = unravel(x)
             res = rollout_for(th, spec)(replace(with_gains(params, th, static.controller), scenario), recorded)
-            m = res.metrics
-            smooth = jnp.where(m.diverged, spec.divergence_loss, m.mse_task + spec.weight_current * m.mse_current)
-            c = jnp.where(m.diverged, DIVERGED_LIMIT, effort_of(m, spec) / limit - 1.0)
-            samples = jnp.where(m.diverged, DIVERGED_LIMIT, jnp.abs(res.trajectory.voltage) / limit - 1.0)
+            smooth, c = parts_of(res.metrics, limit, spec)
+            samples = jnp.where(res.metrics.diverged, DIVERGED_LIMIT, jnp.abs(res.trajectory.voltage) / limit - 1.0)
             return jnp.concatenate([smooth[None], c[None], samples.ravel()])
 
         def value_and_jacobian(scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:

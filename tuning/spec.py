@@ -128,8 +128,8 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
     "sqp": {
         "explore": Field("int", 8, "min:0", doc="CMA-ES generations ([tune.cmaes]) before SQP starts from their best point"),
         "radius": Field("float", 0.1, "frac", doc="the initial trust-region radius (infinity norm), a fraction of the box"),
-        "peaks": Field("int", 0, "min:0", doc="candidate peaks: each scenario's highest other local maxima in time of "
-                       "|u_j| (step-start samples) linearised beside its peak, the model's limit their largest (at most 16)"),
+        "peaks": Field("int", 0, low=0, below=17, doc="candidate peaks: each scenario's highest other local maxima in time of "
+                       "|u_j| (step-start samples) linearised beside its peak, the model's limit their largest"),
         "exact_model": Field("bool", False, doc="also solve the model exactly (one bounded least-squares problem, "
                              "scipy's BVLS; tune.hinge = \"relu\") and take the lower of that and the descent solve"),
         "correct": Field("bool", False, doc="a rejected trial is retried once with the model's limits raised by what "
@@ -201,6 +201,11 @@ class TuneSpec:
     def opts(self, method: str | None = None) -> Mapping[str, Any]:
         """The [tune.<method>] keys, defaults filled in."""
         return self.options.get(method or self.method, {})
+
+    def sqp_peaks(self) -> int:
+        """The candidate peaks sqp's Jacobian carries: tune.sqp.peaks, 0 unless the effort is the peak voltage
+        (where sqp runs, check_sqp_model refuses the combination before this)."""
+        return int(self.opts("sqp")["peaks"]) if self.effort == "peak" else 0
 
     def budget(self) -> dict[str, Any]:
         """What two tuning jobs must share to be compared fairly."""
@@ -311,14 +316,10 @@ def parse_tune(cfg: Config) -> TuneSpec:
     if t["method"] == "sqp" and t["objective"] != "mean":
         raise ConfigError(f"tune.objective: {t['objective']!r} does not split per scenario; method \"sqp\" needs \"mean\"")
     if t["method"] == "sqp":
-        explore = method_options("sqp", t["sqp"])["explore"]
-        if explore >= t["iterations"]:
-            raise ConfigError(f"tune.sqp.explore: {explore} CMA-ES generations leave no SQP iteration within tune.iterations = {t['iterations']}")
-    peaks = method_options("sqp", t.get("sqp", {}))["peaks"]
-    if peaks > 16:
-        raise ConfigError(f"tune.sqp.peaks: at most 16 candidate peaks a scenario, got {peaks}")
-    if t["method"] == "sqp":
-        check_sqp_model(method_options("sqp", t.get("sqp", {})), t["effort"], t["hinge"])
+        sqp = method_options("sqp", t["sqp"])
+        if sqp["explore"] >= t["iterations"]:
+            raise ConfigError(f"tune.sqp.explore: {sqp['explore']} CMA-ES generations leave no SQP iteration within tune.iterations = {t['iterations']}")
+        check_sqp_model(sqp, t["effort"], t["hinge"])
     if t["seed"] == t["validation_seed"]:
         raise ConfigError("tune.validation_seed: must differ from tune.seed, so validation scenarios are held out")
     from fatjax.runs.batch import check_keys

@@ -20,7 +20,6 @@ from fatjax.sim.rollout import Params, Static
 from fatjax.studies.sweep import sample
 from tuning.methods import Method, Objective, StepInfo, make_method
 from tuning.objective import (
-    DIVERGED_LIMIT,
     Theta,
     aggregate,
     effort_of,
@@ -30,6 +29,7 @@ from tuning.objective import (
     make_batch_parts,
     make_batch_parts_jacobian,
     make_batch_residuals,
+    parts_of,
     project,
 )
 from tuning.spec import TuneSpec, parse_tune
@@ -137,9 +137,7 @@ def objective_of(pb: Problem) -> Objective:
     parts = parts_jacobian = None
     if pb.spec.objective == "mean":
         batch_parts = make_batch_parts(pb.static, pb.spec)
-        # Candidate peaks model the peak voltage; with another effort sqp is refused before this (check_sqp_model).
-        peaks = int(pb.spec.opts("sqp")["peaks"]) if pb.spec.effort == "peak" else 0
-        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec, peaks)
+        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec, pb.spec.sqp_peaks())
 
         def parts(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
             return batch_parts(theta, *data)
@@ -149,8 +147,7 @@ def objective_of(pb: Problem) -> Objective:
 
     def value_limits(theta: Theta, data: Any) -> tuple[Any, Any]:
         loss_value, (_, m) = evaluate(theta, *data)
-        c = np.where(np.asarray(m.diverged), DIVERGED_LIMIT, np.asarray(effort_of(m, pb.spec)) / np.asarray(data[2]) - 1.0)
-        return loss_value, c
+        return loss_value, parts_of(m, data[2], pb.spec)[1]
 
     return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset,
                      key=loss_key(pb.static, pb.spec), value=value, residuals=residuals, parts=parts,
