@@ -5,6 +5,7 @@ any compilation). Slow tier (@pytest.mark.slow): the real objective on a 0.05 s 
 per method, and a short race whose saved gains are re-evaluated.
 """
 
+import dataclasses
 import json
 import math
 
@@ -175,7 +176,8 @@ BAD_CONFIG = [
     ({"tune.sqp": {"peaks": 17}}, "tune.sqp.peaks: must be an integer in [0, 17), got 17"),
     ({"tune.method": "sqp", "tune.sqp.peaks": 2, "tune.effort": "rms"}, "tune.sqp.peaks: candidate peaks model the peak voltage; tune.effort is 'rms' (set peaks = 0)"),
     ({"tune.method": "sqp", "tune.sqp.exact_model": True, "tune.hinge": "softplus"}, 'tune.sqp.exact_model: the exact solve needs tune.hinge = "relu", got \'softplus\' (set exact_model = false)'),
-    ({"tune.sqp": {"trust": 0.1}}, "tune.sqp.trust: unknown key (known: explore, radius, peaks, exact_model, correct)"),
+    ({"tune.sqp": {"trust": 0.1}}, "tune.sqp.trust: unknown key (known: explore, radius, peaks, exact_model, correct, hessian)"),
+    ({"tune.sqp": {"hessian": "exact"}}, "tune.sqp.hessian: 'exact' is not one of bfgs, gauss_newton"),
     ({"tune.method": "sqp", "tune.objective": "cvar"}, "tune.objective: 'cvar' does not split per scenario; method \"sqp\" needs \"mean\""),
     ({"tune.method": "sqp", "tune.iterations": 8}, "tune.sqp.explore: 8 CMA-ES generations leave no SQP iteration within tune.iterations = 8"),
     ({"tune.gauss_newton": {"damping": 0.0}}, "tune.gauss_newton.damping: must be positive, got 0.0"),
@@ -802,6 +804,45 @@ def test_sqp_reaches_the_penalised_minimum_of_a_quadratic_with_linear_limits():
     x = box.from_theta(m.point(state)) * box.width + box.lo
     np.testing.assert_allclose(x, x_pen, rtol=0, atol=1e-6)
     assert infos[-1].done and len(infos) < 200
+
+
+def test_sqp_with_the_gauss_newton_matrix_reaches_the_penalised_minimum_in_fewer_trials():
+    """tune.sqp.hessian = "gauss_newton" on the limited quadratic whose parts_jacobian gives (u, J, A), A the
+    smooth part's Gauss-Newton matrix / 2 (here its exact Hessian / 2): the model's matrix at the start is the
+    Hessian in box coordinates (W A W, + the ridge); sqp lands on the closed-form penalised minimum, in fewer
+    iterations than with BFGS; without a Gauss-Newton matrix (no parts_jacobian) the method is refused."""
+    import jax
+    from jax.flatten_util import ravel_pytree
+
+    base = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.1}}))
+    s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.1, "hessian": "gauss_newton"}}))
+    obj, box, x_pen, th0 = limited_quadratic(s, float(s.weight_effort))
+    rng2 = np.random.default_rng(7)  # quadratic()'s A, rebuilt from its seed
+    mm = rng2.normal(size=(box.dim, box.dim))
+    hess = mm @ mm.T / box.dim + np.eye(box.dim)
+
+    def parts_jacobian(theta, data):
+        x, unravel = ravel_pytree(theta)
+
+        def u_of(v):
+            smooth, c = obj.parts(unravel(v), data)
+            return jnp.concatenate([smooth[None], c])
+
+        return u_of(x), jax.jacfwd(u_of)(x), jnp.asarray(hess) / 2.0
+
+    gn_obj = dataclasses.replace(obj, parts_jacobian=parts_jacobian)
+    m = make_method("sqp", s, gn_obj, th0)
+    state = m.step(m.init(th0), 0)[0]  # the start's Jacobian and matrix
+    want = box.width[:, None] * hess * box.width[None, :]
+    np.testing.assert_allclose(state["h"], want, rtol=1e-9, atol=1e-9 * float(np.max(np.abs(want))))
+    state, infos = _run(m, th0, 200)
+    x = box.from_theta(m.point(state)) * box.width + box.lo
+    np.testing.assert_allclose(x, x_pen, rtol=0, atol=1e-6)
+    assert infos[-1].done
+    _, bfgs_infos = _run(make_method("sqp", base, obj, th0), th0, 200)
+    assert len(infos) < len(bfgs_infos)
+    with pytest.raises(ValueError, match="Gauss-Newton"):
+        make_method("sqp", s, obj, th0)
 
 
 @pytest.mark.parametrize("opts", [{"exact_model": True}, {"exact_model": True, "correct": True}], ids=["exact", "exact-correct"])

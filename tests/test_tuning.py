@@ -69,6 +69,38 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
         np.testing.assert_allclose(u[0] + w / n * float(hinge @ hinge), float(loss), rtol=1e-12)
         assembled = jac[0] + 2.0 * w / n * (jac[1:].T @ hinge)
         np.testing.assert_allclose(assembled, rev_flat, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(rev_flat))), err_msg=sp.mode)
+    # sqp's Gauss-Newton matrix (tune.sqp.hessian = "gauss_newton"), from the same forward pass: u and J as
+    # above, and A = (1 / B) sum R_i^T R_i of the step-start residuals sqrt(h_k / 2) (h - h_t), sqrt(w_c h_k / 2)
+    # (I - I_d), built here again from `rollout`'s recorded trajectory; under forward Euler (one stage at the
+    # step start) their squares sum to the smooth part exactly, so the residuals are the loss's own.
+    import dataclasses
+
+    from fatjax.runs.batch import replace as replace_scenario
+    from fatjax.sim.rollout import rollout
+    from tuning.objective import with_gains
+
+    u_g, jac_g, a_g = (np.asarray(x) for x in jax.jit(make_batch_parts_jacobian(pb.static, pb.spec, gauss_newton=True))(theta, *args))
+    np.testing.assert_allclose(u_g, u, rtol=1e-12)
+    np.testing.assert_allclose(jac_g, jac, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(jac))))
+    recorded = dataclasses.replace(pb.static, save_every=1)
+    root_w = np.sqrt(0.5 * np.diff(recorded.grid.numpy_times()))[:, None]
+    flat, unravel = ravel_pytree(theta)
+
+    def residuals(x, i):
+        th = unravel(x)
+        scenario = {k: v[i] for k, v in pb.train.items()}
+        tr = rollout(replace_scenario(with_gains(pb.params, th, pb.static.controller), scenario), recorded).trajectory
+        return jnp.concatenate([(root_w * (tr.h - tr.h_target)).ravel(),
+                                (np.sqrt(0.3) * root_w * (tr.current - tr.current_ref)).ravel()])
+
+    total, want = 0.0, 0.0
+    for i in range(n):
+        r_i = residuals(flat, i)
+        rj = np.asarray(jax.jacfwd(residuals)(flat, i))
+        total += float(r_i @ r_i) / n
+        want = want + rj.T @ rj / n
+    np.testing.assert_allclose(total, u[0], rtol=1e-12)
+    np.testing.assert_allclose(a_g, want, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(want))))
 
 
 @pytest.mark.slow

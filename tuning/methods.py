@@ -88,9 +88,10 @@ class Objective:
     (M,): optional, a vector whose squares sum to loss (gauss_newton needs it); parts(theta, data) ->
     (smooth, c (B,)): optional, loss = smooth + (weight_effort / B) sum hinge(c_i)^2
     (tuning.objective.make_batch_parts; sqp models the two apart; None: all of loss is smooth);
-    parts_jacobian(theta, data) -> (u, du / dx): optional, [smooth, c...] and its Jacobian in the flat
-    log-gains, built per scenario (tuning.objective.make_batch_parts_jacobian; None: sqp takes the
-    Jacobian of parts by forward mode); value_limits(theta, data) -> (loss, c (B,)): optional, value's loss
+    parts_jacobian(theta, data) -> (u, du / dx) or (u, du / dx, A): optional, [smooth, c...] and its Jacobian
+    in the flat log-gains, built per scenario (tuning.objective.make_batch_parts_jacobian; None: sqp takes the
+    Jacobian of parts by forward mode), and with tune.sqp.hessian = "gauss_newton" the smooth part's
+    Gauss-Newton matrix / 2 in the same flat coordinates; value_limits(theta, data) -> (loss, c (B,)): optional, value's loss
     and each scenario's limit c_i of parts from the same compiled call (sqp's second-order correction).
     """
 
@@ -102,7 +103,7 @@ class Objective:
     value: Callable[[Theta, Any], Any] | None = None
     residuals: Callable[[Theta, Any], jax.Array] | None = None
     parts: Callable[[Theta, Any], tuple[jax.Array, jax.Array]] | None = None
-    parts_jacobian: Callable[[Theta, Any], tuple[jax.Array, jax.Array]] | None = None
+    parts_jacobian: Callable[[Theta, Any], tuple[jax.Array, ...]] | None = None
     value_limits: Callable[[Theta, Any], tuple[Any, Any]] | None = None
 
 
@@ -871,23 +872,36 @@ class GaussNewton(_NumpyStateMethod):
 
 
 
-def limit_jacobian(obj: Objective, box: Box, mode: str = "auto", peaks: int = 0) -> Callable[..., tuple[np.ndarray, np.ndarray]]:
-    """(z (d,) in [0, 1], data) -> (u, J): u = [smooth, c_1 .. c_B, candidate peaks...] (the objective's
+def limit_jacobian(obj: Objective, box: Box, mode: str = "auto", peaks: int = 0,
+                   gauss_newton: bool = False) -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """(z (d,) in [0, 1], data) -> (u, J, A): u = [smooth, c_1 .. c_B, candidate peaks...] (the objective's
     parts; [loss] when it has none) and J = du/dz (1 + B (1 + peaks), d): the objective's parts_jacobian
     (per scenario, by tune.mode; its candidate rows as tuning.train.objective_of built it, `peaks` their
     number, in the cache key) times the box's widths, or else forward mode through parts (one tangent per
-    tuned scalar, one pass; no candidates)."""
+    tuned scalar, one pass; no candidates). A (d, d): with gauss_newton, the smooth part's Gauss-Newton
+    matrix / 2 in z, from the parts_jacobian's same pass, or (an objective without parts, all of it smooth)
+    J^T J of its residuals (normal_equations); else None. gauss_newton with neither: ValueError."""
     if obj.parts_jacobian is not None:
-        # mode and peaks: the parts_jacobian's own (tune.mode, tune.sqp.peaks, which the objective's key does not hold)
-        pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac", mode, peaks), lambda: jax.jit(obj.parts_jacobian))
+        # mode, peaks, gauss_newton: the parts_jacobian's own (tune.mode, tune.sqp, which the objective's key does not hold)
+        pj = _cached(None if obj.key is None else (obj.key, "sqp-parts-jac", mode, peaks, gauss_newton), lambda: jax.jit(obj.parts_jacobian))
         width = box.width
 
-        def fast(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+        def fast(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
             with jax.default_device(None):
-                u, jac = pj(box.host_theta(z), data)
-            return np.asarray(u, np.float64), np.asarray(jac, np.float64) * width[None, :]
+                u, jac, *a = pj(box.host_theta(z), data)
+            if gauss_newton and not a:
+                raise ValueError("sqp: tune.sqp.hessian = \"gauss_newton\" but the objective's parts_jacobian gives no Gauss-Newton matrix")
+            a_z = width[:, None] * np.asarray(a[0], np.float64) * width[None, :] if gauss_newton else None
+            return np.asarray(u, np.float64), np.asarray(jac, np.float64) * width[None, :], a_z
 
         return fast
+
+    normal = None
+    if gauss_newton:
+        if obj.parts is not None or obj.residuals is None:
+            raise ValueError("sqp: tune.sqp.hessian = \"gauss_newton\" needs the objective's parts_jacobian with the "
+                             "Gauss-Newton matrix, or residuals of a loss without parts")
+        normal = normal_equations(obj, box)
 
     def u_of(z: jax.Array, data: Any) -> jax.Array:
         theta = box.to_theta(z)
@@ -903,9 +917,10 @@ def limit_jacobian(obj: Objective, box: Box, mode: str = "auto", peaks: int = 0)
     f = _cached(None if obj.key is None else (obj.key, "sqp-jac", box.dim, tuple(box.lo), tuple(box.width)),
                 lambda: jax.jit(jax.jacfwd(both, has_aux=True)))
 
-    def call(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+    def call(z: Any, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         jac, u = f(jnp.asarray(np.asarray(z, np.float64)), data)
-        return np.asarray(u, np.float64), np.asarray(jac, np.float64)
+        a = normal(z, data)[2] if normal is not None else None
+        return np.asarray(u, np.float64), np.asarray(jac, np.float64), a
 
     return call
 
@@ -1035,8 +1050,12 @@ class Sqp(_NumpyStateMethod):
         from tuning.objective import pick_mode
 
         reverse = pick_mode(spec.mode, {"x": np.zeros(box.dim)}) == "reverse"
+        self.gauss_newton = spec.sqp_gauss_newton()
+        # The Gauss-Newton matrix comes from the Jacobian's own pass, which is then forward mode (d tangents:
+        # no per-row charge), charged as the two scenario-gradients of the plain Jacobian.
+        reverse = reverse and not self.gauss_newton
         self.jacobian_gradients = self.JACOBIAN_GRADIENTS + (self.peaks if reverse else 0)
-        self._jac = limit_jacobian(objective, box, spec.mode, self.peaks)
+        self._jac = limit_jacobian(objective, box, spec.mode, self.peaks, self.gauss_newton)
         self._losses = _batched_losses(self, box) if objective.value is None else None
 
     def init(self, theta0: Theta) -> Any:
@@ -1078,15 +1097,18 @@ class Sqp(_NumpyStateMethod):
                 st["z"], st["phase"] = st["best_z"].copy(), np.asarray(1)
             return st, info
         if int(st["phase"]) == 1:  # the model's first point: the start
-            u, jac = self._jac(st["z"], self.obj.data)
+            u, jac, a = self._jac(st["z"], self.obj.data)
             f = sqp_loss(u, self.weight, self.spec, self.obj.n)
             if not (math.isfinite(f) and np.all(np.isfinite(jac))):
                 st["skipped"], st["done"] = np.asarray(int(st["skipped"]) + 1), np.asarray(True)
                 return st, self._info(st, 0, 1)
             g = jac[0]
             st["u"], st["jac"], st["f"], st["phase"] = u, jac, np.asarray(f), np.asarray(2)
-            # The first model step, unconstrained, has the length of the trust region.
-            st["h"] = np.eye(self.box.dim) * max(float(np.linalg.norm(g)), 1e-300) / float(st["radius"])
+            if self.gauss_newton:
+                st["h"] = self.gauss_newton_matrix(a)
+            else:
+                # The first model step, unconstrained, has the length of the trust region.
+                st["h"] = np.eye(self.box.dim) * max(float(np.linalg.norm(g)), 1e-300) / float(st["radius"])
             if f < float(st["best_f"]):
                 st["best_z"], st["best_f"] = st["z"].copy(), np.asarray(f)
             return st, self._info(st, 0, 1)
@@ -1177,9 +1199,10 @@ class Sqp(_NumpyStateMethod):
                     if rho2 > self.ACCEPT:
                         d, zt, ft, rho, taken = d2, z + d2, f2, rho2, True
         if taken:
-            u, jac = self._jac(zt, self.obj.data)
+            u, jac, a = self._jac(zt, self.obj.data)
             jacobians = 1
-            if not (math.isfinite(sqp_loss(u, self.weight, self.spec, self.obj.n)) and np.all(np.isfinite(jac))):
+            if not (math.isfinite(sqp_loss(u, self.weight, self.spec, self.obj.n)) and np.all(np.isfinite(jac))
+                    and (a is None or np.all(np.isfinite(a)))):
                 taken, rho = False, -1.0
         if rho == -1.0:
             st["skipped"] = np.asarray(int(st["skipped"]) + 1)
@@ -1190,12 +1213,15 @@ class Sqp(_NumpyStateMethod):
             r = min(2.0 * r, 1.0)
         st["radius"] = np.asarray(r)
         if taken:
-            y = jac[0] - st["jac"][0]
-            if not bool(st["scaled"]) and float(d @ y) > 0.0:
-                # The first pair rescales the initial matrix to the curvature it measured (Shanno and
-                # Phua; Nocedal & Wright eq. 6.20): the start's |g| / radius is a guess of the step, not of curvature.
-                st["h"], st["scaled"] = np.eye(len(d)) * (float(y @ y) / float(d @ y)), np.asarray(True)
-            st["h"] = damped_bfgs(st["h"], d, y)
+            if self.gauss_newton:
+                st["h"] = self.gauss_newton_matrix(a)
+            else:
+                y = jac[0] - st["jac"][0]
+                if not bool(st["scaled"]) and float(d @ y) > 0.0:
+                    # The first pair rescales the initial matrix to the curvature it measured (Shanno and Phua;
+                    # Nocedal & Wright eq. 6.20): the start's |g| / radius is a guess of the step, not of curvature.
+                    st["h"], st["scaled"] = np.eye(len(d)) * (float(y @ y) / float(d @ y)), np.asarray(True)
+                st["h"] = damped_bfgs(st["h"], d, y)
             ft = sqp_loss(u, self.weight, self.spec, self.obj.n)  # the model's constant: the loss from its own parts
             st["z"], st["u"], st["jac"], st["f"] = zt, u, jac, np.asarray(ft)
             if ft < float(st["best_f"]):
@@ -1203,6 +1229,15 @@ class Sqp(_NumpyStateMethod):
         if r < self.MIN_RADIUS:
             st["done"] = np.asarray(True)
         return st, forward, jacobians
+
+    RIDGE = 1e-12  # x the mean diagonal, added to the Gauss-Newton matrix: positive definite for the exact solve's Cholesky
+
+    def gauss_newton_matrix(self, a: np.ndarray) -> np.ndarray:
+        """The model's matrix from A = R^T R of the smooth part's residuals (limit_jacobian): 2 A, its
+        Gauss-Newton Hessian in z, with a ridge of RIDGE x its mean diagonal (the model's gradient stays the
+        Jacobian's exact row)."""
+        h = 2.0 * a
+        return h + self.RIDGE * max(float(np.trace(h)) / len(h), 1e-300) * np.eye(len(h))
 
     def _cost_limits(self, z: np.ndarray) -> tuple[float, np.ndarray | None]:
         """The training loss at z, forward only, and each scenario's limit c_i when the objective gives

@@ -152,7 +152,7 @@ def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Arra
     return parts
 
 
-def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0) -> Callable[..., tuple[Array, Array]]:
+def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0, gauss_newton: bool = False) -> Callable[..., tuple[Array, ...]]:
     """jac(theta, params, scenarios, limits) -> (u (1 + B + B peaks,), J (1 + B + B peaks, d)): u = [smooth,
     c_1 .. c_B] of make_batch_parts, then (peaks > 0) each scenario's `peaks` other candidate peaks, and
     J = du / dx, x = ravel_pytree(theta) (the flat log-gains, jax.flatten_util's order). Scenario i's rows
@@ -168,13 +168,24 @@ def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0) ->
     are the j-th highest of scenario i's other local maxima (the global one, c_i itself, excluded), each
     |u_j(t_k)| / limit_i - 1 at its own sample: the sqp model bounds each of them, so its prediction of
     c_i is the largest of several linearisations. A scenario with fewer local maxima repeats its lowest
-    one (with the peak its only one, as on a 1-link arm, some other sample: still below c_i); a diverged scenario's candidates are DIVERGED_LIMIT with zero rows, as its c_i."""
+    one (with the peak its only one, as on a 1-link arm, some other sample: still below c_i); a diverged scenario's candidates are DIVERGED_LIMIT with zero rows, as its c_i.
+
+    gauss_newton: jac returns (u, J, A) with A (d, d) the Gauss-Newton matrix of the smooth part in x,
+    (1 / B) sum_i R_i^T R_i, R_i = dr_i / dx the Jacobian of scenario i's step-start residuals
+    r_k = sqrt(h_k / 2) (h - h_t)(t_k) (and sqrt(weight_current h_k / 2) (I - I_d)(t_k)), whose squares sum
+    to mse_task (+ weight_current x mse_current) by the rectangle rule on the grid: the recorded rollout's
+    own tangents, so J and A come from one forward-mode pass (forward mode whatever spec.mode; a
+    diverged scenario adds nothing). A approximates the smooth part's Hessian / 2; its gradient stays J's
+    exact first row."""
     from jax.flatten_util import ravel_pytree
 
     if peaks and spec.effort != "peak":
         raise ValueError(f"tune.sqp.peaks: candidate peaks need tune.effort = \"peak\", got {spec.effort!r}")
     parts = make_batch_parts(static, spec)
     recorded = dataclasses.replace(static, save_every=1)  # every step start: the samples the peak is taken over
+    with_current = spec.weight_current > 0.0
+    # sqrt(h_k / 2): the rectangle rule's weight of step start k (static: the grid's own steps)
+    root_w = jnp.sqrt(0.5 * recorded.grid.steps(jnp.arange(recorded.n_steps)))[:, None]
 
     def candidates(v: Array) -> Array:
         """Indices into the flat (N x n) samples v of the `peaks` highest local maxima in time below the highest."""
@@ -189,31 +200,50 @@ def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0) ->
         flat, unravel = ravel_pytree(theta)
 
         def u_one(x: Array, scenario: Mapping[str, Array], limit: Array) -> Array:
-            """[smooth, c] of this scenario; with peaks, then every sample |u_j(t_k)| / limit - 1 (N n)."""
-            if not peaks:
+            """[smooth, c] of this scenario; with peaks, then every sample |u_j(t_k)| / limit - 1 (N n); with
+            gauss_newton, then the step-start residuals (N n, and N n of the current)."""
+            if not peaks and not gauss_newton:
                 smooth, c = parts(unravel(x), params, {k: v[None] for k, v in scenario.items()}, limit[None])
                 return jnp.concatenate([smooth[None], c])
             th = unravel(x)
-            res = rollout_for(th, spec)(replace(with_gains(params, th, static.controller), scenario), recorded)
+            roll = rollout_direct if gauss_newton else rollout_for(th, spec)  # gauss_newton: forward mode always
+            res = roll(replace(with_gains(params, th, static.controller), scenario), recorded)
             smooth, c = parts_of(res.metrics, limit, spec)
-            samples = jnp.where(res.metrics.diverged, DIVERGED_LIMIT, jnp.abs(res.trajectory.voltage) / limit - 1.0)
-            return jnp.concatenate([smooth[None], c[None], samples.ravel()])
+            rows = [smooth[None], c[None]]
+            if peaks:
+                rows.append(jnp.where(res.metrics.diverged, DIVERGED_LIMIT, jnp.abs(res.trajectory.voltage) / limit - 1.0).ravel())
+            if gauss_newton:
+                tr = res.trajectory
+                r = [root_w * (tr.h - tr.h_target)]
+                if with_current:
+                    r.append(math.sqrt(spec.weight_current) * root_w * (tr.current - tr.current_ref))
+                rows.append(jnp.where(res.metrics.diverged, 0.0, jnp.concatenate(r, axis=1)).ravel())
+            return jnp.concatenate(rows)
 
-        def value_and_jacobian(scenario: Mapping[str, Array], limit: Array) -> tuple[Array, Array]:
-            if pick_mode(spec.mode, theta) == "reverse":
+        n_samples = recorded.n_steps * static.n_links
+        n_res = n_samples * (2 if with_current else 1)
+
+        def gn_matrix(jacobian: Array) -> Array:
+            """R^T R of one scenario's residual rows (the last n_res of u)."""
+            r = jacobian[-n_res:]
+            return r.T @ r
+
+        def value_and_jacobian(scenario: Mapping[str, Array], limit: Array) -> tuple[Array, ...]:
+            if pick_mode(spec.mode, theta) == "reverse" and not gauss_newton:
                 u, pullback = jax.vjp(lambda x: u_one(x, scenario, limit), flat)
                 rows = jnp.arange(2) if not peaks else jnp.concatenate([jnp.arange(2), 2 + candidates(u[2:])])
                 return u[rows], jax.vmap(lambda r: pullback(jax.nn.one_hot(r, u.shape[0], dtype=u.dtype))[0])(rows)
             jacobian, u = jax.jacfwd(lambda x: (u_one(x, scenario, limit),) * 2, has_aux=True)(flat)
-            if not peaks:
-                return u, jacobian
-            rows = jnp.concatenate([jnp.arange(2), 2 + candidates(u[2:])])
-            return u[rows], jacobian[rows]
+            rows = jnp.arange(2) if not peaks else jnp.concatenate([jnp.arange(2), 2 + candidates(u[2:2 + n_samples])])
+            if not gauss_newton:
+                return u[rows], jacobian[rows]
+            return u[rows], jacobian[rows], gn_matrix(jacobian)
 
-        u, jacobian = jax.vmap(value_and_jacobian)(scenarios, limits)  # (B, 2 + peaks), (B, 2 + peaks, d)
-        return (jnp.concatenate([jnp.mean(u[:, 0])[None], u[:, 1], u[:, 2:].ravel()]),
-                jnp.concatenate([jnp.mean(jacobian[:, 0], axis=0)[None], jacobian[:, 1],
-                                 jacobian[:, 2:].reshape(-1, flat.shape[0])]))
+        u, jacobian, *gn = jax.vmap(value_and_jacobian)(scenarios, limits)  # (B, 2 + peaks), (B, 2 + peaks, d)[, (B, d, d)]
+        out = (jnp.concatenate([jnp.mean(u[:, 0])[None], u[:, 1], u[:, 2:].ravel()]),
+               jnp.concatenate([jnp.mean(jacobian[:, 0], axis=0)[None], jacobian[:, 1],
+                                jacobian[:, 2:].reshape(-1, flat.shape[0])]))
+        return out + (jnp.mean(gn[0], axis=0),) if gauss_newton else out
 
     return jac
 

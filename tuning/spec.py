@@ -39,12 +39,13 @@
     damping = 1e-3                 # > 0: the initial lambda, x diag(J^T J)
     max_step = 0.2                 # in (0, 1]: the largest move of one coordinate per step, a fraction of the box
     ftol = 1e-6                    # >= 0: stop when an accepted step lowers the loss by less than this fraction
-    [tune.sqp]                     # trust-region SQP: BFGS on the tracking loss, each voltage limit linearised
+    [tune.sqp]                     # trust-region SQP: BFGS (or Gauss-Newton) on the tracking loss, each voltage limit linearised
     explore = 8                    # >= 0: CMA-ES generations ([tune.cmaes]) first; SQP starts from their best
     radius = 0.1                   # in (0, 1]: the initial trust-region radius, a fraction of the box
     peaks = 0                      # 0-16: other local maxima of each scenario's voltage linearised beside its peak
     exact_model = false            # also solve the model exactly (bounded least squares), keep the lower step
     correct = false                # retry a rejected trial once with the limits' observed curvature (second-order correction)
+    hessian = "bfgs"               # bfgs | gauss_newton: the tracking loss's curvature (Gauss-Newton: 2 J^T J of its residuals)
     [tune.lbfgs]                   # optax.lbfgs + zoom line search on the full training set
     memory_size = 10               # >= 1: curvature pairs kept
     max_linesearch_steps = 20      # >= 1: value-and-gradient evaluations per line search, at most
@@ -134,6 +135,8 @@ METHOD_FIELDS: dict[str, dict[str, Field]] = {
                              "scipy's BVLS; tune.hinge = \"relu\") and take the lower of that and the descent solve"),
         "correct": Field("bool", False, doc="a rejected trial is retried once with the model's limits raised by what "
                          "their linearisation under-predicted there (a second-order correction: one more forward call)"),
+        "hessian": Field("str", "bfgs", choices=("bfgs", "gauss_newton"), doc="the tracking loss's curvature in the model: "
+                         "damped BFGS, or the Gauss-Newton matrix 2 J^T J of its residuals (forward mode, at each accepted point)"),
     },
     "cmaes": {"population": Field("int", 0, "min:2"), "sigma0": Field("float", 0.2, "frac")},
     "random": {"population": Field("int", 0, "min:1")},
@@ -206,6 +209,10 @@ class TuneSpec:
         """The candidate peaks sqp's Jacobian carries: tune.sqp.peaks, 0 unless the effort is the peak voltage
         (where sqp runs, check_sqp_model refuses the combination before this)."""
         return int(self.opts("sqp")["peaks"]) if self.effort == "peak" else 0
+
+    def sqp_gauss_newton(self) -> bool:
+        """Whether sqp's Jacobian also carries the Gauss-Newton matrix of the smooth part (tune.sqp.hessian)."""
+        return self.opts("sqp")["hessian"] == "gauss_newton"
 
     def budget(self) -> dict[str, Any]:
         """What two tuning jobs must share to be compared fairly."""

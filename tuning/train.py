@@ -137,12 +137,12 @@ def objective_of(pb: Problem) -> Objective:
     parts = parts_jacobian = None
     if pb.spec.objective == "mean":
         batch_parts = make_batch_parts(pb.static, pb.spec)
-        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec, pb.spec.sqp_peaks())
+        batch_parts_jacobian = make_batch_parts_jacobian(pb.static, pb.spec, pb.spec.sqp_peaks(), pb.spec.sqp_gauss_newton())
 
         def parts(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
             return batch_parts(theta, *data)
 
-        def parts_jacobian(theta: Theta, data: Any) -> tuple[jax.Array, jax.Array]:
+        def parts_jacobian(theta: Theta, data: Any) -> tuple[jax.Array, ...]:
             return batch_parts_jacobian(theta, *data)
 
     def value_limits(theta: Theta, data: Any) -> tuple[Any, Any]:
