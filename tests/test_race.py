@@ -358,6 +358,22 @@ def test_resume_is_exact_for_each_method(problem, name, tmp_path):
 
 
 @pytest.mark.slow
+def test_resume_is_exact_for_sqp_with_bfgs(tmp_path):
+    """The shipped configs give sqp the Gauss-Newton matrix (test_resume_is_exact_for_each_method runs it);
+    the default BFGS model on the real objective resumes exactly too."""
+    from tuning.train import setup, train
+
+    pb = setup(short_tune(**{"tune.sqp.hessian": "bfgs"}))
+    full = train(pb.config, tmp_path / "full", progress=False, problem=pb, method="sqp")
+    train(pb.config, tmp_path / "cut", stop_after=3, progress=False, problem=pb, method="sqp")
+    resumed = train(pb.config, tmp_path / "cut", resume=True, progress=False, problem=pb, method="sqp")
+    assert any(r["grad_evals"] > 0 for r in full.history)  # SQP's own iterations ran, not only CMA-ES's
+    for k in full.theta:
+        np.testing.assert_array_equal(np.asarray(full.best_theta[k]), np.asarray(resumed.best_theta[k]), err_msg=k)
+    assert [r["loss"] for r in full.history] == pytest.approx([r["loss"] for r in resumed.history], nan_ok=True, rel=0, abs=0)
+
+
+@pytest.mark.slow
 def test_race_outputs_are_written_and_consistent(problem, tmp_path):
     """A short race by rollout budget: four files; the CSV, JSON and table agree; each method's best
     validation loss, re-evaluated from the gains saved in race.json, matches to 1e-9."""
@@ -675,6 +691,23 @@ def test_gauss_newton_jacobian_beyond_memory_is_refused_naming_train_samples(mon
     assert str(err.value).startswith("tune.train_samples: gauss_newton's Jacobian (")
 
 
+def test_sqp_jacobian_over_the_recorded_rollout_beyond_memory_is_refused_naming_train_samples(monkeypatch):
+    """The shipped sqp (candidate peaks, the Gauss-Newton matrix) holds the recorded rollout's tangents: refused
+    before any work where they do not fit; with neither option the plain Jacobian is not checked here."""
+    import tuning.checks as checks
+    from fatjax.runs import memory
+
+    cfg = load_config("configs/tune_proposed.toml", {"tune.method": "sqp"})
+    s = parse_tune(cfg)
+    checks.check_tune_budget(cfg, s)  # fits on this machine
+    monkeypatch.setattr(memory, "available_bytes", lambda: 10_000_000)  # 10 MB
+    with pytest.raises(ConfigError) as err:
+        checks.check_tune_budget(cfg, s)
+    assert str(err.value).startswith("tune.train_samples: sqp's Jacobian over the recorded rollout (")
+    plain = load_config("configs/tune_proposed.toml", {"tune.method": "sqp", "tune.sqp": {"peaks": 0, "exact_model": False}})
+    checks.check_tune_budget(plain, parse_tune(plain))
+
+
 # ----------------------------------------------------------------------------- sqp
 def limited_quadratic(spec, weight):
     """smooth(x) = 1/2 (x - x*)^T A (x - x*), two linear limits c_i = a_i.x - b_i (x*: both violated), and
@@ -843,6 +876,34 @@ def test_sqp_with_the_gauss_newton_matrix_reaches_the_penalised_minimum_in_fewer
     assert len(infos) < len(bfgs_infos)
     with pytest.raises(ValueError, match="Gauss-Newton"):
         make_method("sqp", s, obj, th0)
+
+    # The matrix is the one at the latest accepted point: a parts_jacobian whose A moves with x.
+    def moving(theta, data):
+        u, jac, a = parts_jacobian(theta, data)
+        x = ravel_pytree(theta)[0]
+        return u, jac, a + jnp.diag(x**2)
+
+    m = make_method("sqp", s, dataclasses.replace(obj, parts_jacobian=moving), th0)
+    state, z0 = m.init(th0), None
+    for k in range(40):
+        state, _ = m.step(state, k)
+        if z0 is None:
+            z0 = state["z"].copy()
+        elif not np.array_equal(state["z"], z0):
+            break
+    assert not np.array_equal(state["z"], z0)  # a trial was accepted
+    x = box.lo + state["z"] * box.width
+    at = box.width[:, None] * (hess + 2.0 * np.diag(x**2)) * box.width[None, :]
+    np.testing.assert_allclose(state["h"], at, rtol=1e-9, atol=1e-9 * float(np.max(np.abs(at))))
+
+    # A parts_jacobian without the matrix is refused at the first Jacobian; a non-finite matrix at the
+    # start is counted and stops the method, as a non-finite Jacobian does.
+    m = make_method("sqp", s, dataclasses.replace(obj, parts_jacobian=lambda th, d: parts_jacobian(th, d)[:2]), th0)
+    with pytest.raises(ValueError, match="no Gauss-Newton matrix"):
+        m.step(m.init(th0), 0)
+    m = make_method("sqp", s, dataclasses.replace(obj, parts_jacobian=lambda th, d: (*parts_jacobian(th, d)[:2], jnp.full((box.dim, box.dim), jnp.nan))), th0)
+    state, info = m.step(m.init(th0), 0)
+    assert info.done and int(state["skipped"]) == 1
 
 
 @pytest.mark.parametrize("opts", [{"exact_model": True}, {"exact_model": True, "correct": True}], ids=["exact", "exact-correct"])

@@ -101,6 +101,18 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
         want = want + rj.T @ rj / n
     np.testing.assert_allclose(total, u[0], rtol=1e-12)
     np.testing.assert_allclose(a_g, want, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(want))))
+    # With candidate peaks (the shipped combination) the candidate rows are picked from the voltage samples
+    # alone and A is the same; without the current's weight A is the tracking part alone.
+    u_p, jac_p = (np.asarray(x) for x in jax.jit(make_batch_parts_jacobian(pb.static, fwd_spec, peaks=2))(theta, *args))
+    u_pg, jac_pg, a_pg = (np.asarray(x) for x in jax.jit(make_batch_parts_jacobian(pb.static, pb.spec, peaks=2, gauss_newton=True))(theta, *args))
+    np.testing.assert_allclose(u_pg, u_p, rtol=1e-12)
+    np.testing.assert_allclose(jac_pg, jac_p, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(jac_p))))
+    np.testing.assert_allclose(a_pg, want, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(want))))
+    no_current = dataclasses.replace(pb.spec, weight_current=0.0)
+    a_t = np.asarray(jax.jit(make_batch_parts_jacobian(pb.static, no_current, gauss_newton=True))(theta, *args)[2])
+    n_task = recorded.n_steps * pb.static.n_links
+    want_t = sum((lambda rj: rj.T @ rj)(np.asarray(jax.jacfwd(residuals)(flat, i))[:n_task]) for i in range(n)) / n
+    np.testing.assert_allclose(a_t, want_t, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(want_t))))
 
 
 @pytest.mark.slow

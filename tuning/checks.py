@@ -40,7 +40,8 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
     set at each validation). Memory: the initial gains are evaluated on the whole training and
     validation sets in one batch, and a reverse-mode gradient keeps about one state per step for
     each scenario of its batch (tune.batch for adam, the whole training set for lbfgs); gauss_newton
-    holds its residual Jacobian (training scenarios x steps x stages x links, by tuned scalar)."""
+    holds its residual Jacobian (training scenarios x steps x stages x links, by tuned scalar); sqp with
+    candidate peaks or the Gauss-Newton matrix its Jacobian over the recorded rollout."""
     from fatjax.runs.memory import BATCH_STATE_COPIES, _gb, available_bytes, check_batch, check_run, scenario_bytes
 
     methods = methods or (spec.method,)
@@ -69,6 +70,20 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
             raise ConfigError(f"tune.train_samples: gauss_newton's Jacobian ({rows} residuals x {d} gains) needs about {_gb(need)}, more "
                               f"than the {_gb(have)} of memory available; lower tune.train_samples, shorten simulation.duration, "
                               "or use method \"lbfgsb\"")
+    if "sqp" in methods and (spec.sqp_peaks() or spec.sqp_gauss_newton()):
+        # The Jacobian over the recorded rollout (every step start): the trajectory's tangents (a Sample of
+        # about 16 n + 2 numbers a step, by tuned scalar, forward mode) or the voltage rows pulled back, and
+        # the rows the candidates and the Gauss-Newton residuals are picked from.
+        n = cfg.n_links
+        kind = cfg["controller"]["kind"]
+        d = sum(len(v) if isinstance(v, list) else 1 for v in (cfg[kind][g] for g in spec.gains))
+        rows = 2 + steps * n * ((1 if spec.sqp_peaks() else 0) + ((2 if spec.weight_current > 0 else 1) if spec.sqp_gauss_newton() else 0))
+        need = 8 * spec.train_samples * (steps * (16 * n + 2) + 2 * rows) * (d + 1)
+        have = available_bytes()
+        if need > have:
+            raise ConfigError(f"tune.train_samples: sqp's Jacobian over the recorded rollout ({spec.train_samples} scenarios x {steps} steps x "
+                              f"{d} gains) needs about {_gb(need)}, more than the {_gb(have)} of memory available; lower tune.train_samples, "
+                              "shorten simulation.duration, or set tune.sqp.peaks = 0 and tune.sqp.hessian = \"bfgs\"")
     grad = [min(spec.batch, spec.train_samples) if m == "adam" else spec.train_samples for m in methods if m in ("adam", "lbfgs")]
     if grad and spec.mode == "reverse":
         b = max(grad)

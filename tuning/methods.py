@@ -14,8 +14,9 @@ the mean or CVaR over scenarios) over the same log-space box [tune.bounds]:
 - gauss_newton: Levenberg-Marquardt on the loss's residuals (tuning.objective.make_batch_residuals)
   in the same z, J by forward mode reduced to J^T J inside the compiled call; one evaluation
   (normal equations or a forward-only trial) per iteration; numpy state (exact resume).
-- sqp: trust-region SQP on the loss's parts (tuning.objective.make_batch_parts): BFGS on the smooth
-  tracking part, each scenario's voltage limit linearised inside the penalty, the model minimised over
+- sqp: trust-region SQP on the loss's parts (tuning.objective.make_batch_parts): BFGS (or, with
+  tune.sqp.hessian = "gauss_newton", its residuals' Gauss-Newton matrix) on the smooth tracking part,
+  each scenario's voltage limit linearised inside the penalty, the model minimised over
   box and trust region; optionally after `explore` CMA-ES generations; numpy state (exact resume).
 - cmaes: pycma's CMAEvolutionStrategy in box-normalised coordinates z in [0, 1]^d
   (z = (log-gain - lo) / (hi - lo), pycma's BoundTransform keeps candidates inside);
@@ -1017,7 +1018,8 @@ def damped_bfgs(h: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 class Sqp(_NumpyStateMethod):
     """Trust-region SQP on the objective's parts (tuning.objective.make_batch_parts): the smooth part
-    (mean mse_task, + weight_current x mse_current) modelled by a damped BFGS matrix, each training
+    (mean mse_task, + weight_current x mse_current) modelled by a damped BFGS matrix (hessian =
+    "gauss_newton": by 2 A, its Gauss-Newton matrix from the Jacobian's own pass, at every accepted point), each training
     scenario's voltage limit c_i = effort_i / limit_i - 1 by its linearisation inside the penalty
     (weight_effort / B) sum hinge(c_i)^2, so that the model sees the limit's wall where L-BFGS-B's
     curvature pairs do not. The model is minimised over the box [0, 1]^d intersected with an
@@ -1051,10 +1053,10 @@ class Sqp(_NumpyStateMethod):
 
         reverse = pick_mode(spec.mode, {"x": np.zeros(box.dim)}) == "reverse"
         self.gauss_newton = spec.sqp_gauss_newton()
-        # The Gauss-Newton matrix comes from the Jacobian's own pass, which is then forward mode (d tangents:
-        # no per-row charge), charged as the two scenario-gradients of the plain Jacobian.
-        reverse = reverse and not self.gauss_newton
-        self.jacobian_gradients = self.JACOBIAN_GRADIENTS + (self.peaks if reverse else 0)
+        # The Gauss-Newton matrix comes from the Jacobian's own pass, then forward mode (d tangents), which
+        # took 3.4 value-and-gradients in a race (out/race_p90_s12b, race.csv: the start's Jacobian 0.64 s
+        # against the probe's 0.191 s): charged as the reverse-mode Jacobian's 2 + peaks, not under-counted.
+        self.jacobian_gradients = self.JACOBIAN_GRADIENTS + (self.peaks if reverse or self.gauss_newton else 0)
         self._jac = limit_jacobian(objective, box, spec.mode, self.peaks, self.gauss_newton)
         self._losses = _batched_losses(self, box) if objective.value is None else None
 
@@ -1099,7 +1101,7 @@ class Sqp(_NumpyStateMethod):
         if int(st["phase"]) == 1:  # the model's first point: the start
             u, jac, a = self._jac(st["z"], self.obj.data)
             f = sqp_loss(u, self.weight, self.spec, self.obj.n)
-            if not (math.isfinite(f) and np.all(np.isfinite(jac))):
+            if not (math.isfinite(f) and np.all(np.isfinite(jac)) and (a is None or np.all(np.isfinite(a)))):
                 st["skipped"], st["done"] = np.asarray(int(st["skipped"]) + 1), np.asarray(True)
                 return st, self._info(st, 0, 1)
             g = jac[0]

@@ -153,7 +153,7 @@ def make_batch_parts(static: Static, spec: TuneSpec) -> Callable[..., tuple[Arra
 
 
 def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0, gauss_newton: bool = False) -> Callable[..., tuple[Array, ...]]:
-    """jac(theta, params, scenarios, limits) -> (u (1 + B + B peaks,), J (1 + B + B peaks, d)): u = [smooth,
+    """jac(theta, params, scenarios, limits) -> (u (1 + B + B peaks,), J (1 + B + B peaks, d)[, A (d, d)]): u = [smooth,
     c_1 .. c_B] of make_batch_parts, then (peaks > 0) each scenario's `peaks` other candidate peaks, and
     J = du / dx, x = ravel_pytree(theta) (the flat log-gains, jax.flatten_util's order). Scenario i's rows
     depend on its own rollout only, so J is built per scenario: by reverse mode (one backward pass per
@@ -196,7 +196,7 @@ def make_batch_parts_jacobian(static: Static, spec: TuneSpec, peaks: int = 0, ga
         keep = jnp.minimum(jnp.arange(1, peaks + 1), jnp.maximum(jnp.sum(is_max) - 1, 1))  # fewer maxima: repeat the lowest
         return idx[keep]
 
-    def jac(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, Array]:
+    def jac(theta: Theta, params: Params, scenarios: Mapping[str, Array], limits: Array) -> tuple[Array, ...]:
         flat, unravel = ravel_pytree(theta)
 
         def u_one(x: Array, scenario: Mapping[str, Array], limit: Array) -> Array:
