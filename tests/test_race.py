@@ -678,34 +678,25 @@ def test_race_leaves_mean_only_methods_out_of_its_default_list_for_cvar_and_refu
     assert not (tmp_path / "r").exists()
 
 
-def test_gauss_newton_jacobian_beyond_memory_is_refused_naming_train_samples(monkeypatch):
+@pytest.mark.parametrize("method, prefix", [
+    ("gauss_newton", "tune.train_samples: gauss_newton's Jacobian ("),
+    # the shipped sqp (candidate peaks, the Gauss-Newton matrix) holds the recorded rollout's tangents
+    ("sqp", "tune.train_samples: sqp's Jacobian over the recorded rollout ("),
+], ids=["gauss_newton", "sqp"])
+def test_jacobian_beyond_memory_is_refused_naming_train_samples(monkeypatch, method, prefix):
     import tuning.checks as checks
     from fatjax.runs import memory
 
-    cfg = load_config("configs/tune_proposed.toml", {"tune.method": "gauss_newton"})
+    cfg = load_config("configs/tune_proposed.toml", {"tune.method": method})
     s = parse_tune(cfg)
     checks.check_tune_budget(cfg, s)  # fits on this machine
     monkeypatch.setattr(memory, "available_bytes", lambda: 10_000_000)  # 10 MB
     with pytest.raises(ConfigError) as err:
         checks.check_tune_budget(cfg, s)
-    assert str(err.value).startswith("tune.train_samples: gauss_newton's Jacobian (")
-
-
-def test_sqp_jacobian_over_the_recorded_rollout_beyond_memory_is_refused_naming_train_samples(monkeypatch):
-    """The shipped sqp (candidate peaks, the Gauss-Newton matrix) holds the recorded rollout's tangents: refused
-    before any work where they do not fit; with neither option the plain Jacobian is not checked here."""
-    import tuning.checks as checks
-    from fatjax.runs import memory
-
-    cfg = load_config("configs/tune_proposed.toml", {"tune.method": "sqp"})
-    s = parse_tune(cfg)
-    checks.check_tune_budget(cfg, s)  # fits on this machine
-    monkeypatch.setattr(memory, "available_bytes", lambda: 10_000_000)  # 10 MB
-    with pytest.raises(ConfigError) as err:
-        checks.check_tune_budget(cfg, s)
-    assert str(err.value).startswith("tune.train_samples: sqp's Jacobian over the recorded rollout (")
-    plain = load_config("configs/tune_proposed.toml", {"tune.method": "sqp", "tune.sqp": {"peaks": 0, "exact_model": False}})
-    checks.check_tune_budget(plain, parse_tune(plain))
+    assert str(err.value).startswith(prefix)
+    if method == "sqp":  # with neither option sqp's plain Jacobian is not checked here
+        plain = load_config("configs/tune_proposed.toml", {"tune.method": "sqp", "tune.sqp": {"peaks": 0, "exact_model": False}})
+        checks.check_tune_budget(plain, parse_tune(plain))
 
 
 # ----------------------------------------------------------------------------- sqp
