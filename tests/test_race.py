@@ -404,6 +404,14 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path):
     assert saved["cost"]["grad_cost"] > 0
     assert set(saved["goals"]) == {"gradient_beats_cmaes_in_third", "mse_task_0.3_at_peak_voltage_1.1"}
     assert ("**met**" in md) or ("**NOT met**" in md)
+    # goal (1) prints the gap to CMA-ES relative to its loss, and each side's lowest training loss from race.csv
+    g = saved["goals"]["gradient_beats_cmaes_in_third"]
+    best, c = saved["results"][g["best_gradient_method"]], saved["results"]["cmaes"]
+    assert g["relative_gap"] == pytest.approx((best["final_val_loss"] - c["final_val_loss"]) / c["final_val_loss"], rel=1e-12)
+    for side, name in (("its_best_train_loss", g["best_gradient_method"]), ("cmaes_best_train_loss", "cmaes")):
+        losses = [float(row["train_loss"]) for row in rows if row["method"] == name and row["train_loss"] != "nan"]
+        assert g[side] == min(losses)
+    assert f"training loss {g['its_best_train_loss']:.10g} vs {g['cmaes_best_train_loss']:.10g}" in md
 
 
 # ----------------------------------------------------------------------------- lbfgsb (scipy's L-BFGS-B, reverse communication)

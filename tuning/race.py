@@ -109,6 +109,8 @@ def run_race(
             "skipped": skipped,
             "initial_val_loss": history[0]["val_loss"],
             "final_val_loss": last["best_val_loss"],
+            # the method's own answer on the training set: the lowest training loss of its history
+            "best_train_loss": min((h["loss"] for h in history if math.isfinite(h["loss"])), default=math.nan),
             "best_gains": {k: np.asarray(v).tolist() for k, v in gains_of(best_theta).items()},
             "on_bounds": on_bounds({k: np.asarray(v) for k, v in gains_of(best_theta).items()}, dict(spec.bounds)),
             "mse_task_ratio": mse_task_ratio(s_tuned, s_init),
@@ -164,6 +166,10 @@ def goals(results: dict[str, Any]) -> dict[str, Any]:
             "its_final_val_loss": b["final_val_loss"],
             "cmaes_final_val_loss": c["final_val_loss"],
             "below_cmaes": below,
+            # (its - CMA-ES's) / CMA-ES's: at one optimum a gap of 1e-8 is which of many validated points CMA-ES kept
+            "relative_gap": (b["final_val_loss"] - c["final_val_loss"]) / c["final_val_loss"],
+            "its_best_train_loss": b["best_train_loss"],
+            "cmaes_best_train_loss": c["best_train_loss"],
             "its_time_to_cmaes_final_s": None if reach is None else reach["wall_s"],
             "cmaes_wall_s": c["wall_s"],
             "within_third": fast,
@@ -183,8 +189,9 @@ def goal_lines(race: dict[str, Any]) -> list[str]:
         reach = f"{t:.1f} s" if t is not None else "never"
         lines.append(
             f"- best gradient method ({x['best_gradient_method']}) ends below CMA-ES's final validation loss and reaches it in "
-            f"≤ 1/3 of CMA-ES's time: **{'met' if x['met'] else 'NOT met'}** (final {fmt(x['its_final_val_loss'])} vs CMA-ES "
-            f"{fmt(x['cmaes_final_val_loss'])}: {'below' if x['below_cmaes'] else 'not below'}; reached CMA-ES's final loss: {reach}, "
+            f"≤ 1/3 of CMA-ES's time: **{'met' if x['met'] else 'NOT met'}** (final {x['its_final_val_loss']:.10g} vs CMA-ES "
+            f"{x['cmaes_final_val_loss']:.10g}, {x['relative_gap']:+.2g} of it: {'below' if x['below_cmaes'] else 'not below'}; "
+            f"training loss {x['its_best_train_loss']:.10g} vs {x['cmaes_best_train_loss']:.10g}; reached CMA-ES's final loss: {reach}, "
             f"against 1/3 of {x['cmaes_wall_s']:.1f} s = {x['cmaes_wall_s'] / 3:.1f} s)."
         )
     else:
