@@ -36,14 +36,20 @@ def theta_like(spec):
     return {k: jnp.log(jnp.asarray(init[k], dtype=float)) for k in spec.gains}
 
 
+def quadratic_hessian(dim, rng=None):
+    """quadratic()'s A, the first draws of default_rng(7) (rng: that generator, to draw on from it): SPD,
+    condition number ~ 10."""
+    m = (np.random.default_rng(7) if rng is None else rng).normal(size=(dim, dim))
+    return m @ m.T / dim + np.eye(dim)
+
+
 def quadratic(spec, inside=True):
     """f(x) = 1/2 (x - x*)^T A (x - x*) over the flat log-gains x (Box order), minimum x* in closed form;
     a sum of squares, residuals L^T (x - x*) / sqrt(2) with A = L L^T (what gauss_newton needs)."""
     th0 = theta_like(spec)
     box = Box(dict(spec.bounds), th0)
     rng = np.random.default_rng(7)
-    m = rng.normal(size=(box.dim, box.dim))
-    a = m @ m.T / box.dim + np.eye(box.dim)  # SPD, condition number ~ 10
+    a = quadratic_hessian(box.dim, rng)
     z_star = rng.uniform(0.2, 0.8, box.dim) if inside else np.full(box.dim, 1.7)  # outside: pushes onto the bounds
     x_star = box.lo + z_star * box.width
     lt_j, xs_j = jnp.asarray(np.linalg.cholesky(a).T), jnp.asarray(x_star)
@@ -727,9 +733,7 @@ def limited_quadratic(spec, weight):
         smooth, c = parts(theta, data)
         return smooth + weight / 2 * jnp.sum(jnp.square(jnp.maximum(c, 0.0)))
 
-    rng2 = np.random.default_rng(7)  # quadratic()'s A, rebuilt from its seed
-    m = rng2.normal(size=(box.dim, box.dim))
-    A = m @ m.T / box.dim + np.eye(box.dim)
+    A = quadratic_hessian(box.dim)
     x_pen = np.linalg.solve(A + weight * a.T @ a, A @ x_star + weight * a.T @ b)
     assert np.all(a @ x_pen - b > 0)  # both limits still active at the penalised minimum: the closed form holds
     return Objective(loss, (), 2, parts=parts), box, x_pen, th0
@@ -849,9 +853,7 @@ def test_sqp_with_the_gauss_newton_matrix_reaches_the_penalised_minimum_in_fewer
     base = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.1}}))
     s = parse_tune(short_cfg(**{"tune.sqp": {"explore": 0, "radius": 0.1, "hessian": "gauss_newton"}}))
     obj, box, x_pen, th0 = limited_quadratic(s, float(s.weight_effort))
-    rng2 = np.random.default_rng(7)  # quadratic()'s A, rebuilt from its seed
-    mm = rng2.normal(size=(box.dim, box.dim))
-    hess = mm @ mm.T / box.dim + np.eye(box.dim)
+    hess = quadratic_hessian(box.dim)
 
     def parts_jacobian(theta, data):
         x, unravel = ravel_pytree(theta)

@@ -93,12 +93,9 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
         return jnp.concatenate([(root_w * (tr.h - tr.h_target)).ravel(),
                                 (np.sqrt(0.3) * root_w * (tr.current - tr.current_ref)).ravel()])
 
-    total, want = 0.0, 0.0
-    for i in range(n):
-        r_i = residuals(flat, i)
-        rj = np.asarray(jax.jacfwd(residuals)(flat, i))
-        total += float(r_i @ r_i) / n
-        want = want + rj.T @ rj / n
+    rjs = [np.asarray(jax.jacfwd(residuals)(flat, i)) for i in range(n)]
+    total = sum(float(r @ r) for r in (residuals(flat, i) for i in range(n))) / n
+    want = sum(rj.T @ rj for rj in rjs) / n
     np.testing.assert_allclose(total, u[0], rtol=1e-12)
     np.testing.assert_allclose(a_g, want, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(want))))
     # With candidate peaks (the shipped combination) the candidate rows are picked from the voltage samples
@@ -111,7 +108,7 @@ def test_objective_gradient_matches_finite_differences_in_both_modes():
     no_current = dataclasses.replace(pb.spec, weight_current=0.0)
     a_t = np.asarray(jax.jit(make_batch_parts_jacobian(pb.static, no_current, gauss_newton=True))(theta, *args)[2])
     n_task = recorded.n_steps * pb.static.n_links
-    want_t = sum((lambda rj: rj.T @ rj)(np.asarray(jax.jacfwd(residuals)(flat, i))[:n_task]) for i in range(n)) / n
+    want_t = sum(rj[:n_task].T @ rj[:n_task] for rj in rjs) / n
     np.testing.assert_allclose(a_t, want_t, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(want_t))))
 
 

@@ -54,15 +54,15 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
         check_run(cfg, evals, 1, "tune.iterations (with tune.train_samples, tune.batch)")
     for n, key in ((spec.train_samples, "tune.train_samples"), (spec.validation_samples, "tune.validation_samples")):
         check_batch(cfg, n, n, 1, 1, keys=(key, key))
+    n = cfg.n_links
+    kind = cfg["controller"]["kind"]
+    d = sum(len(v) if isinstance(v, list) else 1 for v in (cfg[kind][g] for g in spec.gains))  # tuned scalars
     if "gauss_newton" in methods:
         # The residual Jacobian (scenarios x steps x stages x links (x 2 with the current) x tuned
         # scalars), held once inside the compiled call, and once more while J^T J is formed.
         from fatjax.sim.integrator import TABLEAUS
 
-        kind = cfg["controller"]["kind"]
         stages = len(TABLEAUS[cfg["simulation"]["integrator"]].b)
-        n = cfg.n_links
-        d = sum(len(v) if isinstance(v, list) else 1 for v in (cfg[kind][g] for g in spec.gains))
         rows = spec.train_samples * (steps * stages * n * (2 if spec.weight_current > 0 else 1) + 1)
         need = 2 * 8 * rows * (d + 1)
         have = available_bytes()
@@ -74,9 +74,6 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
         # The Jacobian over the recorded rollout (every step start): the trajectory's tangents (a Sample of
         # about 16 n + 2 numbers a step, by tuned scalar, forward mode) or the voltage rows pulled back, and
         # the rows the candidates and the Gauss-Newton residuals are picked from.
-        n = cfg.n_links
-        kind = cfg["controller"]["kind"]
-        d = sum(len(v) if isinstance(v, list) else 1 for v in (cfg[kind][g] for g in spec.gains))
         rows = 2 + steps * n * ((1 if spec.sqp_peaks() else 0) + ((2 if spec.weight_current > 0 else 1) if spec.sqp_gauss_newton() else 0))
         need = 8 * spec.train_samples * (steps * (16 * n + 2) + 2 * rows) * (d + 1)
         have = available_bytes()

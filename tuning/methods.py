@@ -1074,8 +1074,9 @@ class Sqp(_NumpyStateMethod):
     # cotangents pulled back; docs/probes/sqp_jacobian.py measured it at 2.3x a value-and-gradient), and in
     # reverse mode each candidate peak's row as one more (one more cotangent; not measured apart: the
     # charge is the count of cotangents), so the race's rollout-equivalents charge it at 2 (+ peaks)
-    # times the measured gradient cost. Forward mode's tangents do not grow with the rows.
-    JACOBIAN_GRADIENTS = 2  # self.jacobian_gradients: this, + peaks in reverse mode
+    # times the measured gradient cost. Forward mode's tangents do not grow with the rows (but the Gauss-Newton
+    # pass, forward mode, is charged as the reverse Jacobian: __init__).
+    JACOBIAN_GRADIENTS = 2  # self.jacobian_gradients: this, + peaks in reverse mode or with the Gauss-Newton matrix
 
     def _info(self, st: dict[str, Any], forward: int, jacobians: int) -> StepInfo:
         """StepInfo after `forward` forward evaluations and `jacobians` Jacobians of the training set;
@@ -1101,7 +1102,7 @@ class Sqp(_NumpyStateMethod):
         if int(st["phase"]) == 1:  # the model's first point: the start
             u, jac, a = self._jac(st["z"], self.obj.data)
             f = sqp_loss(u, self.weight, self.spec, self.obj.n)
-            if not (math.isfinite(f) and np.all(np.isfinite(jac)) and (a is None or np.all(np.isfinite(a)))):
+            if not self._finite(f, jac, a):
                 st["skipped"], st["done"] = np.asarray(int(st["skipped"]) + 1), np.asarray(True)
                 return st, self._info(st, 0, 1)
             g = jac[0]
@@ -1203,8 +1204,7 @@ class Sqp(_NumpyStateMethod):
         if taken:
             u, jac, a = self._jac(zt, self.obj.data)
             jacobians = 1
-            if not (math.isfinite(sqp_loss(u, self.weight, self.spec, self.obj.n)) and np.all(np.isfinite(jac))
-                    and (a is None or np.all(np.isfinite(a)))):
+            if not self._finite(sqp_loss(u, self.weight, self.spec, self.obj.n), jac, a):
                 taken, rho = False, -1.0
         if rho == -1.0:
             st["skipped"] = np.asarray(int(st["skipped"]) + 1)
@@ -1231,6 +1231,11 @@ class Sqp(_NumpyStateMethod):
         if r < self.MIN_RADIUS:
             st["done"] = np.asarray(True)
         return st, forward, jacobians
+
+    @staticmethod
+    def _finite(f: float, jac: np.ndarray, a: np.ndarray | None) -> bool:
+        """A model point the method can use: a finite loss, Jacobian and (with hessian = "gauss_newton") matrix."""
+        return math.isfinite(f) and bool(np.all(np.isfinite(jac))) and (a is None or bool(np.all(np.isfinite(a))))
 
     RIDGE = 1e-12  # x the mean diagonal, added to the Gauss-Newton matrix: positive definite for the exact solve's Cholesky
 
