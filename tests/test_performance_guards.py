@@ -148,3 +148,26 @@ def test_a_fast_rollout_evaluates_few_sincos(monkeypatch, short_cfg):
     monkeypatch.setattr(trig, "_sincos_dispatch", counted)
     jax.make_jaxpr(lambda p: fast.rollout_fast(p, static).metrics.mse_task)(params)
     assert len(calls) <= 48, (len(calls), calls)
+
+
+def test_a_vmapped_rollout_batches_its_scan_body_once(monkeypatch, short_cfg):
+    # The tracing-time guard (not a timing): lax.scan's batching rule batches the loop body once more
+    # for every carry leaf it finds batched only after a step. The closed loop's carry starts batched
+    # (fatjax.sim.loop.batched_as), so a vmapped rollout's body is batched once, in each formulation:
+    # a third of the tuning loss's forward tracing (docs/performance.md).
+    from jax._src.interpreters import batching
+
+    params, static = build(short_cfg(**{"simulation.duration": 0.003}), save_every=0)
+    calls = []
+    real = batching.batch_jaxpr
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counted)
+    masses = jnp.array([0.0, 1.0, 2.0])
+    for fn in (rollout, rollout_reference):
+        calls.clear()
+        jax.make_jaxpr(jax.vmap(lambda m, fn=fn: fn(replace(params, {"payload.mass": m}), static).metrics.mse_task))(masses)
+        assert len(calls) == 1, (fn.__name__, len(calls))

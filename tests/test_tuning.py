@@ -355,3 +355,32 @@ def test_each_gradient_mode_runs_through_its_rollout(problem):
         programs[mode] = set(re.findall(r"name=(\w+)", text))  # the jitted functions the program calls
     assert "_rollout_direct" in programs["forward"] and "_rollout" not in programs["forward"]
     assert "_rollout" in programs["reverse"] and "_rollout_direct" not in programs["reverse"]
+
+
+_BACKEND_COMPILES: list[str] = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **kw: _BACKEND_COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
+)
+
+
+@pytest.mark.slow  # one reverse-mode compile of a short loss (a shape no other test compiles)
+def test_setup_compiles_the_methods_programs_beside_the_initial_gains_and_changes_nothing():
+    """setup(config, warm=method): the method's programs compile in a second thread while the initial
+    gains are evaluated, on placeholder limits; the problem is the same as without, and the method's first
+    round then compiles nothing (its programs are the run's own: the limits are data)."""
+    from tuning.train import problem_method
+
+    cfg = short_tune(**{"simulation.duration": 0.042})
+    plain = setup(cfg)  # compiles the forward evaluator of this shape
+    before = len(_BACKEND_COMPILES)
+    pb = setup(cfg, warm="lbfgsb")
+    assert len(_BACKEND_COMPILES) > before  # the gradient compiled ahead, in the thread
+    for a, b in ((plain.train_limits, pb.train_limits), (plain.val_limits, pb.val_limits), (plain.initial_val_metrics.mse_task, pb.initial_val_metrics.mse_task)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    m = problem_method(pb, "lbfgsb")
+    before = len(_BACKEND_COMPILES)
+    _, info = m.step(m.init(initial_theta(pb.params, pb.spec)), 0)
+    assert len(_BACKEND_COMPILES) == before and np.isfinite(info.loss)
+    # a warm-up that fails is raised in the caller's thread, not lost in the other
+    with pytest.raises(KeyError, match="no-such-method"):
+        setup(cfg, warm="no-such-method")

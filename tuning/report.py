@@ -140,7 +140,7 @@ COMPILING_FACTOR = 4.0
 
 def timing(result: TuneResult) -> dict[str, float]:
     """Where the run's seconds went: setup (sampling, the initial gains on the training and validation
-    sets, their forward compilation), the iterations that compiled a program (over COMPILING_FACTOR x the
+    sets, their forward compilation and, beside it, the method's programs: tuning.train.setup's warm), the iterations that compiled a program (over COMPILING_FACTOR x the
     median iteration), the other iterations, and the rest (validation, checkpoints) up to the end of the loop."""
     h = result.history
     steps = [b["wall_s"] - a["wall_s"] for a, b in zip(h, h[1:], strict=False)]
@@ -154,7 +154,7 @@ def timing(result: TuneResult) -> dict[str, float]:
 
 
 def timing_line(t: dict[str, float]) -> str:
-    return (f"time: {t['total_s']:.0f} s = setup {t['setup_s']:.0f} s (initial gains on both sets, forward compile) + "
+    return (f"time: {t['total_s']:.0f} s = setup {t['setup_s']:.0f} s (initial gains on both sets; the forward and the method's programs compiled) + "
             f"{t['compiling_iterations']} compiling iteration(s) {t['compiling_iterations_s']:.0f} s (the method's programs) + "
             f"other iterations {t['other_iterations_s']:.0f} s + validation and checkpoints {t['other_s']:.0f} s")
 

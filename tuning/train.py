@@ -56,8 +56,14 @@ def _limits(spec: TuneSpec, metrics: Any, n: int) -> jax.Array:
     return jnp.full((n,), float(spec.voltage_limit) * spec.voltage_margin)
 
 
-def setup(config: Config) -> Problem:
-    """Sample the training and validation sets and evaluate the initial gains on both."""
+def setup(config: Config, warm: str | None = None) -> Problem:
+    """Sample the training and validation sets and evaluate the initial gains on both.
+
+    warm: a method name (tune.method's registry) whose programs compile in a second thread meanwhile
+    (Method.warmup on the same training data with placeholder voltage limits: the limits are data, so
+    the compiled programs are the run's own). Tracing is Python and takes turns with the main thread,
+    but XLA's compilations of the forward evaluator and of the method's gradient run side by side: on
+    the 2-core machine a cold tuning job's setup and first round took 2-3 s less (docs/tuning.md)."""
     use_precision(config)
     spec = parse_tune(config)
     params, static = build(config, save_every=0)
@@ -66,12 +72,42 @@ def setup(config: Config) -> Problem:
     evaluate = make_evaluator(static, spec)
     theta0 = initial_theta(params, spec)
     ones_t, ones_v = jnp.ones(spec.train_samples), jnp.ones(spec.validation_samples)
+    ahead = None
+    if warm is not None:
+        placeholder = Problem(config, spec, params, static, train, val, ones_t, ones_v, None)
+        ahead = _Ahead(lambda: problem_method(placeholder, warm).warmup(theta0))
+    # (an error here leaves the daemon thread to finish or die with the process)
     _, (_, m_train) = evaluate(theta0, params, train, ones_t)
     _, (_, m_val) = evaluate(theta0, params, val, ones_v)
+    if ahead is not None:
+        ahead.join()
     return Problem(
         config, spec, params, static, train, val,
         _limits(spec, m_train, spec.train_samples), _limits(spec, m_val, spec.validation_samples), m_val,
     )
+
+
+class _Ahead:
+    """`work` in a daemon thread; join() waits for it and raises what it raised."""
+
+    def __init__(self, work: Callable[[], Any]):
+        import threading
+
+        self.error: BaseException | None = None
+
+        def run() -> None:
+            try:
+                work()
+            except BaseException as e:  # re-raised in the caller's thread by join()
+                self.error = e
+
+        self.thread = threading.Thread(target=run, name="fatjax-compile-ahead", daemon=True)
+        self.thread.start()
+
+    def join(self) -> None:
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
 
 
 _EVALUATORS: dict[tuple, Callable[..., Any]] = {}
@@ -345,7 +381,7 @@ def train(
     payload = check_resume(config, out) if resume else None  # before any compilation
     out.mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter()
-    pb = problem or setup(config)
+    pb = problem or setup(config, warm=method or parse_tune(config).method)
     setup_s = time.perf_counter() - t_setup
     spec = pb.spec
     m = problem_method(pb, method)

@@ -49,7 +49,7 @@ from fatjax.controllers import spec as controller_spec
 from fatjax.physics import plant as plant_mod
 from fatjax.physics.trajectory import Desired
 from fatjax.sim.integrator import TABLEAUS, ExpCoefficients, Tableau, exp_coefficients
-from fatjax.sim.loop import closed_loop, current_decay, reference_signals, sample_of, scan_steps, select
+from fatjax.sim.loop import batched_as, closed_loop, current_decay, reference_signals, sample_of, scan_steps, select
 from fatjax.sim.metrics import finalize, initial_peaks, integrand_values, peak_inputs, update_peaks
 from fatjax.sim.scalar import all_finite, barrier, chunks, combine, once, project, scalars
 from fatjax.sim.types import Params, RolloutResult, Sample, Static
@@ -138,7 +138,8 @@ def _setup(params: Params, static: Static) -> tuple[_Fast, tuple]:
     decay = Lanes(scalars(form.decay(params.controller)))  # (R,) 1/s
     rate_i = current_decay(params)  # (n,) 1/s
     fx = _Fast(params, static, TABLEAUS[static.integrator], form, leaves0, treedef, lanes, blocks, n_r, decay, rate_i, scalars(rate_i), low0, wt0)
-    return fx, (jnp.asarray(0), low0, wt0, proj0, initial_peaks(dtype))
+    # k stays shared by a batch (the time-only signals depend on it alone); the rest is per scenario.
+    return fx, (jnp.asarray(0), *batched_as((low0, wt0, proj0, initial_peaks(dtype)), params))
 
 
 def _tree_of(fx: _Fast, entries: list[Array]) -> Any:

@@ -61,6 +61,39 @@ def select(ref: Reference, sl: slice | int) -> Reference:
 N_INTEGRANDS = len(INTEGRALS)  # entries of metrics.integrands
 
 
+@jax.custom_batching.custom_vmap
+def _batched_as_dispatch(tree: Any, witness: Any) -> Any:
+    return tree
+
+
+@_batched_as_dispatch.def_vmap
+def _batched_as_rule(axis_size: int, in_batched: list[Any], tree: Any, witness: Any) -> tuple[Any, Any]:
+    tree_b, witness_b = in_batched
+    if not any(jax.tree_util.tree_leaves(witness_b)):
+        return tree, tree_b
+    out = jax.tree_util.tree_map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), tree, tree_b)
+    return out, jax.tree_util.tree_map(lambda _: True, tree_b)
+
+
+@jax.custom_jvp
+def batched_as(tree: Any, witness: Any) -> Any:
+    """`tree` unchanged, but under jax.vmap batched wherever any leaf of `witness` is.
+
+    Why: lax.scan's batching rule finds the carry leaves a vmap batches by a fixpoint, batching the
+    loop body once more each time it finds another. A closed loop's state starts equal across the
+    scenarios of a batch (unbatched) and is batched after one step, so a vmapped rollout's body was
+    batched twice: half of the Python tracing of the tuning loss. A carry that starts batched
+    (`batched_as(carry0, params)`) is batched once, into the same program. Values and derivatives
+    are those of the identity in `tree`."""
+    return _batched_as_dispatch(tree, witness)
+
+
+@batched_as.defjvp
+def _batched_as_jvp(primals: tuple[Any, Any], tangents: tuple[Any, Any]) -> tuple[Any, Any]:
+    (tree, witness), (d_tree, _) = primals, tangents
+    return batched_as(tree, witness), d_tree
+
+
 def scan_steps(step: Callable, sample: Callable, carry0: Any, xs: Any, n_steps: int, save_every: int) -> tuple[Any, Sample | None]:
     """Run `step` n_steps times (xs: per-step inputs with a leading n_steps axis, or None),
     recording `sample` at every save_every-th step (0: none); a remainder of fewer than
