@@ -61,6 +61,10 @@ def test_batched_as_batches_the_tree_where_the_witness_is_batched_only():
     jax.vmap(lambda w, v: probe(batched_as(const, w)) + v, in_axes=(None, 0))(1.0, jnp.arange(4.0)[:, None])
     assert seen == []
     seen.clear()
+    # a tree batched, its witness not: it stays batched
+    jax.vmap(lambda w, v: probe(batched_as(v, w)), in_axes=(None, 0))(1.0, jnp.arange(4.0))
+    assert seen == [True]
+    seen.clear()
     # a tree already batched stays so; a pytree of leaves, each batched
     jax.vmap(lambda w: probe(batched_as({"c": const, "w": w}, w)["c"]) + probe(batched_as(w, w)))(jnp.arange(4.0))
     assert seen == [True, True]

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -357,30 +358,33 @@ def test_each_gradient_mode_runs_through_its_rollout(problem):
     assert "_rollout" in programs["reverse"] and "_rollout_direct" not in programs["reverse"]
 
 
-_BACKEND_COMPILES: list[str] = []
+_BACKEND_COMPILES: list[tuple[str, str]] = []  # (event, the compiling thread's name)
 jax.monitoring.register_event_duration_secs_listener(
-    lambda event, duration, **kw: _BACKEND_COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
+    lambda event, duration, **kw: _BACKEND_COMPILES.append((event, threading.current_thread().name))
+    if event == "/jax/core/compile/backend_compile_duration" else None
 )
 
 
-@pytest.mark.slow  # one reverse-mode compile of a short loss (a shape no other test compiles)
-def test_setup_compiles_the_methods_programs_beside_the_initial_gains_and_changes_nothing():
+@pytest.mark.slow  # the method's programs compiled for a short loss (a shape no other test compiles)
+@pytest.mark.parametrize("method", ["lbfgsb", "sqp", "adam"])
+def test_setup_compiles_the_methods_programs_beside_the_initial_gains_and_changes_nothing(method):
     """setup(config, warm=method): the method's programs compile in a second thread while the initial
     gains are evaluated, on placeholder limits; the problem is the same as without, and the method's first
-    round then compiles nothing (its programs are the run's own: the limits are data)."""
+    round then compiles nothing (its programs are the run's own: the limits are data). lbfgsb is the
+    shipped default, sqp the race's method (CMA-ES generations, then its Jacobian), adam the default warm-up."""
     from tuning.train import problem_method
 
     cfg = short_tune(**{"simulation.duration": 0.042})
     plain = setup(cfg)  # compiles the forward evaluator of this shape
     before = len(_BACKEND_COMPILES)
-    pb = setup(cfg, warm="lbfgsb")
-    assert len(_BACKEND_COMPILES) > before  # the gradient compiled ahead, in the thread
+    pb = setup(cfg, warm=method)
+    assert any(name == "fatjax-compile-ahead" for _, name in _BACKEND_COMPILES[before:])  # compiled in the thread
     for a, b in ((plain.train_limits, pb.train_limits), (plain.val_limits, pb.val_limits), (plain.initial_val_metrics.mse_task, pb.initial_val_metrics.mse_task)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    m = problem_method(pb, "lbfgsb")
+    m = problem_method(pb, method)
     before = len(_BACKEND_COMPILES)
     _, info = m.step(m.init(initial_theta(pb.params, pb.spec)), 0)
-    assert len(_BACKEND_COMPILES) == before and np.isfinite(info.loss)
+    assert _BACKEND_COMPILES[before:] == [] and np.isfinite(info.loss)
     # a warm-up that fails is raised in the caller's thread, not lost in the other
     with pytest.raises(KeyError, match="no-such-method"):
         setup(cfg, warm="no-such-method")

@@ -63,7 +63,9 @@ def setup(config: Config, warm: str | None = None) -> Problem:
     (Method.warmup on the same training data with placeholder voltage limits: the limits are data, so
     the compiled programs are the run's own). Tracing is Python and takes turns with the main thread,
     but XLA's compilations of the forward evaluator and of the method's gradient run side by side: on
-    the 2-core machine a cold tuning job's setup and first round took 2-3 s less (docs/tuning.md)."""
+    the 2-core machine a cold tuning job's setup and first round took 2-3 s less (docs/tuning.md). A
+    method's programs compiled per instance rather than in tuning.methods' shared cache (lbfgs's update,
+    a small program: its line search calls the objective back) compile again in its first round."""
     use_precision(config)
     spec = parse_tune(config)
     params, static = build(config, save_every=0)
@@ -76,9 +78,13 @@ def setup(config: Config, warm: str | None = None) -> Problem:
     if warm is not None:
         placeholder = Problem(config, spec, params, static, train, val, ones_t, ones_v, None)
         ahead = _Ahead(lambda: problem_method(placeholder, warm).warmup(theta0))
-    # (an error here leaves the daemon thread to finish or die with the process)
-    _, (_, m_train) = evaluate(theta0, params, train, ones_t)
-    _, (_, m_val) = evaluate(theta0, params, val, ones_v)
+    try:
+        _, (_, m_train) = evaluate(theta0, params, train, ones_t)
+        _, (_, m_val) = evaluate(theta0, params, val, ones_v)
+    except BaseException:
+        if ahead is not None:  # no thread left compiling behind the caller (nor inside XLA at exit); its own error is dropped
+            ahead.thread.join()
+        raise
     if ahead is not None:
         ahead.join()
     return Problem(
