@@ -388,3 +388,13 @@ def test_setup_compiles_the_methods_programs_beside_the_initial_gains_and_change
     # a warm-up that fails is raised in the caller's thread, not lost in the other
     with pytest.raises(KeyError, match="no-such-method"):
         setup(cfg, warm="no-such-method")
+
+
+@pytest.mark.slow  # a short tuning run (its programs may be cached by the tests before)
+def test_train_says_what_its_setup_is_doing(tmp_path, capsys):
+    """The setup (sampling, the initial gains, the compilations: ~20 s of a cold job) is announced and timed on
+    stderr before the progress bar starts, so a cold job's terminal is never silent."""
+    train(short_tune(**{"tune.iterations": 1}), tmp_path / "o", progress=True)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("tuning (lbfgsb): sampling the scenarios, evaluating the initial gains and compiling")
+    assert err[1].startswith("tuning (lbfgsb): set up in ") and err[1].endswith(" s")

@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -359,8 +360,6 @@ def drive(
             note = f"loss {info.loss:.4g}" + (f" |g| {info.grad_norm:.3g}" if info.grad_norm == info.grad_norm else "")
             bar.update(1, note + (f" val {val:.4g}" if val == val else "") + f" best {best_val:.4g}")
         elif progress and iterations is None and k % 5 == 0:
-            import sys
-
             print(f"{label}: {k} iterations, {counters['wall_s']:.1f} s, best val {best_val:.4g}", file=sys.stderr)
         if info.done:  # converged or stopped (lbfgsb): further iterations would evaluate nothing
             break
@@ -387,7 +386,15 @@ def train(
     payload = check_resume(config, out) if resume else None  # before any compilation
     out.mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter()
-    pb = problem or setup(config, warm=method or parse_tune(config).method)
+    if problem is None:
+        name = method or parse_tune(config).method
+        if progress:  # the longest silent part of a cold job: say what it is doing
+            print(f"tuning ({name}): sampling the scenarios, evaluating the initial gains and compiling the method's programs ...",
+                  file=sys.stderr, flush=True)
+        problem = setup(config, warm=name)
+        if progress:
+            print(f"tuning ({name}): set up in {time.perf_counter() - t_setup:.1f} s", file=sys.stderr, flush=True)
+    pb = problem
     setup_s = time.perf_counter() - t_setup
     spec = pb.spec
     m = problem_method(pb, method)
