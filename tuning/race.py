@@ -74,9 +74,15 @@ def run_race(
     if budget_s is None and budget_rollouts is None:
         budget_s = DEFAULT_BUDGET_S
     t_start = time.perf_counter()
+    if progress:  # a cold race's first half minute: say what it is doing
+        print("race: sampling the scenarios, evaluating the initial gains, compiling the loss and timing its gradient ...",
+              file=sys.stderr, flush=True)
     pb = setup(config)
     spec = pb.spec
     cost = measure_grad_cost(pb)
+    if progress:
+        print(f"race: set up in {time.perf_counter() - t_start:.1f} s; one scenario-gradient = {cost['grad_cost']:.2f} rollouts",
+              file=sys.stderr, flush=True)
     evaluate = make_evaluator(pb.static, spec)
     init_m = pb.initial_val_metrics
     s_init = summarize(init_m)
