@@ -380,15 +380,20 @@ def test_resume_is_exact_for_sqp_with_bfgs(tmp_path):
 
 
 @pytest.mark.slow
-def test_race_outputs_are_written_and_consistent(problem, tmp_path):
+def test_race_outputs_are_written_and_consistent(problem, tmp_path, capsys):
     """A short race by rollout budget: four files; the CSV, JSON and table agree; each method's best
-    validation loss, re-evaluated from the gains saved in race.json, matches to 1e-9."""
+    validation loss, re-evaluated from the gains saved in race.json, matches to 1e-9. On stderr, the setup is
+    announced and timed with the gradient's measured cost before the first method compiles."""
     import csv
 
     from tuning.race import RACE_FILES, run_race, write_race
     from tuning.train import make_evaluator
 
-    race = run_race(problem.config, METHODS, budget_rollouts=40, progress=False)
+    race = run_race(problem.config, METHODS, budget_rollouts=40, progress=True)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("race: sampling the scenarios") and err[1].startswith("race: set up in ")
+    assert f"one scenario-gradient = {race['cost']['grad_cost']:.2f} rollouts" in err[1]
+    assert err[2].startswith(f"race: {METHODS[0]} compiled in ")
     write_race(race, tmp_path, "fatjax-tune race (test)")
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(RACE_FILES)
     saved = json.loads((tmp_path / "race.json").read_text())
