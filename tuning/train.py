@@ -386,15 +386,15 @@ def train(
     payload = check_resume(config, out) if resume else None  # before any compilation
     out.mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter()
-    if problem is None:
+    pb = problem
+    if pb is None:
         name = method or parse_tune(config).method
         if progress:  # the longest silent part of a cold job: say what it is doing
             print(f"tuning ({name}): sampling the scenarios, evaluating the initial gains and compiling the method's programs ...",
                   file=sys.stderr, flush=True)
-        problem = setup(config, warm=name)
+        pb = setup(config, warm=name)
         if progress:
             print(f"tuning ({name}): set up in {time.perf_counter() - t_setup:.1f} s", file=sys.stderr, flush=True)
-    pb = problem
     setup_s = time.perf_counter() - t_setup
     spec = pb.spec
     m = problem_method(pb, method)
