@@ -61,16 +61,28 @@ def test_whole_loop_kernels_are_added_when_asked_and_the_variable_overrides():
         use_cpu_defaults({WHOLE_LOOPS_ENV: "sometimes"})
 
 
-def test_only_the_race_takes_whole_loop_kernels_by_default():
+def test_fatjax_tune_takes_whole_loop_kernels_except_grad_cost():
     from fatjax.cli.main import main as fatjax_main
     from fatjax.identify.cli import main as identify_main
-    from tuning.cli import _is_race
+    from tuning.cli import _whole_loops
     from tuning.cli import main as tune_main
 
-    assert tune_main.whole_loops is _is_race  # the entry point hands the predicate to run_entry
+    assert tune_main.whole_loops is _whole_loops  # the entry point hands the predicate to run_entry
     assert fatjax_main.whole_loops is None and identify_main.whole_loops is None
-    assert _is_race(["race", "configs/tune_proposed.toml", "--out", "x"])
-    assert not _is_race(["configs/tune_proposed.toml", "--out", "x"]) and not _is_race([])
+    for args in (["race", "configs/tune_proposed.toml", "--out", "x"], ["configs/tune_proposed.toml", "--out", "x"],
+                 ["compare", "--out", "x"], ["evaluate", "configs/tune_proposed.toml", "--out", "x"]):
+        assert _whole_loops(args), args
+    assert not _whole_loops(["grad-cost", "configs/tune_proposed.toml"])
+
+
+def test_whole_loops_active_reads_the_flag_or_a_large_enough_threshold():
+    from fatjax.util.xla import LOOP_FLAG, LOOP_OPTION, whole_loops_active
+
+    assert whole_loops_active({"XLA_FLAGS": f"{FLAG} {LOOP_FLAG}"})
+    assert not whole_loops_active({"XLA_FLAGS": FLAG}) and not whole_loops_active({})
+    assert whole_loops_active({"XLA_FLAGS": f"--xla_backend_extra_options={LOOP_OPTION}=10000000"})
+    assert not whole_loops_active({"XLA_FLAGS": f"--xla_backend_extra_options={LOOP_OPTION}=65536"})  # takes no tuning loop
+    assert not whole_loops_active({"XLA_FLAGS": f"--xla_backend_extra_options={LOOP_OPTION}=lots"})
 
 
 def test_the_defaults_switch_adds_nothing_but_a_bad_loops_value_is_still_refused():

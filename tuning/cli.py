@@ -304,13 +304,16 @@ def run_grad_cost(args: argparse.Namespace) -> int:
     return 0
 
 
-def _is_race(args: Sequence[str]) -> bool:
-    """`fatjax-tune race ...`: its methods' clocks exclude compilation, so it takes XLA:CPU's
-    whole-loop kernels (2-3x faster value-and-gradient rounds, longer compiles; fatjax.util.xla)."""
-    return bool(args) and args[0] == "race"
+def _whole_loops(args: Sequence[str]) -> bool:
+    """Every fatjax-tune command but grad-cost takes XLA:CPU's whole-loop kernels (fatjax.util.xla):
+    the race, whose methods' clocks exclude compilation (2-3x faster value-and-gradient rounds), and
+    the training (train, compare, evaluate's job), whose value-and-gradient then compiles with rolled
+    stages (tuning.train.training_stages; docs/performance.md, "Rolled stages"). grad-cost keeps the
+    thunk runtime, the library's default, where its tables were measured."""
+    return not (args and args[0] == "grad-cost")
 
 
-@entry_point("fatjax-tune", whole_loops=_is_race)
+@entry_point("fatjax-tune", whole_loops=_whole_loops)
 def main(argv: Sequence[str] | None = None) -> int:
     return run_with_subcommands(
         argv, _tune_parser,

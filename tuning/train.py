@@ -57,8 +57,22 @@ def _limits(spec: TuneSpec, metrics: Any, n: int) -> jax.Array:
     return jnp.full((n,), float(spec.voltage_limit) * spec.voltage_margin)
 
 
-def setup(config: Config, warm: str | None = None) -> Problem:
+def training_stages() -> str:
+    """What `simulation.stages = "auto"` means for fatjax-tune's training (train, compare, evaluate's job):
+    "rolled" under XLA:CPU's whole-loop kernels, which those commands take (fatjax.util.xla), "inline"
+    otherwise. A cold job is compile-bound: under whole-loop kernels the rolled stages compile the
+    value-and-gradient about 3x faster for calls about 1.4x slower, and their forward is the fastest there;
+    under the thunk runtime rolled calls are slower still (docs/performance.md, "Rolled stages")."""
+    from fatjax.util.xla import whole_loops_active
+
+    return "rolled" if jax.default_backend() == "cpu" and whole_loops_active() else "inline"
+
+
+def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") -> Problem:
     """Sample the training and validation sets and evaluate the initial gains on both.
+
+    auto_stages: the stage layout (Static.stages) where the config leaves simulation.stages at "auto":
+    "inline" (the race, grad-cost) or "rolled" (training: `training_stages()`).
 
     warm: a method name (tune.method's registry) whose programs compile in a second thread meanwhile
     (Method.warmup on the same training data with placeholder voltage limits: the limits are data, so
@@ -70,6 +84,8 @@ def setup(config: Config, warm: str | None = None) -> Problem:
     use_precision(config)
     spec = parse_tune(config)
     params, static = build(config, save_every=0)
+    if static.stages == "auto":
+        static = dataclasses.replace(static, stages=auto_stages)
     train = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.train_samples, spec.seed).items()}
     val = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.validation_samples, spec.validation_seed).items()}
     evaluate = make_evaluator(static, spec)
@@ -392,7 +408,7 @@ def train(
         if progress:  # the longest silent part of a cold job: say what it is doing
             print(f"tuning ({name}): sampling the scenarios, evaluating the initial gains and compiling the method's programs ...",
                   file=sys.stderr, flush=True)
-        pb = setup(config, warm=name)
+        pb = setup(config, warm=name, auto_stages=training_stages())
         if progress:
             print(f"tuning ({name}): set up in {time.perf_counter() - t_setup:.1f} s", file=sys.stderr, flush=True)
     setup_s = time.perf_counter() - t_setup

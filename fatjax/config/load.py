@@ -61,6 +61,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "integrator": Field("str", "rk4", choices=("rk4", "etd4", "lawson4", "euler"),
                             doc="fixed-step method: rk4; etd4 / lawson4 integrate the current loop's decay (R + Kc)/L exactly "
                                 "(exponential RK4, docs/performance.md), so Kc sets no step limit; euler for comparisons"),
+        "stages": Field("str", "auto", choices=("auto", "inline", "rolled"),
+                        doc="an RK step's stages: inline (a copy of the vector field per stage; values from the fast formulation, "
+                            "derivatives from the straightforward one) or rolled (the straightforward formulation for both, its "
+                            "stages a loop over one copy: a quarter of the program to compile, faster only under whole-loop "
+                            "kernels); auto: rolled in fatjax-tune's training under whole-loop kernels, else inline "
+                            "(docs/performance.md, \"Rolled stages\")"),
         "save_every": Field("int", 1, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "
                             "non-uniform as the steps; a remainder of steps at the end is not recorded)"),
         "divergence_threshold": number(1e6, "positive", "|q|, |q'| or |I| beyond this counts as divergence"),
@@ -650,6 +656,7 @@ def build(cfg: Config, save_every: int | None = None, fitted: bool = True):
         grid=time_grid(cfg, fitted=False),
         save_every=sim["save_every"] if save_every is None else save_every,
         divergence_threshold=sim["divergence_threshold"],
+        stages=sim["stages"],
     )
     if fitted:
         static, _, fit = _fit_static(params, static, sim)

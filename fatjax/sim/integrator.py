@@ -16,7 +16,9 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 VectorField = Callable[[Array, Any], tuple[Array, Any]]
@@ -106,14 +108,21 @@ def exp_coefficients(tab: Tableau, z: Array) -> ExpCoefficients:
 
 
 def rk_step(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any,
-            stiff: tuple[slice, Array] | None = None, all_aux: bool = False) -> tuple[Array, Any]:
+            stiff: tuple[slice, Array] | None = None, all_aux: bool = False, rolled: bool = False) -> tuple[Array, Any]:
     """One step of `tab` on y (m,); aux from the first stage (all_aux: a tuple of every stage's aux,
     in stage order: a quantity integrated by the step is sum_s (dt / b_div) b[s] of its stage rates).
 
     stiff = (entries, rate): for an exponential tableau, y[entries]' = -rate y[entries] + N
     with rate (1/s, the entries' shape) integrated exactly; None or a classic tableau: plain RK.
     The classic combinations round as the textbook RK4 (y + (dt/6)(k1 + 2 k2 + 2 k3 + k4)).
+
+    rolled: the stages as a lax.scan over one copy of f (the tableau's rows read by stage index,
+    its structural zeros adding exact zeros) instead of one inlined copy per stage; equal to
+    rounding. A quarter of the program to trace and compile, slower calls: what pays where is
+    measured in docs/performance.md ("Rolled stages").
     """
+    if rolled:
+        return _rk_step_rolled(tab, f, y, stage_inputs, dt, stiff, all_aux)
     ks: list[Array] = []
     ys: list[Array] = []
     aux = None
@@ -153,6 +162,47 @@ def rk_step(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[Any, Any
     return y_new, aux
 
 
+def _rk_step_rolled(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any,
+                    stiff: tuple[slice, Array] | None, all_aux: bool) -> tuple[Array, Any]:
+    """rk_step with the stages in a lax.scan (rk_step's `rolled`): the rates k_s and stage states Y_s
+    are carried as (S, m) arrays, row s written by stage s; the same coefficients as rk_step's."""
+    n_st = len(tab.node)
+    a_full = np.zeros((n_st, n_st))
+    for s, row in enumerate(tab.a):
+        a_full[s, : len(row)] = row
+    a_mat, b_vec = jnp.asarray(a_full, y.dtype), jnp.asarray(tab.b, y.dtype)
+    node = jnp.asarray(tab.node)
+    inputs = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *stage_inputs)  # (3, ...) by node
+    coef = None
+    if tab.exponential and stiff is not None:
+        sl, rate = stiff
+        coef = exp_coefficients(tab, -rate * dt)
+        y_lin = y[sl]
+        zero = jnp.zeros_like(coef.e_step)
+        e_stage = jnp.stack(coef.e_stage)  # (S, |sl|)
+        a_exp = jnp.stack([jnp.stack([zero if j >= len(row) or row[j] is None else row[j] for j in range(n_st)])
+                           for row in coef.a])  # (S, S, |sl|), structural zeros as zeros
+
+    def stage(carry: tuple[Array, Array], s: Array) -> tuple[tuple[Array, Array], Any]:
+        ks, ys = carry
+        y_s = y + dt * jnp.sum(a_mat[s][:, None] * ks, axis=0)
+        if coef is not None:
+            lin = e_stage[s] * y_lin + dt * jnp.sum(a_exp[s] * (ks[:, sl] + rate * ys[:, sl]), axis=0)
+            y_s = y_s.at[sl].set(lin)
+        k, aux = f(y_s, jax.tree_util.tree_map(lambda x: x[node[s]], inputs))
+        return (ks.at[s].set(k), ys.at[s].set(y_s)), aux
+
+    empty = jnp.zeros((n_st,) + y.shape, y.dtype)
+    (ks, ys), auxes = jax.lax.scan(stage, (empty, empty), jnp.arange(n_st))
+    first = jax.tree_util.tree_map(lambda x: x[0], auxes)
+    aux = tuple(jax.tree_util.tree_map(lambda x, s=s: x[s], auxes) for s in range(n_st)) if all_aux else first
+    y_new = y + (dt / tab.b_div) * jnp.sum(b_vec[:, None] * ks, axis=0)
+    if coef is not None:
+        lin = coef.e_step * y_lin + dt * jnp.sum(jnp.stack(coef.b) * (ks[:, sl] + rate * ys[:, sl]), axis=0)
+        y_new = y_new.at[sl].set(lin)
+    return y_new, aux
+
+
 def rk4(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: float) -> tuple[Array, Any]:
     """Classic fourth-order Runge-Kutta step; stable for |lambda dt| < 2.78 on the real axis."""
     return rk_step(TABLEAUS["rk4"], f, y, stage_inputs, dt)
@@ -164,12 +214,12 @@ def euler(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: floa
 
 
 def integrator(name: str) -> Callable[..., tuple[Array, Any]]:
-    """step(f, y, stage_inputs, dt, stiff=None, all_aux=False) of the tableau `name`."""
+    """step(f, y, stage_inputs, dt, stiff=None, all_aux=False, rolled=False) of the tableau `name`."""
     tab = TABLEAUS[name]
 
     def step(f: VectorField, y: Array, stage_inputs: tuple[Any, Any, Any], dt: Any, stiff: tuple[slice, Array] | None = None,
-             all_aux: bool = False) -> tuple[Array, Any]:
-        return rk_step(tab, f, y, stage_inputs, dt, stiff, all_aux)
+             all_aux: bool = False, rolled: bool = False) -> tuple[Array, Any]:
+        return rk_step(tab, f, y, stage_inputs, dt, stiff, all_aux, rolled)
 
     step.__name__ = name
     return step

@@ -95,7 +95,8 @@ def _straightforward(params: Params, static: Static, residuals: tuple[bool, Arra
         # Double where: once diverged, step from the (finite) initial state so that
         # neither values nor gradients of the discarded branch can be NaN.
         y_in = jnp.where(diverged, y0, y)
-        y_new, auxes = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), h, stiff, all_aux=residuals is not None)
+        y_new, auxes = integrate(field, y_in, ((r0, on), (rh, on), (r1, on)), h, stiff, all_aux=residuals is not None,
+                                 rolled=static.stages == "rolled")
         aux = auxes[0] if residuals is not None else auxes
         plant_part = y_new[:n_plant]
         bad = ~jnp.all(jnp.isfinite(y_new)) | (jnp.max(jnp.abs(plant_part)) > static.divergence_threshold)

@@ -71,10 +71,12 @@ _rollout_fast_primal.defjvp(_rollout_fast_jvp, symbolic_zeros=True)
 
 
 def _dispatch(params: Params, static: Static, fast: Callable[[Params, Static], RolloutResult]) -> RolloutResult:
-    """`fast` where the controller has a LinearForm and the integrator a tableau, else the straightforward formulation."""
+    """`fast` where the controller has a LinearForm and the integrator a tableau, else the straightforward
+    formulation; always the straightforward one with rolled stages (static.stages = "rolled": under XLA:CPU's
+    whole-loop kernels, where it is chosen, it also computes values faster than the fast one; docs/performance.md)."""
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
-    if static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
+    if static.stages != "rolled" and static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
         return fast(params, static)
     return _rollout_reference(params, static)
 

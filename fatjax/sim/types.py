@@ -28,7 +28,11 @@ class Static:
     save_every: record a trajectory sample every this many steps (0: none, the cheapest
     for optimisation; a grid whose step count it does not divide runs the remainder
     unrecorded at the end); divergence_threshold: a plant state entry beyond it (or any
-    non-finite state) counts as divergence.
+    non-finite state) counts as divergence; stages: an RK step's stage layout, "inline" (a copy of the
+    vector field per stage: values from the fast formulation, derivatives from the straightforward one) or
+    "rolled" (the straightforward formulation for values and derivatives, its stages a lax.scan over one copy
+    of the field: fatjax.sim.integrator.rk_step); "auto" is read as "inline" here (fatjax-tune's training
+    resolves it: tuning.train.training_stages).
     """
 
     n_links: int = 2
@@ -39,6 +43,7 @@ class Static:
     grid: TimeGrid = TimeGrid()
     save_every: int = 0
     divergence_threshold: float = 1e6
+    stages: str = "auto"
 
     @property
     def basis_terms(self) -> int:

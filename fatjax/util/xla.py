@@ -13,10 +13,11 @@ thunk runtime runs a while loop's body as one task per kernel, about half a micr
 raising that threshold (`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000`)
 compiles every loop body into one function. Small programs then run 2-3x faster (one rollout,
 the tuner's 8-scenario value-and-gradient) and compile 1.5-3x longer (docs/performance.md,
-"Whole-loop kernels", prints both and their commands). `fatjax-tune race` takes them (its
-methods' clocks exclude compilation); the other commands do not unless the variable says so
-(their jobs are compile-bound from a cold cache: the shipped tuning job took 61.8 s with them
-against 52.8 s without).
+"Whole-loop kernels", prints both and their commands). `fatjax-tune` takes them, every subcommand
+but grad-cost: the race (its methods' clocks exclude compilation) and the training, whose gradient then
+compiles with rolled stages (tuning.train.training_stages; with inline stages the shipped tuning job
+took 61.8 s with them against 52.8 s without, with rolled stages 23.0-24.3 s against 31-38 s:
+docs/performance.md, "Rolled stages"); the other commands do not unless the variable says so.
 
 The user's own XLA_FLAGS win: if they name an option (for the loops, any
 `xla_backend_extra_options`), it is not added; FATJAX_XLA_DEFAULTS=off adds nothing either (whole-loop
@@ -88,6 +89,24 @@ def other_loop_flags(flags: str) -> str | None:
     if "xla_backend_extra_options" in flags:
         return None
     return " ".join([*tokens, LOOP_FLAG])
+
+
+def whole_loops_active(environ: Mapping[str, str] | None = None) -> bool:
+    """Whether this process's XLA_FLAGS compile every loop body into one function: LOOP_FLAG, or the
+    user's own LOOP_OPTION at 10^7 bytes or more (what takes every loop of the tuning programs,
+    docs/performance.md). What a command reads to choose what suits that code generation (the
+    training's stage layout, tuning.train.auto_stages)."""
+    flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
+    if LOOP_FLAG in flags.split():
+        return True
+    for token in flags.replace(",", " ").split():
+        key, _, value = token.rpartition("=")
+        if key.endswith(LOOP_OPTION):
+            try:
+                return int(value) >= 10**7
+            except ValueError:
+                return False
+    return False
 
 
 def codegen_summary(environ: Mapping[str, str] | None = None) -> str:

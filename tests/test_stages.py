@@ -1,0 +1,119 @@
+"""Rolled stages (simulation.stages = "rolled"): the RK step's stages as a lax.scan over one copy of the
+vector field, equal to the inlined stages to rounding in every tableau (values, every stage's aux, the
+exact decay of the exponential schemes), in the rollout (values, gradients, stage residuals, vmap), and
+chosen by fatjax-tune's training only under whole-loop kernels."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from cases import assert_rollouts_agree, passive_arm, short_tune
+
+from fatjax import build, load_config, replace
+from fatjax.config.load import ConfigError
+from fatjax.sim.integrator import INTEGRATORS, TABLEAUS
+from fatjax.sim.reference import stage_residuals
+from fatjax.sim.rollout import rollout, rollout_direct, rollout_reference
+
+
+def _field_with_aux():
+    """The passive arm plus a decaying 5th entry (the 'current'), aux = (y, input): every stage's is checked."""
+    arm = passive_arm()
+
+    def f(y, u):
+        d, _ = arm(y[:4], None)
+        return jnp.concatenate([d, jnp.stack([-30.0 * y[4] + jnp.sin(y[0]) + u])]), (y, u)
+
+    return f
+
+
+@pytest.mark.parametrize("name", list(TABLEAUS))
+def test_rolled_step_equals_the_inlined_one_in_every_tableau(name):
+    f = _field_with_aux()
+    y = jnp.array([0.3, 0.5, 0.2, -0.1, 0.7])
+    inputs = (jnp.array(0.1), jnp.array(0.2), jnp.array(0.3))  # distinct per node, so a wrong node index shows
+    stiff = (slice(4, 5), jnp.array([4000.0])) if TABLEAUS[name].exponential else None
+    h = 1e-2  # rate h = 40 for the exponential schemes: far past RK4's limit, the exact decay carries it
+    inl, aux_i = INTEGRATORS[name](f, y, inputs, h, stiff, all_aux=True)
+    rol, aux_r = INTEGRATORS[name](f, y, inputs, h, stiff, all_aux=True, rolled=True)
+    np.testing.assert_allclose(np.asarray(rol), np.asarray(inl), rtol=1e-14, atol=1e-15)
+    assert len(aux_r) == len(aux_i) == len(TABLEAUS[name].b)
+    for a, b in zip(jax.tree_util.tree_leaves(aux_r), jax.tree_util.tree_leaves(aux_i), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=1e-15)
+    first = INTEGRATORS[name](f, y, inputs, h, stiff, rolled=True)[1]  # without all_aux: the first stage's
+    np.testing.assert_allclose(np.asarray(first[0]), np.asarray(y), rtol=0, atol=0)
+
+
+def _short(stages, **over):
+    cfg = load_config("configs/circle.toml", {"simulation.duration": 0.1, "simulation.integrator": "etd4", "payload.mass": 2.0,
+                                              "payload.t_on": 0.03, "payload.t_off": 0.07, "simulation.stages": stages, **over})
+    return build(cfg, save_every=0)
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "etd4"])
+def test_a_rolled_rollout_equals_the_inlined_one(integrator):
+    params, rolled = _short("rolled", **{"simulation.integrator": integrator})
+    inline = dataclasses.replace(rolled, stages="inline")
+    assert_rollouts_agree(rollout(params, rolled), rollout(params, inline), 1e-12)
+    # rolled: the straightforward formulation computes the values (rollout and rollout_direct alike)
+    assert_rollouts_agree(rollout_direct(params, rolled), rollout_reference(params, inline), 1e-13)
+
+
+@pytest.mark.slow
+def test_rolled_gradients_and_stage_residuals_equal_the_inlined_ones():
+    params, rolled = _short("rolled", **{"simulation.duration": 0.04})
+    inline = dataclasses.replace(rolled, stages="inline")
+    g = {"Kp": params.controller.gains.Kp, "Kc": params.controller.gains.Kc}
+
+    def loss(x, static):
+        p = replace(params, {"proposed.Kp": x["Kp"], "proposed.Kc": x["Kc"]})
+        m = rollout(p, static).metrics
+        return m.mse_task + 1e-3 * m.mse_current
+
+    for a, b in ((jax.grad(loss)(g, rolled), jax.grad(loss)(g, inline)),
+                 (jax.jacfwd(loss)(g, rolled), jax.jacfwd(loss)(g, inline))):
+        for k in g:
+            np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-9)
+    residuals = jax.jit(stage_residuals, static_argnums=1)
+    rows_r, rows_i = residuals(params, rolled, 0.5)[0], residuals(params, inline, 0.5)[0]
+    np.testing.assert_allclose(np.asarray(rows_r), np.asarray(rows_i), rtol=1e-11, atol=1e-14)
+
+
+def test_a_vmapped_rolled_rollout_equals_a_loop_and_does_not_retrace():
+    params, rolled = _short("rolled", **{"simulation.duration": 0.03, "payload.t_on": 0.01, "payload.t_off": 0.02})
+    masses = jnp.array([0.0, 1.5, 4.0])
+    traces = []
+
+    def one(m):
+        traces.append(1)
+        return rollout(replace(params, {"payload.mass": m}), rolled).metrics.mse_task
+
+    batched = jax.jit(jax.vmap(one))
+    got = batched(masses)
+    batched(masses + 0.1)
+    assert len(traces) == 1  # one trace for two calls of the same shapes
+    loop = [float(rollout(replace(params, {"payload.mass": m}), rolled).metrics.mse_task) for m in masses]
+    np.testing.assert_allclose(np.asarray(got), loop, rtol=1e-12)
+
+
+def test_a_bad_stages_value_names_the_key():
+    with pytest.raises(ConfigError, match="simulation.stages") as e:
+        load_config("configs/circle.toml", {"simulation.stages": "unrolled"})
+    assert "\n" not in str(e.value)
+
+
+def test_training_takes_rolled_stages_only_under_whole_loop_kernels(monkeypatch):
+    import tuning.train as tr
+    from fatjax.util.xla import FLAG, LOOP_FLAG
+
+    monkeypatch.setenv("XLA_FLAGS", f"{FLAG} {LOOP_FLAG}")  # read by training_stages (this process compiled long ago)
+    assert tr.training_stages() == "rolled"
+    monkeypatch.setenv("XLA_FLAGS", FLAG)
+    assert tr.training_stages() == "inline"
+    cfg = short_tune()
+    assert tr.setup(cfg, auto_stages="rolled").static.stages == "rolled"  # "auto" in the config: the caller's choice
+    assert tr.setup(cfg).static.stages == "inline"  # the race's and grad-cost's
+    pinned = short_tune(**{"simulation.stages": "inline"})
+    assert tr.setup(pinned, auto_stages="rolled").static.stages == "inline"  # the config's own value wins
