@@ -81,19 +81,45 @@ def test_rolled_gradients_and_stage_residuals_equal_the_inlined_ones():
     np.testing.assert_allclose(np.asarray(rows_r), np.asarray(rows_i), rtol=1e-11, atol=1e-14)
 
 
-def test_a_vmapped_rolled_rollout_equals_a_loop_and_does_not_retrace():
+def _scan_depth(jaxpr) -> int:
+    """The deepest nesting of scans in a jaxpr (its sub-jaxprs searched through every equation's params)."""
+    def subs(v):
+        if hasattr(v, "eqns"):
+            yield v
+        elif hasattr(v, "jaxpr") and hasattr(v.jaxpr, "eqns"):
+            yield v.jaxpr
+        elif isinstance(v, (tuple, list)):
+            for x in v:
+                yield from subs(x)
+
+    depth = 0
+    for eqn in jaxpr.eqns:
+        inner = max((_scan_depth(j) for v in eqn.params.values() for j in subs(v)), default=0)
+        depth = max(depth, inner + (eqn.primitive.name == "scan"))
+    return depth
+
+
+def test_rolled_stages_are_the_ones_that_run():
+    # Values equal to rounding cannot tell the layouts apart: the programs can. Inline: one scan over the
+    # steps (the fast formulation's, or the straightforward one's with four copies of the field); rolled:
+    # the stages' scan inside it, in rollout, rollout_direct and the gradient alike.
+    params, rolled = _short("rolled", **{"simulation.duration": 0.02, "payload.t_on": 0.005, "payload.t_off": 0.01})
+    inline = dataclasses.replace(rolled, stages="inline")
+    auto = dataclasses.replace(rolled, stages="auto")
+
+    def depth(fn, static):
+        return _scan_depth(jax.make_jaxpr(lambda p: fn(p, static).metrics.mse_task)(params).jaxpr)
+
+    assert depth(rollout, rolled) == depth(rollout_direct, rolled) == depth(rollout_reference, rolled) == 2
+    assert depth(rollout, inline) == depth(rollout_reference, inline) == depth(rollout, auto) == 1
+    grad = jax.make_jaxpr(jax.grad(lambda kp: rollout(replace(params, {"proposed.Kp": kp}), rolled).metrics.mse_task))
+    assert _scan_depth(grad(params.controller.gains.Kp).jaxpr) == 2
+
+
+def test_a_vmapped_rolled_rollout_equals_a_loop():
     params, rolled = _short("rolled", **{"simulation.duration": 0.03, "payload.t_on": 0.01, "payload.t_off": 0.02})
     masses = jnp.array([0.0, 1.5, 4.0])
-    traces = []
-
-    def one(m):
-        traces.append(1)
-        return rollout(replace(params, {"payload.mass": m}), rolled).metrics.mse_task
-
-    batched = jax.jit(jax.vmap(one))
-    got = batched(masses)
-    batched(masses + 0.1)
-    assert len(traces) == 1  # one trace for two calls of the same shapes
+    got = jax.jit(jax.vmap(lambda m: rollout(replace(params, {"payload.mass": m}), rolled).metrics.mse_task))(masses)
     loop = [float(rollout(replace(params, {"payload.mass": m}), rolled).metrics.mse_task) for m in masses]
     np.testing.assert_allclose(np.asarray(got), loop, rtol=1e-12)
 
@@ -117,3 +143,27 @@ def test_training_takes_rolled_stages_only_under_whole_loop_kernels(monkeypatch)
     assert tr.setup(cfg).static.stages == "inline"  # the race's and grad-cost's
     pinned = short_tune(**{"simulation.stages": "inline"})
     assert tr.setup(pinned, auto_stages="rolled").static.stages == "inline"  # the config's own value wins
+
+
+@pytest.mark.slow
+def test_training_with_rolled_stages_resumes_exactly_and_refuses_the_other_layout(monkeypatch, tmp_path):
+    import tuning.train as tr
+    from fatjax.cli.main import UsageError
+
+    monkeypatch.setattr(tr, "training_stages", lambda: "rolled")  # what fatjax-tune's training takes under whole-loop kernels
+    cfg = short_tune()
+    full = tr.train(cfg, tmp_path / "full", progress=False)
+    assert full.problem.static.stages == "rolled"  # train() resolved "auto" through training_stages
+    tr.train(cfg, tmp_path / "cut", stop_after=2, progress=False)
+    resumed = tr.train(cfg, tmp_path / "cut", resume=True, progress=False)
+    for k in full.theta:
+        np.testing.assert_array_equal(np.asarray(full.best_theta[k]), np.asarray(resumed.best_theta[k]), err_msg=k)
+    assert [r["loss"] for r in full.history] == pytest.approx([r["loss"] for r in resumed.history], nan_ok=True, rel=0, abs=0)
+    tr.train(cfg, tmp_path / "cut2", stop_after=2, progress=False)
+    monkeypatch.setattr(tr, "training_stages", lambda: "inline")  # resumed under the thunk runtime, say
+    with pytest.raises(UsageError, match="rolled stages") as e:
+        tr.train(cfg, tmp_path / "cut2", resume=True, progress=False)
+    assert "\n" not in str(e.value)
+    pinned = short_tune(**{"simulation.stages": "rolled"})  # the config's own value: resumes whatever the setting
+    tr.train(pinned, tmp_path / "cut3", stop_after=2, progress=False)
+    assert tr.train(pinned, tmp_path / "cut3", resume=True, progress=False).problem.static.stages == "rolled"

@@ -127,6 +127,7 @@ def evaluate(config: Config, config_path: str, out: Path, overrides: list[str]) 
         "wall_s": wall,
         "method": report["method"],
         "codegen": codegen_summary(),  # the job's process inherits this one's XLA_FLAGS
+        "stages": report.get("stages"),  # the job's RK stage layout (its held-out evaluation here runs inline)
         "job_timing": report.get("timing"),
         "held_out": held_out(config, table[kind]),
         "targets": TARGETS,

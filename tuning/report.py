@@ -113,6 +113,7 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
         "skipped_steps": result.skipped,
         "wall_time_s": result.wall_time,
         "timing": timing(result),
+        "stages": pb.static.stages,  # the RK stage layout the run took (simulation.stages, resolved)
         "budget": spec.budget(),
     }
     atomic_write_text(out / "report.json", json.dumps(json_safe(report), indent=2) + "\n")

@@ -68,6 +68,12 @@ def training_stages() -> str:
     return "rolled" if jax.default_backend() == "cpu" and whole_loops_active() else "inline"
 
 
+def resolved_stages(config: Config, auto_stages: str) -> str:
+    """The stage layout a run of `config` takes: its simulation.stages, or auto_stages where that is "auto"."""
+    stages = config["simulation"]["stages"]
+    return auto_stages if stages == "auto" else stages
+
+
 def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") -> Problem:
     """Sample the training and validation sets and evaluate the initial gains on both.
 
@@ -84,8 +90,7 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") 
     use_precision(config)
     spec = parse_tune(config)
     params, static = build(config, save_every=0)
-    if static.stages == "auto":
-        static = dataclasses.replace(static, stages=auto_stages)
+    static = dataclasses.replace(static, stages=resolved_stages(config, auto_stages))
     train = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.train_samples, spec.seed).items()}
     val = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.validation_samples, spec.validation_seed).items()}
     evaluate = make_evaluator(static, spec)
@@ -264,13 +269,21 @@ def refuse_earlier_checkpoint(out: str | Path) -> None:
         raise UsageError(f"--out: {out} holds the checkpoint of an earlier run; continue it with --resume, or replace it with --force")
 
 
-def check_resume(config: Config, out: str | Path) -> dict[str, Any]:
-    """Read and check `out`'s checkpoint against `config` (cheap: before any compilation)."""
+def check_resume(config: Config, out: str | Path, stages: str | None = None) -> dict[str, Any]:
+    """Read and check `out`'s checkpoint against `config` (cheap: before any compilation); stages: the
+    stage layout this run takes (Static.stages), which must be the checkpoint's (their values differ in
+    the last bits, so a resume across layouts would not be exact). A checkpoint without the field
+    (written before the fifteenth session) ran inline."""
     from fatjax.cli.main import UsageError
 
     payload = read_checkpoint(Path(out) / CHECKPOINT)
     if payload["fingerprint"] != config_fingerprint(config):
         raise UsageError(f"--resume: the checkpoint in {out} was made with a different config (or --seed)")
+    made = payload.get("stages", "inline")
+    if stages is not None and made != stages:
+        raise UsageError(f"--resume: the checkpoint in {out} was made with {made} stages and this run would take {stages} "
+                         f"(simulation.stages = \"auto\" follows FATJAX_XLA_WHOLE_LOOPS); resume with the same setting, "
+                         f"or set simulation.stages = \"{made}\"")
     return payload
 
 
@@ -367,7 +380,7 @@ def drive(
         history.append(_row(k, info.loss, info.grad_norm, val, best_val, counters, grad_cost, point))
         if out is not None and checkpoint_every and (k % checkpoint_every == 0 or k == iterations or k == stop_after or info.done):
             payload = {
-                "fingerprint": fingerprint, "method": method.name, "step": k, "best_val": best_val,
+                "fingerprint": fingerprint, "stages": pb.static.stages, "method": method.name, "step": k, "best_val": best_val,
                 "best_theta": {n: np.asarray(v) for n, v in best_theta.items()}, "history": history,
                 "counters": counters, "state": method.dump(state),
             }
@@ -399,7 +412,8 @@ def train(
     """
     out = Path(out)
     t_start = time.perf_counter()
-    payload = check_resume(config, out) if resume else None  # before any compilation
+    stages = problem.static.stages if problem is not None else resolved_stages(config, training_stages())
+    payload = check_resume(config, out, stages) if resume else None  # before any compilation
     out.mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter()
     pb = problem
@@ -408,7 +422,7 @@ def train(
         if progress:  # the longest silent part of a cold job: say what it is doing
             print(f"tuning ({name}): sampling the scenarios, evaluating the initial gains and compiling the method's programs ...",
                   file=sys.stderr, flush=True)
-        pb = setup(config, warm=name, auto_stages=training_stages())
+        pb = setup(config, warm=name, auto_stages=stages)
         if progress:
             print(f"tuning ({name}): set up in {time.perf_counter() - t_setup:.1f} s", file=sys.stderr, flush=True)
     setup_s = time.perf_counter() - t_setup

@@ -64,7 +64,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "stages": Field("str", "auto", choices=("auto", "inline", "rolled"),
                         doc="an RK step's stages: inline (a copy of the vector field per stage; values from the fast formulation, "
                             "derivatives from the straightforward one) or rolled (the straightforward formulation for both, its "
-                            "stages a loop over one copy: a quarter of the program to compile, faster only under whole-loop "
+                            "stages a loop over one copy: one copy to compile instead of four, faster only under whole-loop "
                             "kernels); auto: rolled in fatjax-tune's training under whole-loop kernels, else inline "
                             "(docs/performance.md, \"Rolled stages\")"),
         "save_every": Field("int", 1, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "

@@ -117,9 +117,10 @@ def rk_step(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[Any, Any
     The classic combinations round as the textbook RK4 (y + (dt/6)(k1 + 2 k2 + 2 k3 + k4)).
 
     rolled: the stages as a lax.scan over one copy of f (the tableau's rows read by stage index,
-    its structural zeros adding exact zeros) instead of one inlined copy per stage; equal to
-    rounding. A quarter of the program to trace and compile, slower calls: what pays where is
-    measured in docs/performance.md ("Rolled stages").
+    its structural zeros adding exact zeros, 0 x k) instead of one inlined copy per stage; equal to
+    rounding, not to the bit (the combinations are sums over the rows, in another order). One copy
+    of f to trace and compile instead of four, slower calls: what pays where is measured in
+    docs/performance.md ("Rolled stages").
     """
     if rolled:
         return _rk_step_rolled(tab, f, y, stage_inputs, dt, stiff, all_aux)
@@ -176,8 +177,9 @@ def _rk_step_rolled(tab: Tableau, f: VectorField, y: Array, stage_inputs: tuple[
     coef = None
     if tab.exponential and stiff is not None:
         sl, rate = stiff
-        coef = exp_coefficients(tab, -rate * dt)
         y_lin = y[sl]
+        rate = jnp.broadcast_to(rate, y_lin.shape)  # a scalar rate too: the stacked coefficients need the entries' shape
+        coef = exp_coefficients(tab, -rate * dt)
         zero = jnp.zeros_like(coef.e_step)
         e_stage = jnp.stack(coef.e_stage)  # (S, |sl|)
         a_exp = jnp.stack([jnp.stack([zero if j >= len(row) or row[j] is None else row[j] for j in range(n_st)])

@@ -116,7 +116,8 @@ with respect to one gain at 2.7x a forward pass this way, against 3.7x through `
 (docs/performance.md, "Forward-mode sensitivities"). For reverse mode (jax.grad) use `rollout`: the
 straightforward formulation's checkpointed scan compiles much faster backwards (docs/tuning.md).
 Where the fast formulation does not apply (a controller without a LinearForm, such as the nominal
-one, or an integrator without a tableau) both are the straightforward formulation. Under
+one, or an integrator without a tableau), and with rolled stages (static.stages = "rolled", what
+fatjax-tune's training takes under whole-loop kernels), both are the straightforward formulation. Under
 differentiation `rollout` returns the straightforward formulation's values alongside the derivatives,
 this one the fast formulation's: they agree to rounding.
 """

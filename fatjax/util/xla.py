@@ -95,7 +95,7 @@ def whole_loops_active(environ: Mapping[str, str] | None = None) -> bool:
     """Whether this process's XLA_FLAGS compile every loop body into one function: LOOP_FLAG, or the
     user's own LOOP_OPTION at 10^7 bytes or more (what takes every loop of the tuning programs,
     docs/performance.md). What a command reads to choose what suits that code generation (the
-    training's stage layout, tuning.train.auto_stages)."""
+    training's stage layout, tuning.train.training_stages)."""
     flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
     if LOOP_FLAG in flags.split():
         return True
