@@ -2,10 +2,11 @@
 (simulation.stages), under the thunk runtime and under whole-loop kernels: Python tracing and
 lowering, XLA compilation, and the median of 5 calls, each setting in a fresh process, in turn:
 
-    FATJAX_CACHE_DIR=off python docs/probes/rolled_stages.py configs/tune_proposed.toml [ROUNDS]
+    FATJAX_CACHE_DIR=off python docs/probes/rolled_stages.py configs/tune_proposed.toml [ROUNDS] [--forward] [KEY=VALUE ...]
 
-One process: `python docs/probes/rolled_stages.py CONFIG --one STAGES` (the process's XLA_FLAGS decide
-the code generation). Every program is the config's own (its training set at its initial gains, the
+--forward times the forward only; KEY=VALUE are config overrides (tune.train_samples=80: a CMA-ES
+generation's batch). One process: `python docs/probes/rolled_stages.py CONFIG --one STAGES [--forward]
+[KEY=VALUE ...]` (the process's XLA_FLAGS decide the code generation). Every program is the config's own (its training set at its initial gains, the
 paper gains' voltage limits); inline's forward is the fast formulation, rolled's the straightforward one.
 """
 
@@ -16,7 +17,7 @@ import sys
 import time
 
 
-def one(config: str, stages: str) -> None:
+def one(config: str, stages: str, forward_only: bool, overrides: list[str]) -> None:
     import dataclasses
 
     import jax
@@ -32,7 +33,7 @@ def one(config: str, stages: str) -> None:
     from fatjax.studies.sweep import sample
     from tuning.spec import parse_tune
 
-    cfg = load_config(config, [])
+    cfg = load_config(config, overrides)
     spec = parse_tune(cfg)
     params, static = build(cfg, save_every=0)
     static = dataclasses.replace(static, stages=stages)
@@ -46,7 +47,8 @@ def one(config: str, stages: str) -> None:
         return batch_loss(th, *a)[0]
 
     out = [codegen_summary(), stages]
-    for name, fn in (("forward", jax.jit(loss)), ("value_and_grad", jax.jit(jax.value_and_grad(loss)))):
+    programs = [("forward", jax.jit(loss))] + ([] if forward_only else [("value_and_grad", jax.jit(jax.value_and_grad(loss)))])
+    for name, fn in programs:
         t0 = time.perf_counter()
         lowered = fn.trace(theta, params, train, limits).lower()
         t1 = time.perf_counter()
@@ -62,7 +64,7 @@ def one(config: str, stages: str) -> None:
     print("|".join(out), flush=True)
 
 
-def main(config: str, rounds: int) -> None:
+def main(config: str, rounds: int, extra: list[str]) -> None:
     from fatjax.util.xla import FLAG, LOOP_FLAG
 
     settings = [(codegen, stages) for codegen in ("thunk", "whole") for stages in ("inline", "rolled")]
@@ -70,7 +72,7 @@ def main(config: str, rounds: int) -> None:
     for r in range(rounds):
         for codegen, stages in settings if r % 2 == 0 else settings[::-1]:
             env = {**os.environ, "XLA_FLAGS": FLAG if codegen == "thunk" else f"{FLAG} {LOOP_FLAG}", "FATJAX_CACHE_DIR": "off"}
-            res = subprocess.run([sys.executable, __file__, config, "--one", stages], env=env, capture_output=True, text=True, check=True)
+            res = subprocess.run([sys.executable, __file__, config, "--one", stages, *extra], env=env, capture_output=True, text=True, check=True)
             line = [x for x in res.stdout.splitlines() if "|" in x][-1]
             parts = line.split("|")
             nums = [float(x) for p in parts[2:] for x in p.split()[1:4]]
@@ -79,11 +81,19 @@ def main(config: str, rounds: int) -> None:
     print("\nmedians over the rounds (s): forward trace+lower, compile, call | value_and_grad trace+lower, compile, call")
     for key, runs in rows.items():
         med = [statistics.median(col) for col in zip(*runs, strict=True)]
-        print(f"  {key[0]:5s} {key[1]:6s}  " + " ".join(f"{x:7.3f}" for x in med[:3]) + "  | " + " ".join(f"{x:7.3f}" for x in med[3:]))
+        tail = ("  | " + " ".join(f"{x:7.3f}" for x in med[3:])) if len(med) > 3 else ""
+        print(f"  {key[0]:5s} {key[1]:6s}  " + " ".join(f"{x:7.3f}" for x in med[:3]) + tail)
 
 
 if __name__ == "__main__":
-    if "--one" in sys.argv:
-        one(sys.argv[1], sys.argv[sys.argv.index("--one") + 1])
+    args = sys.argv[1:]
+    fwd = "--forward" in args
+    if "--one" in args:
+        i = args.index("--one")
+        stages = args[i + 1]
+        rest = [a for a in args[1:i] + args[i + 2 :] if a != "--forward"]
+        one(args[0], stages, fwd, rest)
     else:
-        main(sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 2)
+        rounds = int(args[1]) if len(args) > 1 and args[1].isdigit() else 2
+        rest = [a for a in args[1:] if not a.isdigit()]
+        main(args[0], rounds, rest)
