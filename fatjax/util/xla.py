@@ -16,7 +16,7 @@ the tuner's 8-scenario value-and-gradient) and compile 1.5-3x longer (docs/perfo
 "Whole-loop kernels", prints both and their commands). `fatjax-tune` takes them, every subcommand
 but grad-cost: the race (its methods' clocks exclude compilation) and the training, whose gradient then
 compiles with rolled stages (tuning.train.training_stages; with inline stages the shipped tuning job
-took 61.8 s with them against 52.8 s without, with rolled stages 23.0-24.3 s against 31-38 s:
+took 61.8 s with them against 52.8 s without, with rolled stages 23.0-24.6 s against 33.7-35.5 s:
 docs/performance.md, "Rolled stages"); the other commands do not unless the variable says so.
 
 The user's own XLA_FLAGS win: if they name an option (for the loops, any
