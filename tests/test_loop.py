@@ -68,3 +68,43 @@ def test_batched_as_batches_the_tree_where_the_witness_is_batched_only():
     # a tree already batched stays so; a pytree of leaves, each batched
     jax.vmap(lambda w: probe(batched_as({"c": const, "w": w}, w)["c"]) + probe(batched_as(w, w)))(jnp.arange(4.0))
     assert seen == [True, True]
+
+
+def _linearizations(monkeypatch):
+    """A list that grows by one for every loop body lax.scan's linearisation rule linearises."""
+    import jax._src.lax.control_flow.loops as loops
+
+    calls = []
+    real = loops.ad.linearize_jaxpr
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loops.ad, "linearize_jaxpr", counted)
+    return calls
+
+
+def test_batched_as_gives_the_carry_a_tangent_where_the_witness_has_one(monkeypatch):
+    # lax.scan's linearisation finds the carry leaves with a tangent by a fixpoint, linearising the body
+    # once more for each found after a step; a carry that starts with one is linearised once.
+    def f(p, start):
+        def body(c, _):
+            return c * p, None
+
+        return jnp.sum(jax.lax.scan(body, start(jnp.ones(3), p), None, length=4)[0])
+
+    calls = _linearizations(monkeypatch)
+    jax.clear_caches()  # linearize_jaxpr memoises: count from a cold cache each time
+    g = jax.grad(f)(2.0, batched_as)
+    n_as = len(calls)
+    calls.clear()
+    jax.clear_caches()
+    g_plain = jax.grad(f)(2.0, lambda tree, w: tree)
+    assert n_as == len(calls) - 1  # the fixpoint's second pass, which batched_as saves
+    assert float(g) == float(g_plain) == 3 * 4 * 2.0**3
+    # forward mode and its vmap as before; the instantiated tangent is a zero
+    np.testing.assert_array_equal(np.asarray(jax.jvp(lambda p: batched_as(jnp.ones(3), p), (2.0,), (1.0,))[1]), np.zeros(3))
+    # its transpose sends the witness a zero cotangent even for a NaN one (a select, not 0 x ct)
+    _, back = jax.vjp(lambda w: batched_as(jnp.ones(3), w), jnp.array([2.0, 3.0]))
+    np.testing.assert_array_equal(np.asarray(back(jnp.full(3, jnp.nan))[0]), np.zeros(2))

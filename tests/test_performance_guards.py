@@ -150,6 +150,41 @@ def test_a_fast_rollout_evaluates_few_sincos(monkeypatch, short_cfg):
     assert len(calls) <= 48, (len(calls), calls)
 
 
+def test_a_rollouts_gradient_linearises_its_scan_body_once(monkeypatch, short_cfg):
+    # The tracing-time guard for reverse mode: lax.scan's linearisation linearises the loop body once more
+    # for every carry leaf it finds with a tangent only after a step. The closed loop's carry starts with
+    # one wherever the parameters have one (fatjax.sim.loop.batched_as), so the gradient's time loop is
+    # linearised once, in both stage layouts: about 0.5 s of the tuning gradient's tracing
+    # (docs/performance.md). Counted against the same trace with batched_as replaced by the identity.
+    import dataclasses
+
+    import jax._src.lax.control_flow.loops as loops
+
+    import fatjax.sim.reference as reference
+
+    params, static = build(short_cfg(**{"simulation.duration": 0.003}), save_every=0)
+    calls = []
+    real = loops.ad.linearize_jaxpr
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loops.ad, "linearize_jaxpr", counted)
+    kp = params.controller.gains.Kp
+    counts, variants = {}, (("batched_as", reference.batched_as), ("identity", lambda tree, w: tree))
+    for stages in ("inline", "rolled"):
+        st = dataclasses.replace(static, stages=stages)
+        for name, witness in variants:
+            monkeypatch.setattr(reference, "batched_as", witness)
+            calls.clear()
+            jax.clear_caches()  # linearize_jaxpr memoises: count from a cold cache each time
+            jax.make_jaxpr(jax.grad(lambda k, st=st: rollout_reference(replace(params, {"proposed.Kp": k}), st).metrics.mse_task))(kp)
+            counts[stages, name] = len(calls)
+    for stages in ("inline", "rolled"):
+        assert counts[stages, "batched_as"] == counts[stages, "identity"] - 1, counts
+
+
 def test_a_vmapped_rollout_batches_its_scan_body_once(monkeypatch, short_cfg):
     # The tracing-time guard (not a timing): lax.scan's batching rule batches the loop body once more
     # for every carry leaf it finds batched only after a step. The closed loop's carry starts batched

@@ -5,9 +5,11 @@ lax.scan's rules processed a loop body (batching, jvp, partial evaluation: a fix
 
     FATJAX_CACHE_DIR=off python docs/probes/trace_passes.py configs/tune_proposed.toml
     FATJAX_CACHE_DIR=off python docs/probes/trace_passes.py configs/tune_proposed.toml --without
+    FATJAX_CACHE_DIR=off python docs/probes/trace_passes.py configs/tune_proposed.toml --rolled
 
 --without: the carry's start unbatched as before (fatjax.sim.loop.batched_as replaced by the identity in
-both formulations), for an A/B in two processes. The limits are placeholders (ones): the loss printed is
+both formulations), for an A/B in two processes; --rolled: the training's stage layout
+(simulation.stages = "rolled"; under the thunk runtime here unless XLA_FLAGS says otherwise). The limits are placeholders (ones): the loss printed is
 not the tuning loss, only a check that both settings compute the same numbers.
 """
 
@@ -35,7 +37,7 @@ if "--without" in sys.argv:
     fast.batched_as = reference.batched_as = lambda tree, witness: tree
 
 passes: collections.Counter = collections.Counter()
-for mod, name in ((batching, "batch_jaxpr"), (ad, "jvp_jaxpr"), (pe, "partial_eval_jaxpr_nounits_fwd")):
+for mod, name in ((batching, "batch_jaxpr"), (ad, "jvp_jaxpr"), (ad, "linearize_jaxpr"), (pe, "partial_eval_jaxpr_nounits_fwd")):
     real = getattr(mod, name)
 
     def counted(*a, _real=real, _name=name, **k):
@@ -48,6 +50,10 @@ cfg = load_config(sys.argv[1])
 use_precision(cfg)
 spec = parse_tune(cfg)
 params, static = build(cfg, save_every=0)
+if "--rolled" in sys.argv:  # the training's stage layout (simulation.stages = "rolled")
+    import dataclasses
+
+    static = dataclasses.replace(static, stages="rolled")
 train = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.train_samples, spec.seed).items()}
 theta0 = initial_theta(params, spec)
 loss = make_batch_loss(static, spec)

@@ -5,12 +5,14 @@ fatjax.sim.fast are built on these)."""
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from jax import Array
+from jax.custom_derivatives import SymbolicZero
 from jax.flatten_util import ravel_pytree
 
 from fatjax.controllers import Controller, ControllerInputs, Reference, make_controller
@@ -77,21 +79,46 @@ def _batched_as_rule(axis_size: int, in_batched: list[Any], tree: Any, witness: 
 
 @jax.custom_jvp
 def batched_as(tree: Any, witness: Any) -> Any:
-    """`tree` unchanged, but under jax.vmap batched wherever any leaf of `witness` is.
+    """`tree` unchanged, but under jax.vmap batched wherever any leaf of `witness` is, and under
+    differentiation with a tangent (zero where it has none) wherever `witness` has one.
 
     Why: lax.scan's batching rule finds the carry leaves a vmap batches by a fixpoint, batching the
-    loop body once more each time it finds another. A closed loop's state starts equal across the
-    scenarios of a batch (unbatched) and is batched after one step, so a vmapped rollout's body was
-    batched twice: half of the Python tracing of the tuning loss. A carry that starts batched
-    (`batched_as(carry0, params)`) is batched once, into the same program. Values and derivatives
-    are those of the identity in `tree`."""
+    loop body once more each time it finds another; its linearisation (jax.grad, jax.linearize) finds
+    the carry leaves with a nonzero tangent the same way. A closed loop's state starts equal across
+    the scenarios of a batch (unbatched), and independent of the gains being tuned (a symbolic zero
+    tangent), and is both after one step, so a vmapped rollout's body was batched twice and its
+    gradient's body linearised twice: half of the Python tracing of the tuning loss each. A carry that
+    starts batched and with a tangent (`batched_as(carry0, params)`) is batched once and linearised
+    once, into the same programs. Values and derivatives are those of the identity in `tree` (the
+    instantiated tangents are zeros)."""
     return _batched_as_dispatch(tree, witness)
 
 
-@batched_as.defjvp
+def _anchored(t: Any, like: Any, anchor: Array) -> Any:
+    """A zero tangent for `like` where t is a symbolic zero of a float leaf, t itself otherwise. The zero is
+    a select, with a constant false mask, of the witness's tangent (`anchor`, 0-d): a linear function of
+    it, which linearisation keeps as a tangent (a constant zeros array it drops as a symbolic zero), whose
+    transpose sends the witness a zero cotangent whatever the carry's (not 0 x ct: NaN for a NaN ct)."""
+    if not (isinstance(t, SymbolicZero) and jnp.issubdtype(jnp.result_type(like), jnp.inexact)):
+        return t
+    shape, dtype = jnp.shape(like), jnp.result_type(like)
+    return jax.lax.select(jnp.zeros(shape, bool), jnp.broadcast_to(anchor.astype(dtype), shape), jnp.zeros(shape, dtype))
+
+
+@functools.partial(batched_as.defjvp, symbolic_zeros=True)
 def _batched_as_jvp(primals: tuple[Any, Any], tangents: tuple[Any, Any]) -> tuple[Any, Any]:
-    (tree, witness), (d_tree, _) = primals, tangents
-    return batched_as(tree, witness), d_tree
+    (tree, witness), (d_tree, d_witness) = primals, tangents
+    out = batched_as(tree, witness)
+    live = [t for t in jax.tree_util.tree_leaves(d_witness, is_leaf=_is_zero)
+            if not isinstance(t, SymbolicZero) and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]
+    if not live:
+        return out, d_tree
+    anchor = jnp.sum(live[0])
+    return out, jax.tree_util.tree_map(lambda t, like: _anchored(t, like, anchor), d_tree, tree, is_leaf=_is_zero)
+
+
+def _is_zero(t: Any) -> bool:
+    return isinstance(t, SymbolicZero)
 
 
 def scan_steps(step: Callable, sample: Callable, carry0: Any, xs: Any, n_steps: int, save_every: int) -> tuple[Any, Sample | None]:
