@@ -95,16 +95,21 @@ def test_batched_as_gives_the_carry_a_tangent_where_the_witness_has_one(monkeypa
         return jnp.sum(jax.lax.scan(body, start(jnp.ones(3), p), None, length=4)[0])
 
     calls = _linearizations(monkeypatch)
-    jax.clear_caches()  # linearize_jaxpr memoises: count from a cold cache each time
     g = jax.grad(f)(2.0, batched_as)
     n_as = len(calls)
     calls.clear()
-    jax.clear_caches()
     g_plain = jax.grad(f)(2.0, lambda tree, w: tree)
     assert n_as == len(calls) - 1  # the fixpoint's second pass, which batched_as saves
     assert float(g) == float(g_plain) == 3 * 4 * 2.0**3
-    # forward mode and its vmap as before; the instantiated tangent is a zero
+    # forward mode: the instantiated tangent is a zero, for an inf witness tangent too; under vmap, both ways
     np.testing.assert_array_equal(np.asarray(jax.jvp(lambda p: batched_as(jnp.ones(3), p), (2.0,), (1.0,))[1]), np.zeros(3))
+    np.testing.assert_array_equal(np.asarray(jax.jvp(lambda p: batched_as(jnp.ones(3), p), (2.0,), (jnp.inf,))[1]), np.zeros(3))
+    ps = jnp.array([1.0, 2.0, 3.0])
+    for vj in (jax.vmap(lambda p: jax.jvp(lambda q: f(q, batched_as), (p,), (1.0,))),
+               lambda ps: jax.jvp(jax.vmap(lambda q: f(q, batched_as)), (ps,), (jnp.ones(3),))):
+        val, tan = vj(ps)
+        np.testing.assert_array_equal(np.asarray(tan), [float(jax.grad(f)(p, lambda t, w: t)) for p in ps])
+        np.testing.assert_array_equal(np.asarray(val), [float(f(p, lambda t, w: t)) for p in ps])
     # its transpose sends the witness a zero cotangent even for a NaN one (a select, not 0 x ct)
     _, back = jax.vjp(lambda w: batched_as(jnp.ones(3), w), jnp.array([2.0, 3.0]))
     np.testing.assert_array_equal(np.asarray(back(jnp.full(3, jnp.nan))[0]), np.zeros(2))

@@ -154,8 +154,9 @@ def test_a_rollouts_gradient_linearises_its_scan_body_once(monkeypatch, short_cf
     # The tracing-time guard for reverse mode: lax.scan's linearisation linearises the loop body once more
     # for every carry leaf it finds with a tangent only after a step. The closed loop's carry starts with
     # one wherever the parameters have one (fatjax.sim.loop.batched_as), so the gradient's time loop is
-    # linearised once, in both stage layouts: about 0.5 s of the tuning gradient's tracing
-    # (docs/performance.md). Counted against the same trace with batched_as replaced by the identity.
+    # linearised once, in both stage layouts (the rolled tuning gradient's tracing 12% shorter, the job's setup
+    # 0.9-1.3 s shorter: docs/performance.md). Counted against the same trace with batched_as replaced by the
+    # identity, through the unjitted formulation (a jitted one would reuse its first trace).
     import dataclasses
 
     import jax._src.lax.control_flow.loops as loops
@@ -178,8 +179,7 @@ def test_a_rollouts_gradient_linearises_its_scan_body_once(monkeypatch, short_cf
         for name, witness in variants:
             monkeypatch.setattr(reference, "batched_as", witness)
             calls.clear()
-            jax.clear_caches()  # linearize_jaxpr memoises: count from a cold cache each time
-            jax.make_jaxpr(jax.grad(lambda k, st=st: rollout_reference(replace(params, {"proposed.Kp": k}), st).metrics.mse_task))(kp)
+            jax.make_jaxpr(jax.grad(lambda k, st=st: reference.rollout_straightforward(replace(params, {"proposed.Kp": k}), st).metrics.mse_task))(kp)
             counts[stages, name] = len(calls)
     for stages in ("inline", "rolled"):
         assert counts[stages, "batched_as"] == counts[stages, "identity"] - 1, counts

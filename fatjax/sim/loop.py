@@ -80,14 +80,15 @@ def _batched_as_rule(axis_size: int, in_batched: list[Any], tree: Any, witness: 
 @jax.custom_jvp
 def batched_as(tree: Any, witness: Any) -> Any:
     """`tree` unchanged, but under jax.vmap batched wherever any leaf of `witness` is, and under
-    differentiation with a tangent (zero where it has none) wherever `witness` has one.
+    differentiation with a tangent (zero where it has none) wherever `witness` (or `tree`) has one.
 
     Why: lax.scan's batching rule finds the carry leaves a vmap batches by a fixpoint, batching the
     loop body once more each time it finds another; its linearisation (jax.grad, jax.linearize) finds
     the carry leaves with a nonzero tangent the same way. A closed loop's state starts equal across
     the scenarios of a batch (unbatched), and independent of the gains being tuned (a symbolic zero
-    tangent), and is both after one step, so a vmapped rollout's body was batched twice and its
-    gradient's body linearised twice: half of the Python tracing of the tuning loss each. A carry that
+    tangent), and is both after one step, so a vmapped rollout's body was batched twice (half of the
+    tuning loss's forward tracing) and its gradient's body linearised twice (12% of the rolled gradient's
+    tracing, 0.9-1.3 s of the tuning job's setup: docs/performance.md). A carry that
     starts batched and with a tangent (`batched_as(carry0, params)`) is batched once and linearised
     once, into the same programs. Values and derivatives are those of the identity in `tree` (the
     instantiated tangents are zeros)."""
@@ -109,11 +110,12 @@ def _anchored(t: Any, like: Any, anchor: Array) -> Any:
 def _batched_as_jvp(primals: tuple[Any, Any], tangents: tuple[Any, Any]) -> tuple[Any, Any]:
     (tree, witness), (d_tree, d_witness) = primals, tangents
     out = batched_as(tree, witness)
-    live = [t for t in jax.tree_util.tree_leaves(d_witness, is_leaf=_is_zero)
+    # any live float tangent anchors the zeros (the witness's, or the tree's own where only it has one)
+    live = [t for t in jax.tree_util.tree_leaves((d_witness, d_tree), is_leaf=_is_zero)
             if not isinstance(t, SymbolicZero) and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]
     if not live:
         return out, d_tree
-    anchor = jnp.sum(live[0])
+    anchor = jnp.sum(jnp.real(live[0]))  # real: a complex tangent anchors a real leaf without a cast warning
     return out, jax.tree_util.tree_map(lambda t, like: _anchored(t, like, anchor), d_tree, tree, is_leaf=_is_zero)
 
 
