@@ -57,3 +57,18 @@ def assert_rollouts_agree(fast, ref, rtol=1e-12):
         else:
             assert a == b, name
     assert_close_to_scale(fast.final_state, ref.final_state, rtol, "final_state")
+
+
+def scan_linearizations(monkeypatch):
+    """A list that grows by one for every loop body lax.scan's linearisation rule linearises (jax.grad)."""
+    import jax._src.lax.control_flow.loops as loops
+
+    calls = []
+    real = loops.ad.linearize_jaxpr
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loops.ad, "linearize_jaxpr", counted)
+    return calls

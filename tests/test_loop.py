@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from cases import scan_linearizations
 
 from fatjax.sim.loop import batched_as
 
@@ -70,21 +71,6 @@ def test_batched_as_batches_the_tree_where_the_witness_is_batched_only():
     assert seen == [True, True]
 
 
-def _linearizations(monkeypatch):
-    """A list that grows by one for every loop body lax.scan's linearisation rule linearises."""
-    import jax._src.lax.control_flow.loops as loops
-
-    calls = []
-    real = loops.ad.linearize_jaxpr
-
-    def counted(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(loops.ad, "linearize_jaxpr", counted)
-    return calls
-
-
 def test_batched_as_gives_the_carry_a_tangent_where_the_witness_has_one(monkeypatch):
     # lax.scan's linearisation finds the carry leaves with a tangent by a fixpoint, linearising the body
     # once more for each found after a step; a carry that starts with one is linearised once.
@@ -94,7 +80,7 @@ def test_batched_as_gives_the_carry_a_tangent_where_the_witness_has_one(monkeypa
 
         return jnp.sum(jax.lax.scan(body, start(jnp.ones(3), p), None, length=4)[0])
 
-    calls = _linearizations(monkeypatch)
+    calls = scan_linearizations(monkeypatch)
     g = jax.grad(f)(2.0, batched_as)
     n_as = len(calls)
     calls.clear()

@@ -159,19 +159,12 @@ def test_a_rollouts_gradient_linearises_its_scan_body_once(monkeypatch, short_cf
     # identity, through the unjitted formulation (a jitted one would reuse its first trace).
     import dataclasses
 
-    import jax._src.lax.control_flow.loops as loops
+    from cases import scan_linearizations
 
     import fatjax.sim.reference as reference
 
     params, static = build(short_cfg(**{"simulation.duration": 0.003}), save_every=0)
-    calls = []
-    real = loops.ad.linearize_jaxpr
-
-    def counted(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(loops.ad, "linearize_jaxpr", counted)
+    calls = scan_linearizations(monkeypatch)
     kp = params.controller.gains.Kp
     counts, variants = {}, (("batched_as", reference.batched_as), ("identity", lambda tree, w: tree))
     for stages in ("inline", "rolled"):
