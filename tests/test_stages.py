@@ -167,3 +167,16 @@ def test_training_with_rolled_stages_resumes_exactly_and_refuses_the_other_layou
     pinned = short_tune(**{"simulation.stages": "rolled"})  # the config's own value: resumes whatever the setting
     tr.train(pinned, tmp_path / "cut3", stop_after=2, progress=False)
     assert tr.train(pinned, tmp_path / "cut3", resume=True, progress=False).problem.static.stages == "rolled"
+
+
+def test_rolled_stages_take_reverse_mode_for_auto():
+    # forward mode through the rolled formulation lost to reverse mode at 2, 4 and 8 tuned scalars
+    # (fatjax-tune grad-cost under the training's setting, docs/tuning.md): "auto" is reverse there
+    import tuning.train as tr
+
+    two = {"tune.gains": ["gamma_xi", "gamma_f"], "tune.bounds": {"gamma_xi": [1e-6, 1e-2], "gamma_f": [2e-5, 1e-2]}}
+    few = short_tune(**two)  # 2 scalars: forward mode inline
+    assert tr.setup(few).spec.mode == "auto"
+    assert tr.setup(few, auto_stages="rolled").spec.mode == "reverse"
+    pinned = short_tune(**two, **{"tune.mode": "forward"})
+    assert tr.setup(pinned, auto_stages="rolled").spec.mode == "forward"  # a chosen mode stays

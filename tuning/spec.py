@@ -103,7 +103,7 @@ TUNE_FIELDS: dict[str, Field] = {
     "hinge_sharpness": number(100.0, "positive", "s of the softplus hinge, per unit of effort / limit"),
     "effort": Field("str", "peak", choices=("peak", "rms"), doc="peak or RMS voltage"),
     "voltage_margin": number(1.0, "positive", "the limit is voltage_margin x voltage_limit"),
-    "mode": Field("str", "auto", choices=("auto", "reverse", "forward"), doc="gradient mode; auto by the number of tuned scalars"),
+    "mode": Field("str", "auto", choices=("auto", "reverse", "forward"), doc="gradient mode; auto by the number of tuned scalars (reverse mode with rolled stages, simulation.stages)"),
     "divergence_loss": number(1.0, "positive", "loss of a diverged scenario (constant: no gradient)"),
 }
 _STRUCTURED: dict[str, Any] = {"gains": None, "voltage_limit": "initial", "bounds": {}, "dist": {}}

@@ -78,7 +78,8 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") 
     """Sample the training and validation sets and evaluate the initial gains on both.
 
     auto_stages: the stage layout (Static.stages) where the config leaves simulation.stages at "auto":
-    "inline" (the race, grad-cost) or "rolled" (training: `training_stages()`).
+    "inline" (the race, grad-cost) or "rolled" (training: `training_stages()`). With rolled stages,
+    tune.mode = "auto" is reverse mode whatever the number of tuned scalars (the Problem's spec says so).
 
     warm: a method name (tune.method's registry) whose programs compile in a second thread meanwhile
     (Method.warmup on the same training data with placeholder voltage limits: the limits are data, so
@@ -91,6 +92,10 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") 
     spec = parse_tune(config)
     params, static = build(config, save_every=0)
     static = dataclasses.replace(static, stages=resolved_stages(config, auto_stages))
+    if static.stages == "rolled" and spec.mode == "auto":
+        # forward mode through the rolled straightforward formulation lost to reverse mode at every number of
+        # tuned scalars measured (2: 0.575 s against 0.264 s a value-and-gradient; docs/tuning.md, "Gradients")
+        spec = dataclasses.replace(spec, mode="reverse")
     train = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.train_samples, spec.seed).items()}
     val = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.validation_samples, spec.validation_seed).items()}
     evaluate = make_evaluator(static, spec)
