@@ -56,9 +56,10 @@ def _short(stages, **over):
 def test_a_rolled_rollout_equals_the_inlined_one(integrator):
     params, rolled = _short("rolled", **{"simulation.integrator": integrator})
     inline = dataclasses.replace(rolled, stages="inline")
-    assert_rollouts_agree(rollout(params, rolled), rollout(params, inline), 1e-12)
-    # rolled: the straightforward formulation computes the values (rollout and rollout_direct alike)
-    assert_rollouts_agree(rollout_direct(params, rolled), rollout_reference(params, inline), 1e-13)
+    assert_rollouts_agree(rollout_reference(params, rolled), rollout_reference(params, inline), 1e-12)
+    # the values of rollout and rollout_direct stay the fast formulation's, equal to the straightforward ones
+    assert_rollouts_agree(rollout(params, rolled), rollout_reference(params, rolled), 1e-12)
+    assert_rollouts_agree(rollout_direct(params, rolled), rollout(params, inline), 0.0)
 
 
 @pytest.mark.slow
@@ -102,7 +103,8 @@ def _scan_depth(jaxpr) -> int:
 def test_rolled_stages_are_the_ones_that_run():
     # Values equal to rounding cannot tell the layouts apart: the programs can. Inline: one scan over the
     # steps (the fast formulation's, or the straightforward one's with four copies of the field); rolled:
-    # the stages' scan inside it, in rollout, rollout_direct and the gradient alike.
+    # the stages' scan inside it, in the straightforward formulation and so in rollout's gradient; rollout's
+    # and rollout_direct's values are the fast formulation's in either layout.
     params, rolled = _short("rolled", **{"simulation.duration": 0.02, "payload.t_on": 0.005, "payload.t_off": 0.01})
     inline = dataclasses.replace(rolled, stages="inline")
     auto = dataclasses.replace(rolled, stages="auto")
@@ -110,7 +112,8 @@ def test_rolled_stages_are_the_ones_that_run():
     def depth(fn, static):
         return _scan_depth(jax.make_jaxpr(lambda p: fn(p, static).metrics.mse_task)(params).jaxpr)
 
-    assert depth(rollout, rolled) == depth(rollout_direct, rolled) == depth(rollout_reference, rolled) == 2
+    assert depth(rollout_reference, rolled) == 2
+    assert depth(rollout, rolled) == depth(rollout_direct, rolled) == 1
     assert depth(rollout, inline) == depth(rollout_reference, inline) == depth(rollout, auto) == 1
     grad = jax.make_jaxpr(jax.grad(lambda kp: rollout(replace(params, {"proposed.Kp": kp}), rolled).metrics.mse_task))
     assert _scan_depth(grad(params.controller.gains.Kp).jaxpr) == 2

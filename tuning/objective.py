@@ -93,7 +93,7 @@ def aggregate(losses: Array, spec: TuneSpec) -> Array:
 def rollout_for(theta: Theta, spec: TuneSpec) -> Callable[..., Any]:
     """The rollout whose derivatives suit tune.mode for theta (static, from its shapes): rollout_direct in
     forward mode (jvp through the fast formulation: cheaper for a few tangents), rollout in reverse mode.
-    Their values are the same. With rolled stages (static.stages) both are the straightforward formulation."""
+    Their values are the same."""
     return rollout_direct if pick_mode(spec.mode, theta) == "forward" else rollout
 
 

@@ -7,7 +7,8 @@ lowering, XLA compilation, and the median of 5 calls, each setting in a fresh pr
 --forward times the forward only; KEY=VALUE are config overrides (tune.train_samples=80: a CMA-ES
 generation's batch). One process: `python docs/probes/rolled_stages.py CONFIG --one STAGES [--forward]
 [KEY=VALUE ...]` (the process's XLA_FLAGS decide the code generation). Every program is the config's own (its training set at its initial gains, the
-paper gains' voltage limits); inline's forward is the fast formulation, rolled's the straightforward one.
+paper gains' voltage limits); inline's forward is the fast formulation (what `rollout` computes values with in
+either layout), rolled's the straightforward one (rollout_reference), timed for the comparison.
 """
 
 import os
@@ -33,6 +34,10 @@ def one(config: str, stages: str, forward_only: bool, overrides: list[str]) -> N
     from fatjax.studies.sweep import sample
     from tuning.spec import parse_tune
 
+    if stages == "rolled":  # the straightforward formulation's forward, rolled (rollout's values stay the fast one's)
+        from fatjax.sim.rollout import rollout_reference
+
+        objective.rollout_for = lambda theta, spec: rollout_reference
     cfg = load_config(config, overrides)
     spec = parse_tune(cfg)
     params, static = build(cfg, save_every=0)

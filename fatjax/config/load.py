@@ -62,11 +62,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
                             doc="fixed-step method: rk4; etd4 / lawson4 integrate the current loop's decay (R + Kc)/L exactly "
                                 "(exponential RK4, docs/performance.md), so Kc sets no step limit; euler for comparisons"),
         "stages": Field("str", "auto", choices=("auto", "inline", "rolled"),
-                        doc="an RK step's stages: inline (a copy of the vector field per stage; values from the fast formulation, "
-                            "derivatives from the straightforward one) or rolled (the straightforward formulation for both, its "
-                            "stages a loop over one copy: one copy to compile instead of four, faster only under whole-loop "
-                            "kernels); auto: rolled in fatjax-tune's training under whole-loop kernels, else inline "
-                            "(docs/performance.md, \"Rolled stages\")"),
+                        doc="the RK stages of the straightforward formulation (every derivative; the values stay the fast "
+                            "formulation's): inline (a copy of the vector field per stage) or rolled (a loop over one copy: one "
+                            "copy to compile instead of four, faster only under whole-loop kernels); auto: rolled in "
+                            "fatjax-tune's training under whole-loop kernels, else inline (docs/performance.md, \"Rolled stages\")"),
         "save_every": Field("int", 1, "positive", doc="steps between recorded trajectory samples (on a graded grid the samples are as "
                             "non-uniform as the steps; a remainder of steps at the end is not recorded)"),
         "divergence_threshold": number(1e6, "positive", "|q|, |q'| or |I| beyond this counts as divergence"),

@@ -72,11 +72,12 @@ _rollout_fast_primal.defjvp(_rollout_fast_jvp, symbolic_zeros=True)
 
 def _dispatch(params: Params, static: Static, fast: Callable[[Params, Static], RolloutResult]) -> RolloutResult:
     """`fast` where the controller has a LinearForm and the integrator a tableau, else the straightforward
-    formulation; always the straightforward one with rolled stages (static.stages = "rolled": under XLA:CPU's
-    whole-loop kernels, where it is chosen, it also computes values faster than the fast one; docs/performance.md)."""
+    formulation. Whatever static.stages: the stage layout is the straightforward formulation's (every
+    derivative of `rollout`); the values stay the fast formulation's, which for the standard controller are
+    about twice as fast as the rolled straightforward ones (docs/performance.md, "Rolled stages")."""
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
-    if static.stages != "rolled" and static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
+    if static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:
         return fast(params, static)
     return _rollout_reference(params, static)
 
@@ -116,8 +117,7 @@ with respect to one gain at 2.7x a forward pass this way, against 3.7x through `
 (docs/performance.md, "Forward-mode sensitivities"). For reverse mode (jax.grad) use `rollout`: the
 straightforward formulation's checkpointed scan compiles much faster backwards (docs/tuning.md).
 Where the fast formulation does not apply (a controller without a LinearForm, such as the nominal
-one, or an integrator without a tableau), and with rolled stages (static.stages = "rolled", what
-fatjax-tune's training takes under whole-loop kernels), both are the straightforward formulation. Under
+one, or an integrator without a tableau) both are the straightforward formulation. Under
 differentiation `rollout` returns the straightforward formulation's values alongside the derivatives,
 this one the fast formulation's: they agree to rounding.
 """

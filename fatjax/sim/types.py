@@ -28,11 +28,11 @@ class Static:
     save_every: record a trajectory sample every this many steps (0: none, the cheapest
     for optimisation; a grid whose step count it does not divide runs the remainder
     unrecorded at the end); divergence_threshold: a plant state entry beyond it (or any
-    non-finite state) counts as divergence; stages: an RK step's stage layout, "inline" (a copy of the
-    vector field per stage: values from the fast formulation, derivatives from the straightforward one) or
-    "rolled" (the straightforward formulation for values and derivatives, its stages a lax.scan over one copy
-    of the field: fatjax.sim.integrator.rk_step); "auto" is read as "inline" here (fatjax-tune's training
-    resolves it: tuning.train.training_stages).
+    non-finite state) counts as divergence; stages: the straightforward formulation's RK stage layout
+    (every derivative of `rollout`, and rollout_reference's values), "inline" (a copy of the vector field
+    per stage) or "rolled" (a lax.scan over one copy: fatjax.sim.integrator.rk_step); the values of
+    `rollout` stay the fast formulation's either way; "auto" is read as "inline" here (fatjax-tune's
+    training resolves it: tuning.train.training_stages).
     """
 
     n_links: int = 2
