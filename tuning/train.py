@@ -93,8 +93,8 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") 
     params, static = build(config, save_every=0)
     static = dataclasses.replace(static, stages=resolved_stages(config, auto_stages))
     if static.stages == "rolled" and spec.mode == "auto":
-        # forward mode through the rolled straightforward formulation lost to reverse mode at every number of
-        # tuned scalars measured (2: 0.575 s against 0.264 s a value-and-gradient; docs/tuning.md, "Gradients")
+        # reverse mode with rolled stages: 0.26-0.39 s a value-and-gradient at 2-4 tuned scalars, where forward
+        # mode measured 2.2-2.9x slower (through the straightforward formulation then; docs/tuning.md, "Gradients")
         spec = dataclasses.replace(spec, mode="reverse")
     train = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.train_samples, spec.seed).items()}
     val = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.validation_samples, spec.validation_seed).items()}
