@@ -61,7 +61,7 @@ def training_stages() -> str:
     """What `simulation.stages = "auto"` means for fatjax-tune's training (train, compare, evaluate's job):
     "rolled" under XLA:CPU's whole-loop kernels, which those commands take (fatjax.util.xla), "inline"
     otherwise. A cold job is compile-bound: under whole-loop kernels the rolled stages compile the
-    value-and-gradient about 3x faster for calls about 1.4x slower, and their forward is the fastest there;
+    value-and-gradient about 3x faster for calls about 1.4x slower (the values stay the fast formulation's);
     under the thunk runtime rolled calls are slower still (docs/performance.md, "Rolled stages")."""
     from fatjax.util.xla import whole_loops_active
 

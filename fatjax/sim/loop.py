@@ -95,12 +95,16 @@ def batched_as(tree: Any, witness: Any) -> Any:
     return _batched_as_dispatch(tree, witness)
 
 
+def _is_zero(t: Any) -> bool:
+    return isinstance(t, SymbolicZero)
+
+
 def _anchored(t: Any, like: Any, anchor: Array) -> Any:
     """A zero tangent for `like` where t is a symbolic zero of a float leaf, t itself otherwise. The zero is
     a select, with a constant false mask, of the witness's tangent (`anchor`, 0-d): a linear function of
     it, which linearisation keeps as a tangent (a constant zeros array it drops as a symbolic zero), whose
     transpose sends the witness a zero cotangent whatever the carry's (not 0 x ct: NaN for a NaN ct)."""
-    if not (isinstance(t, SymbolicZero) and jnp.issubdtype(jnp.result_type(like), jnp.inexact)):
+    if not (_is_zero(t) and jnp.issubdtype(jnp.result_type(like), jnp.inexact)):
         return t
     shape, dtype = jnp.shape(like), jnp.result_type(like)
     return jax.lax.select(jnp.zeros(shape, bool), jnp.broadcast_to(anchor.astype(dtype), shape), jnp.zeros(shape, dtype))
@@ -112,15 +116,11 @@ def _batched_as_jvp(primals: tuple[Any, Any], tangents: tuple[Any, Any]) -> tupl
     out = batched_as(tree, witness)
     # any live float tangent anchors the zeros (the witness's, or the tree's own where only it has one)
     live = [t for t in jax.tree_util.tree_leaves((d_witness, d_tree), is_leaf=_is_zero)
-            if not isinstance(t, SymbolicZero) and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]
+            if not _is_zero(t) and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]
     if not live:
         return out, d_tree
     anchor = jnp.sum(jnp.real(live[0]))  # real: a complex tangent anchors a real leaf without a cast warning
     return out, jax.tree_util.tree_map(lambda t, like: _anchored(t, like, anchor), d_tree, tree, is_leaf=_is_zero)
-
-
-def _is_zero(t: Any) -> bool:
-    return isinstance(t, SymbolicZero)
 
 
 def scan_steps(step: Callable, sample: Callable, carry0: Any, xs: Any, n_steps: int, save_every: int) -> tuple[Any, Sample | None]:

@@ -97,9 +97,7 @@ def whole_loops_active(environ: Mapping[str, str] | None = None) -> bool:
     docs/performance.md). What a command reads to choose what suits that code generation (the
     training's stage layout, tuning.train.training_stages)."""
     flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
-    if LOOP_FLAG in flags.split():
-        return True
-    for token in flags.replace(",", " ").split():
+    for token in flags.replace(",", " ").split():  # LOOP_FLAG is such a token, at 10^9
         key, _, value = token.rpartition("=")
         if key.endswith(LOOP_OPTION):
             try:
