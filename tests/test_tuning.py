@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from cases import short_tune
+from cases import assert_close_to_scale, short_tune
 from fdcheck import fd_check
 
 from fatjax.config.load import ConfigError, load_config
@@ -388,6 +388,90 @@ def test_setup_compiles_the_methods_programs_beside_the_initial_gains_and_change
     # a warm-up that fails is raised in the caller's thread, not lost in the other
     with pytest.raises(KeyError, match="no-such-method"):
         setup(cfg, warm="no-such-method")
+
+
+def test_the_split_loss_is_the_batch_loss_and_its_gradient():
+    """tuning.train.SplitLoss (rolled stages in reverse mode: fatjax-tune's training): its forward gives the
+    batch loss and metrics of jit(batch_loss), its value_and_grad jit(value_and_grad(loss))'s, and it is what
+    the training's evaluator and its methods' full-set gradient run."""
+    import dataclasses
+
+    from tuning.methods import full_value_and_grad
+    from tuning.train import make_evaluator, objective_of, split_loss, uses_split_loss
+
+    pb = setup(short_tune(**{"simulation.duration": 0.03}), auto_stages="rolled")
+    assert pb.static.stages == "rolled" and pb.spec.mode == "reverse" and uses_split_loss(pb.static, pb.spec)
+    assert not uses_split_loss(dataclasses.replace(pb.static, stages="inline"), pb.spec)
+    assert not uses_split_loss(pb.static, dataclasses.replace(pb.spec, mode="forward"))
+    assert not uses_split_loss(pb.static, dataclasses.replace(pb.spec, method="cmaes"))  # no gradient: the forward alone
+    theta = {k: v * 1.1 for k, v in initial_theta(pb.params, pb.spec).items()}  # not the start
+    args = (pb.params, pb.train, pb.train_limits)
+    batch_loss = make_batch_loss(pb.static, pb.spec)
+    loss, (losses, metrics) = jax.jit(batch_loss)(theta, *args)
+    value, grad = jax.jit(jax.value_and_grad(lambda th: batch_loss(th, *args)[0]))(theta)
+    split = split_loss(pb.static, pb.spec)
+    s_loss, _, (s_losses, s_metrics) = split.forward(theta, *args)
+    np.testing.assert_allclose(float(s_loss), float(loss), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(s_losses), np.asarray(losses), rtol=1e-12)
+    for name in ("mse_task", "peak_voltage", "rms_voltage"):
+        np.testing.assert_allclose(np.asarray(getattr(s_metrics, name)), np.asarray(getattr(metrics, name)), rtol=1e-12, err_msg=name)
+    obj = objective_of(pb)
+    assert full_value_and_grad(obj, pb.spec.mode) == split.value_and_grad  # the methods' full-set gradient
+    v2, g2 = full_value_and_grad(obj, pb.spec.mode)(theta, obj.data)
+    np.testing.assert_allclose(float(v2), float(value), rtol=1e-13)
+    flat = np.concatenate([np.ravel(grad[k]) for k in sorted(grad)])  # components span 13 decades: to the largest's scale
+    assert_close_to_scale(np.concatenate([np.ravel(g2[k]) for k in sorted(grad)]), flat, 1e-12, "the gradient")
+    e_loss, (e_losses, _) = make_evaluator(pb.static, pb.spec)(theta, *args)  # the evaluator: the split's forward
+    assert float(e_loss) == float(s_loss) and np.array_equal(np.asarray(e_losses), np.asarray(s_losses))
+
+
+def test_split_loss_compiles_once_for_two_callers():
+    """SplitLoss.compile from two threads at once (setup's second thread and a method's warm-up): each
+    program compiles once, and the calls after it compile nothing."""
+    from tuning.train import SplitLoss
+
+    def loss(theta, x):
+        return jnp.sum(jnp.sin(theta["a"] * x) ** 2), (jnp.cos(x),)
+
+    def forward(theta, x):
+        return jax.vjp(lambda th: loss(th, x), theta, has_aux=True)
+
+    split = SplitLoss(jax.jit(forward), jax.jit(lambda pullback, value: pullback(jnp.ones_like(value))[0]))
+    theta, x = {"a": jnp.asarray(1.3)}, jnp.linspace(0.0, 1.0, 37)
+    before = len(_BACKEND_COMPILES)
+    jobs = []
+    threads = [threading.Thread(target=lambda: jobs.append(split.compile(theta, (x,), wait=False))) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for job in jobs:
+        job.join()
+    assert len(jobs) == 2 and jobs[0] is jobs[1]
+    assert len(_BACKEND_COMPILES) - before == 2  # the backward and the forward, once each
+    before = len(_BACKEND_COMPILES)
+    value, grad = split.value_and_grad(theta, (x,))
+    assert _BACKEND_COMPILES[before:] == []
+    np.testing.assert_allclose(float(grad["a"]), float(jax.grad(lambda th: loss(th, x)[0])(theta)["a"]), rtol=1e-13)
+
+
+@pytest.mark.slow  # a rolled setup's programs for a short loss
+def test_a_rolled_setup_compiles_the_split_loss_beside_the_initial_gains():
+    """Under rolled stages (fatjax-tune's training) setup(config, warm="lbfgsb") compiles the split loss's
+    backward in its second thread while the initial gains are evaluated through its forward, and calls
+    `idle` meanwhile; lbfgsb's first round then compiles nothing."""
+    from tuning.train import problem_method
+
+    cfg = short_tune(**{"simulation.duration": 0.036})
+    calls = []
+    before = len(_BACKEND_COMPILES)
+    pb = setup(cfg, warm="lbfgsb", auto_stages="rolled", idle=lambda: calls.append(threading.current_thread().name))
+    assert calls == ["MainThread"]
+    assert any(name == "fatjax-compile-ahead" for _, name in _BACKEND_COMPILES[before:])
+    m = problem_method(pb)
+    before = len(_BACKEND_COMPILES)
+    _, info = m.step(m.init(initial_theta(pb.params, pb.spec)), 0)
+    assert _BACKEND_COMPILES[before:] == [] and np.isfinite(info.loss)
 
 
 @pytest.mark.slow  # a short tuning run (its programs may be cached by the tests before)

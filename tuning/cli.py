@@ -93,7 +93,7 @@ def run_tune(args: argparse.Namespace) -> int:
     from fatjax.util.io import check_output_dir
     from fatjax.util.rundir import run_dir
     from tuning.checks import all_steps_skipped, check_tune_budget, check_validation_set
-    from tuning.report import bounds_line, write_outputs
+    from tuning.report import bounds_line, import_plotting, write_outputs
     from tuning.train import CHECKPOINT, check_resume, refuse_earlier_checkpoint, train
 
     out = check_output_dir(args.out, "--out", TUNE_FILES)
@@ -108,7 +108,7 @@ def run_tune(args: argparse.Namespace) -> int:
     elif not args.force:
         refuse_earlier_checkpoint(out)
     with run_dir(out, "--out", f"fatjax-tune {args.config}", keep=(CHECKPOINT,)):
-        result = train(cfg, out, resume=args.resume)
+        result = train(cfg, out, resume=args.resume, idle=import_plotting)
         report = write_outputs(result, out)
         print((out / "report.md").read_text())
         print(bounds_line(report["on_bounds"]))
@@ -169,7 +169,7 @@ def run_race_cmd(args: argparse.Namespace) -> int:
 def run_compare(args: argparse.Namespace) -> int:
     from fatjax.util.io import atomic_write_text, check_output_dir
     from fatjax.util.rundir import run_dir
-    from tuning.report import write_outputs
+    from tuning.report import import_plotting, write_outputs
     from tuning.train import train
 
     if len(args.configs) != 2:
@@ -201,7 +201,7 @@ def run_compare(args: argparse.Namespace) -> int:
         for cfg, spec in zip(cfgs, specs, strict=True):
             print(f"== tuning the {spec.controller} controller ({cfg.source})", file=sys.stderr)
             sub = out / spec.controller
-            reports.append(write_outputs(train(cfg, sub), sub))
+            reports.append(write_outputs(train(cfg, sub, idle=import_plotting), sub))
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "compare.json", json.dumps(json_safe(reports), indent=2) + "\n")
         text = compare_markdown(reports)

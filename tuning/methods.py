@@ -71,7 +71,8 @@ def skipped_steps(state: Any) -> int:
     return int(state.total_notfinite)
 
 
-__all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Lbfgsb", "Method", "Objective", "RandomSearch", "Sqp", "StepInfo", "make_method"]
+__all__ = ["Adam", "Box", "Cmaes", "Lbfgs", "Lbfgsb", "Method", "Objective", "RandomSearch", "Sqp", "StepInfo", "make_method",
+           "takes_full_gradient"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +94,12 @@ class Objective:
     in the flat log-gains, built per scenario (tuning.objective.make_batch_parts_jacobian; None: sqp takes the
     Jacobian of parts by forward mode), and with tune.sqp.hessian = "gauss_newton" the smooth part's
     Gauss-Newton matrix / 2 in the same flat coordinates; value_limits(theta, data) -> (loss, c (B,)): optional, value's loss
-    and each scenario's limit c_i of parts from the same compiled call (sqp's second-order correction).
+    and each scenario's limit c_i of parts from the same compiled call (sqp's second-order correction);
+    value_and_grad(theta, data) -> (loss, d loss / d theta): optional, the reverse-mode value-and-gradient
+    as the objective compiles it (tuning.train.SplitLoss: the evaluator's program, then a backward one;
+    None: jit(value_and_grad(loss))), taken by every method that asks for the full set's gradient
+    (full_value_and_grad); compile_gradient(theta, data): optional, compiles value_and_grad for these
+    argument types without running it (lbfgsb's warmup).
     """
 
     loss: Callable[[Theta, Any], jax.Array]
@@ -106,6 +112,8 @@ class Objective:
     parts: Callable[[Theta, Any], tuple[jax.Array, jax.Array]] | None = None
     parts_jacobian: Callable[[Theta, Any], tuple[jax.Array, ...]] | None = None
     value_limits: Callable[[Theta, Any], tuple[Any, Any]] | None = None
+    value_and_grad: Callable[[Theta, Any], tuple[jax.Array, Any]] | None = None
+    compile_gradient: Callable[[Theta, Any], None] | None = None
 
 
 @dataclasses.dataclass
@@ -221,7 +229,10 @@ def _value_and_grad(f: Callable[..., jax.Array], mode: str) -> Callable[..., tup
 
 
 def full_value_and_grad(obj: Objective, mode: str = "reverse") -> Callable[..., tuple[jax.Array, Any]]:
-    """jit(value_and_grad(obj.loss)) in `mode`, cached: shared by adam, lbfgs and the race's cost probe."""
+    """jit(value_and_grad(obj.loss)) in `mode`, cached: shared by adam, lbfgs and the race's cost probe;
+    the objective's own value_and_grad where it has one (it is reverse mode: tuning.train.uses_split_loss)."""
+    if obj.value_and_grad is not None:
+        return obj.value_and_grad
     return _cached(None if obj.key is None else (obj.key, "vg", mode), lambda: jax.jit(_value_and_grad(obj.loss, mode)))
 
 
@@ -720,7 +731,10 @@ class Lbfgsb(_NumpyStateMethod):
         state = self.init(theta0)
         if self._losses is not None:
             jax.block_until_ready(self._losses(jnp.asarray(np.tile(state["best_z"], (self.screen + 1, 1))), self.obj.data))
-        self._vg(np.tile(state["best_z"], (self.K, 1)), self.obj.data)
+        if self.K == 1 and self.obj.compile_gradient is not None:  # compiled, not run (a round's time saved)
+            self.obj.compile_gradient(self.box.host_theta(state["best_z"]), self.obj.data)
+        else:
+            self._vg(np.tile(state["best_z"], (self.K, 1)), self.obj.data)
 
 
 def normal_equations(obj: Objective, box: Box) -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -1278,6 +1292,15 @@ class Sqp(_NumpyStateMethod):
         z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
         self._jac(z0, self.obj.data)
         self._cost(z0)
+
+
+def takes_full_gradient(name: str, spec: TuneSpec) -> bool:
+    """Whether method `name`'s steps take the full training set's value-and-gradient (full_value_and_grad):
+    lbfgs, lbfgsb with one start, adam when its minibatch is the whole set (tuning.train.setup compiles it
+    first when the objective has its own: Objective.compile_gradient)."""
+    if name == "adam":
+        return spec.batch >= spec.train_samples
+    return name == "lbfgs" or (name == "lbfgsb" and spec.opts("lbfgsb")["starts"] == 1)
 
 
 def make_method(name: str, spec: TuneSpec, objective: Objective, theta_like: Theta, seed: int | None = None) -> Method:

@@ -76,6 +76,11 @@ def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
     return evaluate(theta, pb.params, pb.val, pb.val_limits)[1][1]
 
 
+def import_plotting() -> None:
+    """Import what write_outputs draws with (matplotlib: about 0.45 s), ahead of time (setup's idle)."""
+    import fatjax.studies.plots  # noqa: F401
+
+
 def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
     """Write every output of a run into `out`; returns the report dict."""
     from fatjax.studies.plots import plt, save_figure

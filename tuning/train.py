@@ -19,7 +19,7 @@ import numpy as np
 from fatjax.config.load import Config, build, use_precision
 from fatjax.sim.rollout import Params, Static
 from fatjax.studies.sweep import sample
-from tuning.methods import Method, Objective, StepInfo, make_method
+from tuning.methods import Method, Objective, StepInfo, make_method, takes_full_gradient
 from tuning.objective import (
     Theta,
     aggregate,
@@ -74,7 +74,7 @@ def resolved_stages(config: Config, auto_stages: str) -> str:
     return auto_stages if stages == "auto" else stages
 
 
-def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") -> Problem:
+def setup(config: Config, warm: str | None = None, auto_stages: str = "inline", idle: Callable[[], Any] | None = None) -> Problem:
     """Sample the training and validation sets and evaluate the initial gains on both.
 
     auto_stages: the stage layout (Static.stages) where the config leaves simulation.stages at "auto":
@@ -87,7 +87,10 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") 
     but XLA's compilations of the forward evaluator and of the method's gradient run side by side: on
     the 2-core machine a cold tuning job's setup and first round took 2-3 s less (docs/tuning.md). A
     method's programs compiled per instance rather than in tuning.methods' shared cache (lbfgs's update,
-    a small program: its line search calls the objective back) compile again in its first round."""
+    a small program: its line search calls the objective back) compile again in its first round.
+
+    idle: called in this thread once its evaluations are done, while the second thread may still be
+    compiling (the wait's time put to use: fatjax-tune imports its plotting there)."""
     use_precision(config)
     spec = parse_tune(config)
     params, static = build(config, save_every=0)
@@ -104,7 +107,22 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") 
     ahead = None
     if warm is not None:
         placeholder = Problem(config, spec, params, static, train, val, ones_t, ones_v, None)
-        ahead = _Ahead(lambda: problem_method(placeholder, warm).warmup(theta0))
+        split = split_loss(static, spec) if uses_split_loss(static, spec) and takes_full_gradient(warm, spec) else None
+        if split is not None:
+            # The forward traced here, once: the evaluations below compile it, and the second thread starts the
+            # backward's compilation (the longest), from the forward's output types, before it builds the method
+            # (about 1 s of Python, then beside that compilation; the method's warmup waits for it).
+            split.forward.trace(theta0, params, train, ones_t)
+
+        def work() -> None:
+            job = None if split is None else split.compile(theta0, (params, train, ones_t), wait=False)
+            try:
+                problem_method(placeholder, warm).warmup(theta0)
+            finally:
+                if job is not None:  # no compilation left running behind the setup, whatever happened
+                    job.thread.join()
+
+        ahead = _Ahead(work)
     try:
         _, (_, m_train) = evaluate(theta0, params, train, ones_t)
         _, (_, m_val) = evaluate(theta0, params, val, ones_v)
@@ -112,6 +130,8 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline") 
         if ahead is not None:  # no thread left compiling behind the caller (nor inside XLA at exit); its own error is dropped
             ahead.thread.join()
         raise
+    if idle is not None:
+        idle()
     if ahead is not None:
         ahead.join()
     return Problem(
@@ -155,6 +175,79 @@ def loss_key(static: Static, spec: TuneSpec) -> tuple:
     return (static,) + tuple(getattr(spec, f) for f in _LOSS_FIELDS)
 
 
+class SplitLoss:
+    """The training loss and its reverse-mode gradient as two programs (`split_loss`):
+
+    forward(theta, params, scenarios, limits) -> (loss, pullback, (losses (B,), metrics (B,))): the batch
+        loss (tuning.objective.make_batch_loss) by jax.vjp, so it also returns the residuals its gradient
+        needs (`pullback`, a pytree of arrays: 23 MB for the shipped job's 8 scenarios);
+    backward(pullback, loss) -> d loss / d theta (theta's pytree).
+
+    The forward is the training's evaluator too (make_evaluator), so a cold job compiles two programs
+    where it compiled three (the evaluator, and value-and-gradient's forward and backward in one), and
+    the backward, the larger, compiles beside the forward (setup's second thread)."""
+
+    def __init__(self, forward: Callable[..., Any], backward: Callable[..., Any]):
+        import threading
+
+        self.forward, self.backward = forward, backward
+        self._lock = threading.Lock()
+        self._jobs: dict[Any, _Ahead] = {}
+
+    def value_and_grad(self, theta: Theta, data: Any) -> tuple[jax.Array, Theta]:
+        """(loss, d loss / d theta) at theta on data = (params, scenarios, limits)."""
+        loss, pullback, _ = self.forward(theta, *data)
+        return loss, self.backward(pullback, loss)
+
+    def compile(self, theta: Theta, data: Any, wait: bool = True) -> _Ahead:
+        """Compile both programs for these argument types, running neither (JAX's caches then serve the calls):
+        traced and lowered in this thread (the forward's tracing is cached: setup traces it first), compiled
+        in a thread of its own, the backward first; once per argument types, a second call (another thread's)
+        waits for the first's. wait=False returns at once: join() the returned job."""
+        traced = self.forward.trace(theta, *data)
+        leaves, tree = jax.tree_util.tree_flatten((theta, data))
+        signature = (tree, tuple((np.shape(x), x.dtype if hasattr(x, "dtype") else np.result_type(x), bool(getattr(x, "weak_type", False)))
+                                 for x in leaves))
+        with self._lock:
+            job = self._jobs.get(signature)
+            if job is None:
+                lowered = self.backward.trace(traced.out_info[1], traced.out_info[0]).lower()
+                job = self._jobs[signature] = _Ahead(lambda: (lowered.compile(), traced.lower().compile()))
+        if wait:
+            job.join()
+        return job
+
+
+_SPLITS: dict[tuple, SplitLoss] = {}
+
+
+def uses_split_loss(static: Static, spec: TuneSpec) -> bool:
+    """Whether the training runs its loss as a SplitLoss: with rolled stages (fatjax-tune's training under
+    whole-loop kernels: `training_stages`) in reverse mode, for a method whose steps take the full set's
+    gradient (tuning.methods.takes_full_gradient: lbfgsb, the configs' default). There the two programs
+    compile in less wall time on two cores and run as fast (docs/performance.md, "The gradient in two
+    programs"); elsewhere (the race, inline stages, forward mode, a gradient-free or minibatch method) the
+    evaluator is the forward alone and a gradient one program."""
+    return static.stages == "rolled" and spec.mode == "reverse" and takes_full_gradient(spec.method, spec)
+
+
+def split_loss(static: Static, spec: TuneSpec) -> SplitLoss:
+    """The SplitLoss of (static, spec)'s batch loss, cached per loss_key (so its compiled programs are shared)."""
+    key = loss_key(static, spec)
+    if key not in _SPLITS:
+        batch_loss = make_batch_loss(static, spec)
+
+        def forward(theta: Theta, params: Params, scenarios: dict[str, jax.Array], limits: jax.Array) -> Any:
+            loss, pullback, aux = jax.vjp(lambda th: batch_loss(th, params, scenarios, limits), theta, has_aux=True)
+            return loss, pullback, aux
+
+        def backward(pullback: Any, loss: jax.Array) -> Theta:
+            return pullback(jnp.ones_like(loss))[0]
+
+        _SPLITS[key] = SplitLoss(jax.jit(forward), jax.jit(backward))
+    return _SPLITS[key]
+
+
 def make_evaluator(static: Static, spec: TuneSpec) -> Callable[..., Any]:
     """evaluate(theta, params, scenarios, limits) -> (loss, (losses (B,), metrics (B,))) for any B.
 
@@ -162,10 +255,23 @@ def make_evaluator(static: Static, spec: TuneSpec) -> Callable[..., Any]:
     validation and held-out sets) runs through it in chunks of that size, the last padded with
     copies of its last scenario (whose results are dropped), and the loss is aggregated over all
     B scenarios (tuning.objective.aggregate). So the training, validation and held-out sets share
-    one forward compilation (each batch shape compiled its own: seconds on a cold cache)."""
-    key = loss_key(static, spec)
+    one forward compilation (each batch shape compiled its own: seconds on a cold cache). Where the
+    training uses a SplitLoss (`uses_split_loss`) that program is its forward, the pullback dropped: it
+    also writes the gradient's residuals (23 MB a call at the shipped job's 8 scenarios) and runs as fast
+    as the forward alone (docs/performance.md, "The gradient in two programs")."""
+    split = uses_split_loss(static, spec)
+    key = (loss_key(static, spec), split)
     if key not in _EVALUATORS:
-        _EVALUATORS[key] = jax.jit(make_batch_loss(static, spec))
+        if split:  # the split's forward, its pullback dropped: one program for both
+            split_forward = split_loss(static, spec).forward
+
+            def forward(theta: Theta, params: Params, scenarios: dict[str, jax.Array], limits: jax.Array) -> Any:
+                loss, _, aux = split_forward(theta, params, scenarios, limits)
+                return loss, aux
+
+            _EVALUATORS[key] = forward
+        else:
+            _EVALUATORS[key] = jax.jit(make_batch_loss(static, spec))
     compiled, size = _EVALUATORS[key], spec.train_samples
 
     def evaluate(theta: Theta, params: Params, scenarios: dict[str, jax.Array], limits: jax.Array) -> Any:
@@ -218,9 +324,15 @@ def objective_of(pb: Problem) -> Objective:
         loss_value, (_, m) = evaluate(theta, *data)
         return loss_value, parts_of(m, data[2], pb.spec)[1]
 
+    value_and_grad = compile_gradient = None
+    if uses_split_loss(pb.static, pb.spec):
+        split = split_loss(pb.static, pb.spec)
+        value_and_grad, compile_gradient = split.value_and_grad, split.compile
+
     return Objective(loss, (pb.params, pb.train, pb.train_limits), pb.spec.train_samples, subset,
                      key=loss_key(pb.static, pb.spec), value=value, residuals=residuals, parts=parts,
-                     parts_jacobian=parts_jacobian, value_limits=value_limits)
+                     parts_jacobian=parts_jacobian, value_limits=value_limits, value_and_grad=value_and_grad,
+                     compile_gradient=compile_gradient)
 
 
 def problem_method(pb: Problem, name: str | None = None) -> Method:
@@ -408,12 +520,14 @@ def train(
     progress: bool = True,
     problem: Problem | None = None,
     method: str | None = None,
+    idle: Callable[[], Any] | None = None,
 ) -> TuneResult:
     """Tune the gains named in [tune] with tune.method (or `method`); checkpoint to `out` every
     tune.checkpoint_every iterations.
 
     stop_after: end after this many total iterations (as an interruption would), leaving a
-    checkpoint that `resume=True` continues exactly (bitwise on CPU).
+    checkpoint that `resume=True` continues exactly (bitwise on CPU). idle: setup's (run while its
+    second thread compiles).
     """
     out = Path(out)
     t_start = time.perf_counter()
@@ -427,7 +541,7 @@ def train(
         if progress:  # the longest silent part of a cold job: say what it is doing
             print(f"tuning ({name}): sampling the scenarios, evaluating the initial gains and compiling the method's programs ...",
                   file=sys.stderr, flush=True)
-        pb = setup(config, warm=name, auto_stages=stages)
+        pb = setup(config, warm=name, auto_stages=stages, idle=idle)
         if progress:
             print(f"tuning ({name}): set up in {time.perf_counter() - t_setup:.1f} s", file=sys.stderr, flush=True)
     setup_s = time.perf_counter() - t_setup
