@@ -391,19 +391,24 @@ def test_setup_compiles_the_methods_programs_beside_the_initial_gains_and_change
 
 
 def test_the_split_loss_is_the_batch_loss_and_its_gradient():
-    """tuning.train.SplitLoss (rolled stages in reverse mode: fatjax-tune's training): its forward gives the
-    batch loss and metrics of jit(batch_loss), its value_and_grad jit(value_and_grad(loss))'s, and it is what
-    the training's evaluator and its methods' full-set gradient run."""
+    """tuning.train.SplitLoss (rolled stages in reverse mode for lbfgsb: fatjax-tune's training): its forward
+    gives the batch loss and metrics of jit(batch_loss), its value_and_grad jit(value_and_grad(loss))'s, and
+    it is what the training's evaluator (whole sets and chunked ones) and its methods' full-set gradient run."""
     import dataclasses
 
     from tuning.methods import full_value_and_grad
     from tuning.train import make_evaluator, objective_of, split_loss, uses_split_loss
 
-    pb = setup(short_tune(**{"simulation.duration": 0.03}), auto_stages="rolled")
-    assert pb.static.stages == "rolled" and pb.spec.mode == "reverse" and uses_split_loss(pb.static, pb.spec)
-    assert not uses_split_loss(dataclasses.replace(pb.static, stages="inline"), pb.spec)
-    assert not uses_split_loss(pb.static, dataclasses.replace(pb.spec, mode="forward"))
-    assert not uses_split_loss(pb.static, dataclasses.replace(pb.spec, method="cmaes"))  # no gradient: the forward alone
+    pb = setup(short_tune(**{"simulation.duration": 0.03}), warm="lbfgsb", auto_stages="rolled")
+    assert pb.static.stages == "rolled" and pb.spec.mode == "reverse" and pb.split
+    assert uses_split_loss(pb.static, pb.spec, "lbfgsb") and uses_split_loss(pb.static, pb.spec, "lbfgs")
+    assert not uses_split_loss(dataclasses.replace(pb.static, stages="inline"), pb.spec, "lbfgsb")
+    assert not uses_split_loss(pb.static, dataclasses.replace(pb.spec, mode="forward"), "lbfgsb")
+    assert not uses_split_loss(pb.static, pb.spec, "cmaes")  # no gradient: the forward alone
+    assert not uses_split_loss(pb.static, dataclasses.replace(pb.spec, batch=1), "adam")  # minibatches: another shape
+    starts = dataclasses.replace(pb.spec, options={**pb.spec.options, "lbfgsb": {**pb.spec.opts("lbfgsb"), "starts": 2}})
+    assert not uses_split_loss(pb.static, starts, "lbfgsb")  # K starts: a vmapped program of its own
+    assert not setup(short_tune(**{"simulation.duration": 0.03}), auto_stages="rolled").split  # nothing warmed: the race's
     theta = {k: v * 1.1 for k, v in initial_theta(pb.params, pb.spec).items()}  # not the start
     args = (pb.params, pb.train, pb.train_limits)
     batch_loss = make_batch_loss(pb.static, pb.spec)
@@ -421,13 +426,19 @@ def test_the_split_loss_is_the_batch_loss_and_its_gradient():
     np.testing.assert_allclose(float(v2), float(value), rtol=1e-13)
     flat = np.concatenate([np.ravel(grad[k]) for k in sorted(grad)])  # components span 13 decades: to the largest's scale
     assert_close_to_scale(np.concatenate([np.ravel(g2[k]) for k in sorted(grad)]), flat, 1e-12, "the gradient")
-    e_loss, (e_losses, _) = make_evaluator(pb.static, pb.spec)(theta, *args)  # the evaluator: the split's forward
-    assert float(e_loss) == float(s_loss) and np.array_equal(np.asarray(e_losses), np.asarray(s_losses))
+    evaluate = make_evaluator(pb.static, pb.spec, pb.split)
+    before = len(_BACKEND_COMPILES)
+    e_loss, (e_losses, _) = evaluate(theta, *args)  # the split's forward: compiled already, nothing new
+    assert _BACKEND_COMPILES[before:] == [] and float(e_loss) == float(s_loss)
+    assert np.array_equal(np.asarray(e_losses), np.asarray(s_losses))
+    three = {k: v[np.array([0, 1, 0])] for k, v in pb.train.items()}  # 3 scenarios: two chunks of train_samples = 2, padded
+    _, (c_losses, _) = evaluate(theta, pb.params, three, pb.train_limits[np.array([0, 1, 0])])
+    np.testing.assert_array_equal(np.asarray(c_losses), np.asarray(s_losses)[[0, 1, 0]])
 
 
 def test_split_loss_compiles_once_for_two_callers():
-    """SplitLoss.compile from two threads at once (setup's second thread and a method's warm-up): each
-    program compiles once, and the calls after it compile nothing."""
+    """SplitLoss.compile from two threads at once (setup's second thread and a method's warm-up): one job,
+    each program compiled once, and the calls after it compile nothing."""
     from tuning.train import SplitLoss
 
     def loss(theta, x):
@@ -439,15 +450,20 @@ def test_split_loss_compiles_once_for_two_callers():
     split = SplitLoss(jax.jit(forward), jax.jit(lambda pullback, value: pullback(jnp.ones_like(value))[0]))
     theta, x = {"a": jnp.asarray(1.3)}, jnp.linspace(0.0, 1.0, 37)
     before = len(_BACKEND_COMPILES)
-    jobs = []
-    threads = [threading.Thread(target=lambda: jobs.append(split.compile(theta, (x,), wait=False))) for _ in range(2)]
+    jobs, barrier = [], threading.Barrier(2)
+
+    def call() -> None:
+        barrier.wait()  # both callers at once
+        jobs.append(split.compile(theta, (x,), wait=False))
+
+    threads = [threading.Thread(target=call) for _ in range(2)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     for job in jobs:
         job.join()
-    assert len(jobs) == 2 and jobs[0] is jobs[1]
+    assert len(jobs) == 2 and jobs[0] is jobs[1]  # SplitLoss's own: one job for both
     assert len(_BACKEND_COMPILES) - before == 2  # the backward and the forward, once each
     before = len(_BACKEND_COMPILES)
     value, grad = split.value_and_grad(theta, (x,))
@@ -455,19 +471,22 @@ def test_split_loss_compiles_once_for_two_callers():
     np.testing.assert_allclose(float(grad["a"]), float(jax.grad(lambda th: loss(th, x)[0])(theta)["a"]), rtol=1e-13)
 
 
+
 @pytest.mark.slow  # a rolled setup's programs for a short loss
 def test_a_rolled_setup_compiles_the_split_loss_beside_the_initial_gains():
-    """Under rolled stages (fatjax-tune's training) setup(config, warm="lbfgsb") compiles the split loss's
-    backward in its second thread while the initial gains are evaluated through its forward, and calls
-    `idle` meanwhile; lbfgsb's first round then compiles nothing."""
-    from tuning.train import problem_method
+    """Under rolled stages (fatjax-tune's training) setup(config, warm="lbfgsb") decides for a SplitLoss,
+    compiles its backward in its second thread (one job) while the initial gains are evaluated through its
+    forward in the main one, calls `idle` meanwhile; lbfgsb's first round then compiles nothing."""
+    from tuning.train import problem_method, split_loss
 
     cfg = short_tune(**{"simulation.duration": 0.036})
     calls = []
     before = len(_BACKEND_COMPILES)
     pb = setup(cfg, warm="lbfgsb", auto_stages="rolled", idle=lambda: calls.append(threading.current_thread().name))
-    assert calls == ["MainThread"]
-    assert any(name == "fatjax-compile-ahead" for _, name in _BACKEND_COMPILES[before:])
+    assert pb.split and calls == ["MainThread"]
+    assert len(split_loss(pb.static, pb.spec)._jobs) == 1  # the backward's job, started by the second thread
+    threads = {name for _, name in _BACKEND_COMPILES[before:]}
+    assert threads == {"MainThread", "fatjax-compile-ahead"}  # the forward here; the backward in the job (a thread of that name)
     m = problem_method(pb)
     before = len(_BACKEND_COMPILES)
     _, info = m.step(m.init(initial_theta(pb.params, pb.spec)), 0)

@@ -113,7 +113,7 @@ class Objective:
     parts_jacobian: Callable[[Theta, Any], tuple[jax.Array, ...]] | None = None
     value_limits: Callable[[Theta, Any], tuple[Any, Any]] | None = None
     value_and_grad: Callable[[Theta, Any], tuple[jax.Array, Any]] | None = None
-    compile_gradient: Callable[[Theta, Any], None] | None = None
+    compile_gradient: Callable[[Theta, Any], Any] | None = None
 
 
 @dataclasses.dataclass

@@ -46,7 +46,7 @@ def measure_grad_cost(pb: Any) -> dict[str, float]:
     """Seconds of one forward evaluation and one value_and_grad (tune.mode) on the training set, and their ratio."""
     obj = objective_of(pb)
     theta0 = initial_theta(pb.params, pb.spec)
-    evaluate = make_evaluator(pb.static, pb.spec)  # the same loss, already compiled by setup for the training set
+    evaluate = make_evaluator(pb.static, pb.spec, pb.split)  # the same loss, already compiled by setup for the training set
     t_fwd = timed(lambda: evaluate(theta0, pb.params, pb.train, pb.train_limits), 3)["wall_s"]
     grad = full_value_and_grad(obj, pb.spec.mode)
     t_grad = timed(lambda: grad(theta0, obj.data), 3)["wall_s"]
@@ -83,7 +83,7 @@ def run_race(
     if progress:
         print(f"race: set up in {time.perf_counter() - t_start:.1f} s; one scenario-gradient = {cost['grad_cost']:.2f} rollouts",
               file=sys.stderr, flush=True)
-    evaluate = make_evaluator(pb.static, spec)
+    evaluate = make_evaluator(pb.static, spec, pb.split)
     init_m = pb.initial_val_metrics
     s_init = summarize(init_m)
     results: dict[str, Any] = {}

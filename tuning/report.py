@@ -72,7 +72,7 @@ def bounds_line(flags: list[dict[str, Any]]) -> str:
 
 def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
     pb = result.problem
-    evaluate = make_evaluator(pb.static, pb.spec)
+    evaluate = make_evaluator(pb.static, pb.spec, pb.split)
     return evaluate(theta, pb.params, pb.val, pb.val_limits)[1][1]
 
 

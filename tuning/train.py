@@ -49,6 +49,7 @@ class Problem:
     train_limits: jax.Array
     val_limits: jax.Array
     initial_val_metrics: Any
+    split: bool = False  # the loss runs as a SplitLoss (uses_split_loss for the method setup warmed: make_evaluator, objective_of)
 
 
 def _limits(spec: TuneSpec, metrics: Any, n: int) -> jax.Array:
@@ -85,7 +86,9 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline", 
     (Method.warmup on the same training data with placeholder voltage limits: the limits are data, so
     the compiled programs are the run's own). Tracing is Python and takes turns with the main thread,
     but XLA's compilations of the forward evaluator and of the method's gradient run side by side: on
-    the 2-core machine a cold tuning job's setup and first round took 2-3 s less (docs/tuning.md). A
+    the 2-core machine a cold tuning job's setup and first round took 2-3 s less (docs/tuning.md). With a
+    SplitLoss (`uses_split_loss` for the warmed method: Problem.split) the forward is the evaluator, traced
+    here first, and the second thread starts with the backward's compilation (docs/performance.md, "The gradient in two programs"). A
     method's programs compiled per instance rather than in tuning.methods' shared cache (lbfgs's update,
     a small program: its line search calls the objective back) compile again in its first round.
 
@@ -101,42 +104,50 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline", 
         spec = dataclasses.replace(spec, mode="reverse")
     train = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.train_samples, spec.seed).items()}
     val = {k: jnp.asarray(v) for k, v in sample(spec.dists, spec.validation_samples, spec.validation_seed).items()}
-    evaluate = make_evaluator(static, spec)
+    split = warm is not None and uses_split_loss(static, spec, warm)  # decided by the method that will run
+    evaluate = make_evaluator(static, spec, split)
     theta0 = initial_theta(params, spec)
     ones_t, ones_v = jnp.ones(spec.train_samples), jnp.ones(spec.validation_samples)
     ahead = None
     if warm is not None:
-        placeholder = Problem(config, spec, params, static, train, val, ones_t, ones_v, None)
-        split = split_loss(static, spec) if uses_split_loss(static, spec) and takes_full_gradient(warm, spec) else None
-        if split is not None:
+        placeholder = Problem(config, spec, params, static, train, val, ones_t, ones_v, None, split)
+        losses = split_loss(static, spec) if split else None
+        if losses is not None:
             # The forward traced here, once: the evaluations below compile it, and the second thread starts the
             # backward's compilation (the longest), from the forward's output types, before it builds the method
             # (about 1 s of Python, then beside that compilation; the method's warmup waits for it).
-            split.forward.trace(theta0, params, train, ones_t)
+            losses.forward.trace(theta0, params, train, ones_t)
 
         def work() -> None:
-            job = None if split is None else split.compile(theta0, (params, train, ones_t), wait=False)
+            job = None if losses is None else losses.compile(theta0, (params, train, ones_t), wait=False)
             try:
                 problem_method(placeholder, warm).warmup(theta0)
-            finally:
-                if job is not None:  # no compilation left running behind the setup, whatever happened
+            except BaseException:
+                if job is not None:  # no compilation left running behind the setup
                     job.thread.join()
+                raise
+            if job is not None:
+                job.join()  # and its error, if it failed (a warm-up that does not wait for it would drop it)
 
         ahead = _Ahead(work)
     try:
         _, (_, m_train) = evaluate(theta0, params, train, ones_t)
         _, (_, m_val) = evaluate(theta0, params, val, ones_v)
+        if idle is not None:
+            idle()
     except BaseException:
         if ahead is not None:  # no thread left compiling behind the caller (nor inside XLA at exit); its own error is dropped
             ahead.thread.join()
         raise
-    if idle is not None:
-        idle()
     if ahead is not None:
-        ahead.join()
+        try:
+            ahead.join()
+        except BaseException:  # an interruption while waiting: still no thread left inside XLA at exit
+            ahead.thread.join()
+            raise
     return Problem(
         config, spec, params, static, train, val,
-        _limits(spec, m_train, spec.train_samples), _limits(spec, m_val, spec.validation_samples), m_val,
+        _limits(spec, m_train, spec.train_samples), _limits(spec, m_val, spec.validation_samples), m_val, split,
     )
 
 
@@ -212,7 +223,17 @@ class SplitLoss:
             job = self._jobs.get(signature)
             if job is None:
                 lowered = self.backward.trace(traced.out_info[1], traced.out_info[0]).lower()
-                job = self._jobs[signature] = _Ahead(lambda: (lowered.compile(), traced.lower().compile()))
+
+                def build() -> None:
+                    try:
+                        lowered.compile()
+                        traced.lower().compile()
+                    except BaseException:
+                        with self._lock:  # a failure is not kept: the next caller tries again
+                            self._jobs.pop(signature, None)
+                        raise
+
+                job = self._jobs[signature] = _Ahead(build)
         if wait:
             job.join()
         return job
@@ -221,14 +242,15 @@ class SplitLoss:
 _SPLITS: dict[tuple, SplitLoss] = {}
 
 
-def uses_split_loss(static: Static, spec: TuneSpec) -> bool:
-    """Whether the training runs its loss as a SplitLoss: with rolled stages (fatjax-tune's training under
-    whole-loop kernels: `training_stages`) in reverse mode, for a method whose steps take the full set's
-    gradient (tuning.methods.takes_full_gradient: lbfgsb, the configs' default). There the two programs
-    compile in less wall time on two cores and run as fast (docs/performance.md, "The gradient in two
-    programs"); elsewhere (the race, inline stages, forward mode, a gradient-free or minibatch method) the
-    evaluator is the forward alone and a gradient one program."""
-    return static.stages == "rolled" and spec.mode == "reverse" and takes_full_gradient(spec.method, spec)
+def uses_split_loss(static: Static, spec: TuneSpec, method: str) -> bool:
+    """Whether a training run of `method` runs its loss as a SplitLoss: with rolled stages (fatjax-tune's
+    training under whole-loop kernels: `training_stages`) in reverse mode, for a method whose steps take
+    the full set's gradient (tuning.methods.takes_full_gradient: lbfgsb, the configs' default). There the
+    two programs compile in less wall time on two cores and run as fast (docs/performance.md, "The
+    gradient in two programs"); elsewhere (inline stages, forward mode, a gradient-free or minibatch
+    method, and a setup without a method to warm: the race, grad-cost) the evaluator is the forward alone
+    and a gradient one program. setup decides it (Problem.split)."""
+    return static.stages == "rolled" and spec.mode == "reverse" and takes_full_gradient(method, spec)
 
 
 def split_loss(static: Static, spec: TuneSpec) -> SplitLoss:
@@ -248,18 +270,18 @@ def split_loss(static: Static, spec: TuneSpec) -> SplitLoss:
     return _SPLITS[key]
 
 
-def make_evaluator(static: Static, spec: TuneSpec) -> Callable[..., Any]:
+def make_evaluator(static: Static, spec: TuneSpec, split: bool = False) -> Callable[..., Any]:
     """evaluate(theta, params, scenarios, limits) -> (loss, (losses (B,), metrics (B,))) for any B.
 
     One compiled program per (static, loss), of batch size tune.train_samples: a larger set (the
     validation and held-out sets) runs through it in chunks of that size, the last padded with
     copies of its last scenario (whose results are dropped), and the loss is aggregated over all
     B scenarios (tuning.objective.aggregate). So the training, validation and held-out sets share
-    one forward compilation (each batch shape compiled its own: seconds on a cold cache). Where the
-    training uses a SplitLoss (`uses_split_loss`) that program is its forward, the pullback dropped: it
-    also writes the gradient's residuals (23 MB a call at the shipped job's 8 scenarios) and runs as fast
-    as the forward alone (docs/performance.md, "The gradient in two programs")."""
-    split = uses_split_loss(static, spec)
+    one forward compilation (each batch shape compiled its own: seconds on a cold cache). With split
+    (a Problem's `split`: the training runs a SplitLoss) that program is the split's forward, the pullback
+    dropped: it also writes the gradient's residuals (23 MB a call at the shipped job's 8 scenarios, what
+    a value-and-gradient of the training set holds anyway) and runs as fast as the forward alone
+    (docs/performance.md, "The gradient in two programs")."""
     key = (loss_key(static, spec), split)
     if key not in _EVALUATORS:
         if split:  # the split's forward, its pullback dropped: one program for both
@@ -297,7 +319,7 @@ def objective_of(pb: Problem) -> Objective:
         params, scenarios, limits = data
         return params, {k: v[idx] for k, v in scenarios.items()}, limits[idx]
 
-    evaluate = make_evaluator(pb.static, pb.spec)  # compiled by setup for the training set's shape
+    evaluate = make_evaluator(pb.static, pb.spec, pb.split)  # compiled by setup for the training set's shape
 
     def value(theta: Theta, data: Any) -> jax.Array:
         return evaluate(theta, *data)[0]
@@ -325,7 +347,7 @@ def objective_of(pb: Problem) -> Objective:
         return loss_value, parts_of(m, data[2], pb.spec)[1]
 
     value_and_grad = compile_gradient = None
-    if uses_split_loss(pb.static, pb.spec):
+    if pb.split:
         split = split_loss(pb.static, pb.spec)
         value_and_grad, compile_gradient = split.value_and_grad, split.compile
 
@@ -446,7 +468,7 @@ def drive(
     """
     from fatjax.util.progress import Progress
 
-    evaluate = make_evaluator(pb.static, pb.spec)
+    evaluate = make_evaluator(pb.static, pb.spec, pb.split)
     theta0 = initial_theta(pb.params, pb.spec)
     cache: dict[bytes, float] = {}
 
@@ -527,7 +549,7 @@ def train(
 
     stop_after: end after this many total iterations (as an interruption would), leaving a
     checkpoint that `resume=True` continues exactly (bitwise on CPU). idle: setup's (run while its
-    second thread compiles).
+    second thread compiles; not called with a given `problem`, which is set up already).
     """
     out = Path(out)
     t_start = time.perf_counter()
