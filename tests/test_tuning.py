@@ -475,7 +475,7 @@ def test_split_loss_compiles_once_for_two_callers():
 @pytest.mark.slow  # a rolled setup's programs for a short loss
 def test_a_rolled_setup_compiles_the_split_loss_beside_the_initial_gains():
     """Under rolled stages (fatjax-tune's training) setup(config, warm="lbfgsb") decides for a SplitLoss,
-    compiles its backward in its second thread (one job) while the initial gains are evaluated through its
+    compiles its backward in a thread of its own (one job) while the initial gains are evaluated through its
     forward in the main one, calls `idle` meanwhile; lbfgsb's first round then compiles nothing."""
     from tuning.train import problem_method, split_loss
 

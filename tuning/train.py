@@ -87,8 +87,8 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline", 
     the compiled programs are the run's own). Tracing is Python and takes turns with the main thread,
     but XLA's compilations of the forward evaluator and of the method's gradient run side by side: on
     the 2-core machine a cold tuning job's setup and first round took 2-3 s less (docs/tuning.md). With a
-    SplitLoss (`uses_split_loss` for the warmed method: Problem.split) the forward is the evaluator, traced
-    here first, and the second thread starts with the backward's compilation (docs/performance.md, "The gradient in two programs"). A
+    SplitLoss (`uses_split_loss` for the warmed method: Problem.split) the forward is the evaluator, and
+    the backward's compilation starts first, in a thread of its own (docs/performance.md, "The gradient in two programs"). A
     method's programs compiled per instance rather than in tuning.methods' shared cache (lbfgs's update,
     a small program: its line search calls the objective back) compile again in its first round.
 
@@ -111,15 +111,16 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline", 
     ahead = None
     if warm is not None:
         placeholder = Problem(config, spec, params, static, train, val, ones_t, ones_v, None, split)
-        losses = split_loss(static, spec) if split else None
-        if losses is not None:
-            # The forward traced here, once: the evaluations below compile it, and the second thread starts the
-            # backward's compilation (the longest), from the forward's output types, before it builds the method
-            # (about 1 s of Python, then beside that compilation; the method's warmup waits for it).
-            losses.forward.trace(theta0, params, train, ones_t)
+        job = None
+        if split:
+            # The forward traced here, once (the evaluations below compile it), and the backward, the longest
+            # compilation, traced and lowered from its output types and compiled in a thread of its own from
+            # here on: before the second thread builds the method (about 1 s of Python, then beside that
+            # compilation; the method's warmup waits for it) and before this thread lowers the forward, so
+            # nothing takes turns with it for the interpreter.
+            job = split_loss(static, spec).compile(theta0, (params, train, ones_t), wait=False)
 
         def work() -> None:
-            job = None if losses is None else losses.compile(theta0, (params, train, ones_t), wait=False)
             try:
                 problem_method(placeholder, warm).warmup(theta0)
             except BaseException:
