@@ -197,7 +197,8 @@ class SplitLoss:
 
     The forward is the training's evaluator too (make_evaluator), so a cold job compiles two programs
     where it compiled three (the evaluator, and value-and-gradient's forward and backward in one), and
-    the backward, the larger, compiles beside the forward (setup's second thread)."""
+    the backward, the larger, compiles beside the forward (in a thread of its own: `compile`, which setup
+    calls first)."""
 
     def __init__(self, forward: Callable[..., Any], backward: Callable[..., Any]):
         import threading
@@ -213,9 +214,9 @@ class SplitLoss:
 
     def compile(self, theta: Theta, data: Any, wait: bool = True) -> _Ahead:
         """Compile both programs for these argument types, running neither (JAX's caches then serve the calls):
-        traced and lowered in this thread (the forward's tracing is cached: setup traces it first), compiled
-        in a thread of its own, the backward first; once per argument types, a second call (another thread's)
-        waits for the first's. wait=False returns at once: join() the returned job."""
+        traced and lowered in this thread (a second trace of the forward is a cache hit), compiled in a thread
+        of its own, the backward first; once per argument types, a second call (another thread's) waits for
+        the first's job. wait=False returns once the job has started: join() the returned job."""
         traced = self.forward.trace(theta, *data)
         leaves, tree = jax.tree_util.tree_flatten((theta, data))
         signature = (tree, tuple((np.shape(x), x.dtype if hasattr(x, "dtype") else np.result_type(x), bool(getattr(x, "weak_type", False)))
