@@ -718,6 +718,26 @@ def test_jacobian_beyond_memory_is_refused_naming_train_samples(monkeypatch, met
         checks.check_tune_budget(plain, parse_tune(plain))
 
 
+@pytest.mark.parametrize("over, key", [
+    ({}, "tune.train_samples"),  # the shipped lbfgsb in tune.mode = "auto": reverse mode in fatjax-tune's training
+    ({"tune.lbfgsb": {"starts": 4}}, "tune.lbfgsb.starts"),  # K starts in lockstep: K x the training set
+    ({"tune.method": "adam", "tune.batch": 4}, "tune.batch"),
+], ids=["lbfgsb-auto", "lbfgsb-starts", "adam"])
+def test_a_reverse_mode_gradient_beyond_memory_is_refused_naming_its_key(monkeypatch, over, key):
+    import tuning.checks as checks
+    from fatjax.runs import memory
+
+    cfg = load_config("configs/tune_proposed.toml", over)
+    s = parse_tune(cfg)
+    checks.check_tune_budget(cfg, s)  # fits on this machine
+    monkeypatch.setattr(memory, "available_bytes", lambda: 10_000_000)  # 10 MB: the shipped gradient needs about 72 MB
+    with pytest.raises(ConfigError) as err:
+        checks.check_tune_budget(cfg, s)
+    assert str(err.value).startswith(f"{key}: a reverse-mode gradient over ") and "\n" not in str(err.value)
+    forward = load_config("configs/tune_proposed.toml", {**over, "tune.mode": "forward"})
+    checks.check_tune_budget(forward, parse_tune(forward))  # forward mode keeps no tape: not this check's
+
+
 # ----------------------------------------------------------------------------- sqp
 def limited_quadratic(spec, weight):
     """smooth(x) = 1/2 (x - x*)^T A (x - x*), two linear limits c_i = a_i.x - b_i (x*: both violated), and

@@ -39,7 +39,8 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
     Work: steps x (training scenario-evaluations per iteration x tune.iterations + the validation
     set at each validation). Memory: the initial gains are evaluated on the whole training and
     validation sets in one batch, and a reverse-mode gradient keeps about one state per step for
-    each scenario of its batch (tune.batch for adam, the whole training set for lbfgs); gauss_newton
+    each scenario of its batch (tune.batch for adam, the whole training set for lbfgs, and for lbfgsb times its
+    starts; tune.mode = "auto" counted as reverse mode); gauss_newton
     holds its residual Jacobian (training scenarios x steps x stages x links, by tuned scalar); sqp with
     candidate peaks or the Gauss-Newton matrix its Jacobian over the recorded rollout."""
     from fatjax.runs.memory import BATCH_STATE_COPIES, _gb, available_bytes, check_batch, check_run, scenario_bytes
@@ -81,12 +82,22 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
             raise ConfigError(f"tune.train_samples: sqp's Jacobian over the recorded rollout ({spec.train_samples} scenarios x {steps} steps x "
                               f"{d} gains) needs about {_gb(need)}, more than the {_gb(have)} of memory available; lower tune.train_samples, "
                               "shorten simulation.duration, or set tune.sqp.peaks = 0 and tune.sqp.hessian = \"bfgs\"")
-    grad = [min(spec.batch, spec.train_samples) if m == "adam" else spec.train_samples for m in methods if m in ("adam", "lbfgs")]
-    if grad and spec.mode == "reverse":
+    # The reverse-mode gradient's batch (scenarios, times lbfgsb's lockstep starts). tune.mode = "auto" counts as
+    # reverse mode: fatjax-tune's training resolves it so under rolled stages (tuning.train.setup), and inline above
+    # 4 tuned scalars, which this check, made before JAX starts, cannot tell apart.
+    sizes = {"adam": min(spec.batch, spec.train_samples), "lbfgs": spec.train_samples,
+             "lbfgsb": spec.train_samples * int(spec.opts("lbfgsb").get("starts", 1) or 1)}
+    grad = [sizes[m] for m in methods if m in sizes]
+    if grad and spec.mode in ("reverse", "auto"):
         b = max(grad)
         need = b * steps * scenario_bytes(cfg) // BATCH_STATE_COPIES * 2  # the carry saved per step, and its cotangent
         have = available_bytes()
         if need > have:
-            key = "tune.batch" if "adam" in methods and b == min(spec.batch, spec.train_samples) else "tune.train_samples"
+            if "adam" in methods and b == sizes["adam"]:
+                key = "tune.batch"
+            elif "lbfgsb" in methods and b == sizes["lbfgsb"] and b > spec.train_samples:
+                key = "tune.lbfgsb.starts"
+            else:
+                key = "tune.train_samples"
             raise ConfigError(f"{key}: a reverse-mode gradient over {b} scenarios of {steps} steps needs about {_gb(need)}, more than the "
                               f"{_gb(have)} of memory available; lower {key}, shorten simulation.duration, or set tune.mode = \"forward\"")
