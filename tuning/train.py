@@ -136,16 +136,14 @@ def setup(config: Config, warm: str | None = None, auto_stages: str = "inline", 
         _, (_, m_val) = evaluate(theta0, params, val, ones_v)
         if idle is not None:
             idle()
+        if ahead is not None:
+            ahead.join()  # raises the second thread's error
     except BaseException:
-        if ahead is not None:  # no thread left compiling behind the caller (nor inside XLA at exit); its own error is dropped
+        # whatever failed or interrupted this thread (the join included): no thread left compiling behind the
+        # caller, nor inside XLA at exit; the second thread's own error, if any, is dropped for this one
+        if ahead is not None:
             ahead.thread.join()
         raise
-    if ahead is not None:
-        try:
-            ahead.join()
-        except BaseException:  # an interruption while waiting: still no thread left inside XLA at exit
-            ahead.thread.join()
-            raise
     return Problem(
         config, spec, params, static, train, val,
         _limits(spec, m_train, spec.train_samples), _limits(spec, m_val, spec.validation_samples), m_val, split,
