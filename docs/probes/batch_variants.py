@@ -11,14 +11,16 @@ of 3), and prints the last digits of both results (the variants must agree to ro
 - barrier: the divergence flag through an optimization barrier instead of `once`'s reduction;
 - noguard-once: the flag used directly (no `once`);
 - sum: the projections a multiply-and-sum under vmap too (the code before 2026-12-22);
-- dot: the projections jnp.dot for one scenario too.
+- dot: the projections jnp.dot for one scenario too;
+- and-finite: the divergence guard's finiteness test as a chain of isfinite-and over every 0-d entry (the
+  code before 2026-12-24) instead of fatjax.sim.scalar.all_finite's sum of x * 0.
 ROUNDS (default 1) repeats the whole alternation; the second argument picks variants (default all).
 """
 
 import subprocess
 import sys
 
-VARIANTS = ("base", "chunks1", "barrier", "noguard-once", "sum", "dot")
+VARIANTS = ("base", "chunks1", "barrier", "noguard-once", "sum", "dot", "and-finite")
 CODE = r'''
 import sys
 import jax, jax.numpy as jnp
@@ -40,6 +42,14 @@ elif v == "sum":
     fa.project = lambda w, z: jnp.sum(w[:, None, :] * z[None, :, :], axis=-1)
 elif v == "dot":
     fa.project = lambda w, z: jnp.dot(w, z.T)
+elif v == "and-finite":
+    def and_finite(arrays):
+        xs = sc.scalars(arrays)
+        acc = jnp.isfinite(xs[0])
+        for x in xs[1:]:
+            acc = acc & jnp.isfinite(x)
+        return acc
+    fa.all_finite = and_finite
 from fatjax.runs.batch import replace
 from fatjax.studies.bench import _problem
 from fatjax.util.timing import timed

@@ -272,7 +272,7 @@ def _guard(fx: _Fast, diverged: Array, old: tuple, new: tuple) -> tuple[tuple, A
     (low, wt), (low_new, wt_new, proj_new) = old, new
     dtype = fx.params.plant.arm.link_lengths.dtype
     low_sc = scalars(low_new)
-    finite = all_finite(low_sc) & all_finite([proj_new[r, x] for r in range(fx.n_r) for x in range(3)])
+    finite = all_finite([*low_new, proj_new])
     plant_max = lane_max_abs(Lanes(low_sc[: 3 * fx.static.n_links]))
     bad = ~finite | (plant_max > fx.static.divergence_threshold)
     bad = once(bad, dtype)

@@ -104,9 +104,18 @@ def _project_jvp(primals: tuple[Array, Array], tangents: tuple[Array, Array]) ->
     return project(w, z), dout
 
 
-def all_finite(xs: list[Array]) -> Array:
-    """True (0-d) when every 0-d array of xs is finite, as a chain of ands (no stack)."""
-    acc = jnp.isfinite(xs[0])
-    for x in xs[1:]:
-        acc = acc & jnp.isfinite(x)
-    return acc
+def all_finite(arrays: list[Array]) -> Array:
+    """True (0-d) when every entry of every array is finite.
+
+    Tested as the sum of x * 0 over the entries, which is 0 when all are finite and NaN otherwise
+    (inf * 0 and nan * 0 are NaN; XLA does not fold a float x * 0). Under vmap this is one
+    multiply-add over each (B, size) array and a reduction, where a chain of isfinite-and on each
+    0-d entry read every entry of the batch-major chunks with a stride: the guard's reduction was
+    the dearest kernel of a B = 1024 step (`python docs/probes/batch_variants.py 3 base,and-finite`,
+    docs/performance.md, "The divergence guard's finiteness test").
+    """
+    probe = None
+    for a in arrays:
+        s = jnp.sum(a * jnp.zeros((), a.dtype))
+        probe = s if probe is None else probe + s
+    return jnp.isfinite(probe)
