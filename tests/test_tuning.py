@@ -397,7 +397,7 @@ def test_the_split_loss_is_the_batch_loss_and_its_gradient():
     import dataclasses
 
     from tuning.methods import full_value_and_grad
-    from tuning.train import make_evaluator, objective_of, split_loss, uses_split_loss
+    from tuning.train import evaluator_of, objective_of, split_loss, uses_split_loss
 
     pb = setup(short_tune(**{"simulation.duration": 0.03}), warm="lbfgsb", auto_stages="rolled")
     assert pb.static.stages == "rolled" and pb.spec.mode == "reverse" and pb.split
@@ -426,7 +426,7 @@ def test_the_split_loss_is_the_batch_loss_and_its_gradient():
     np.testing.assert_allclose(float(v2), float(value), rtol=1e-13)
     flat = np.concatenate([np.ravel(grad[k]) for k in sorted(grad)])  # components span 13 decades: to the largest's scale
     assert_close_to_scale(np.concatenate([np.ravel(g2[k]) for k in sorted(grad)]), flat, 1e-12, "the gradient")
-    evaluate = make_evaluator(pb.static, pb.spec, pb.split)
+    evaluate = evaluator_of(pb)
     before = len(_BACKEND_COMPILES)
     e_loss, (e_losses, _) = evaluate(theta, *args)  # the split's forward: compiled already, nothing new
     assert _BACKEND_COMPILES[before:] == [] and float(e_loss) == float(s_loss)

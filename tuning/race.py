@@ -34,7 +34,7 @@ from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
 from tuning.report import bounds_line, fmt, mse_task_ratio, on_bounds, summarize
 from tuning.spec import METHODS
-from tuning.train import drive, make_evaluator, objective_of, problem_method, setup
+from tuning.train import drive, evaluator_of, make_evaluator, objective_of, problem_method, setup
 
 RACE_FILES = ("race.csv", "race.json", "race.md", "race.png")
 DEFAULT_BUDGET_S = 20.0
@@ -46,7 +46,7 @@ def measure_grad_cost(pb: Any) -> dict[str, float]:
     """Seconds of one forward evaluation and one value_and_grad (tune.mode) on the training set, and their ratio."""
     obj = objective_of(pb)
     theta0 = initial_theta(pb.params, pb.spec)
-    evaluate = make_evaluator(pb.static, pb.spec, pb.split)  # the same loss, already compiled by setup for the training set
+    evaluate = evaluator_of(pb)  # the same loss, already compiled by setup for the training set
     t_fwd = timed(lambda: evaluate(theta0, pb.params, pb.train, pb.train_limits), 3)["wall_s"]
     grad = full_value_and_grad(obj, pb.spec.mode)
     t_grad = timed(lambda: grad(theta0, obj.data), 3)["wall_s"]

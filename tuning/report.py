@@ -13,7 +13,7 @@ import numpy as np
 
 from fatjax.util.io import json_safe
 from tuning.objective import Theta, gains_of
-from tuning.train import TuneResult, make_evaluator
+from tuning.train import TuneResult, evaluator_of
 
 REPORT_METRICS = ("mse_task", "mse_current", "peak_voltage", "rms_voltage")
 
@@ -72,7 +72,7 @@ def bounds_line(flags: list[dict[str, Any]]) -> str:
 
 def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
     pb = result.problem
-    evaluate = make_evaluator(pb.static, pb.spec, pb.split)
+    evaluate = evaluator_of(pb)
     return evaluate(theta, pb.params, pb.val, pb.val_limits)[1][1]
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import jax
 
 from tuning.objective import initial_theta, make_batch_loss, n_scalars
-from tuning.train import Problem, make_evaluator
+from tuning.train import Problem, evaluator_of
 
 
 def _cpu_timed(fn: Any, *args: Any, reps: int = 3) -> tuple[float, float, float]:
@@ -45,7 +45,7 @@ def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3)
     loss_rev = make_batch_loss(pb.static, dataclasses.replace(spec, mode="reverse"))
     loss_fwd = make_batch_loss(pb.static, dataclasses.replace(spec, mode="forward"))
     args = (pb.params, pb.train, pb.train_limits)
-    evaluate = make_evaluator(pb.static, pb.spec, pb.split)
+    evaluate = evaluator_of(pb)
     full = initial_theta(pb.params, pb.spec)
     out: dict[str, Any] = {"gains": list(spec.gains), "scalars": n_scalars(theta), "scenarios": pb.spec.train_samples}
     out["forward"] = _cpu_timed(evaluate, full, *args, reps=reps)

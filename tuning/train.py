@@ -308,6 +308,12 @@ def make_evaluator(static: Static, spec: TuneSpec, split: bool = False) -> Calla
     return evaluate
 
 
+def evaluator_of(pb: Problem) -> Callable[..., Any]:
+    """`make_evaluator` for a Problem: its static structure, its spec and its `split`, so every caller
+    reuses the program setup compiled for the training set."""
+    return make_evaluator(pb.static, pb.spec, pb.split)
+
+
 def objective_of(pb: Problem) -> Objective:
     """The training objective on the full training set (adam draws minibatches through `subset`)."""
     batch_loss = make_batch_loss(pb.static, pb.spec)
@@ -319,7 +325,7 @@ def objective_of(pb: Problem) -> Objective:
         params, scenarios, limits = data
         return params, {k: v[idx] for k, v in scenarios.items()}, limits[idx]
 
-    evaluate = make_evaluator(pb.static, pb.spec, pb.split)  # compiled by setup for the training set's shape
+    evaluate = evaluator_of(pb)  # compiled by setup for the training set's shape
 
     def value(theta: Theta, data: Any) -> jax.Array:
         return evaluate(theta, *data)[0]
@@ -468,7 +474,7 @@ def drive(
     """
     from fatjax.util.progress import Progress
 
-    evaluate = make_evaluator(pb.static, pb.spec, pb.split)
+    evaluate = evaluator_of(pb)
     theta0 = initial_theta(pb.params, pb.spec)
     cache: dict[bytes, float] = {}
 
@@ -596,6 +602,6 @@ def _row(step: int, loss: float, gnorm: float, val: float, best: float, counters
 
 
 __all__ = [
-    "CHECKPOINT", "Problem", "StepInfo", "TuneResult", "check_resume", "drive", "make_evaluator",
+    "CHECKPOINT", "Problem", "StepInfo", "TuneResult", "check_resume", "drive", "evaluator_of", "make_evaluator",
     "objective_of", "problem_method", "project", "read_checkpoint", "refuse_earlier_checkpoint", "save_checkpoint", "setup", "train",
 ]
