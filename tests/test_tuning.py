@@ -291,6 +291,7 @@ def test_held_out_ratio_of_the_config_gains_is_one():
     cfg = short_tune()
     same = held_out(cfg, {"Kp": [1200.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
     assert same["mse_task_ratio"] == 1.0 and same["max_peak_voltage_ratio"] == 1.0
+    assert same["diverged_only_tuned"] == 0 and same["diverged_only_tuned_scenarios"] == []
     other = held_out(cfg, {"Kp": [2400.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
     assert other["mse_task_ratio"] != 1.0
 
@@ -334,6 +335,13 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
     text = "\n".join(ev.evaluate_lines(r))
     assert "25.0 s wall" in text and "(target ≤ 20 s: NOT met)" in text and "(target ≤ 0.1: met)" in text
     assert "(target ≤ 1.1: NOT met)" in text and "setup 5 s" in text and "imports and outputs 12 s" in text
+    assert "0 with the tuned gains only (target ≤ 0: met)" in text
+    # a scenario that diverges with the tuned gains only fails the judgement, named with its time
+    bad = dict(fake, diverged_tuned=1, diverged_only_tuned=1,
+               diverged_only_tuned_scenarios=[{"divergence_time_s": 0.4945, "payload.mass": 4.3, "wall.stiffness": 28126.0}])
+    text = "\n".join(ev.evaluate_lines(dict(r, held_out=bad)))
+    assert "diverged 1 tuned, 0 config gains, 1 with the tuned gains only (target ≤ 0: NOT met)" in text
+    assert "at t = 0.4945 s: payload.mass = 4.3, wall.stiffness = 28126" in text
 
 
 @pytest.mark.slow  # two traces of the value-and-gradient (~15 s)

@@ -6,9 +6,12 @@ the wall time includes every compilation), then evaluates the tuned gains (DIR/b
 and the config's own gains on HELD_OUT: a fixed, seeded set of scenarios that no config samples —
 other payload windows, masses and wall stiffnesses — and prints
 
-    held-out mean mse_task, tuned / config gains; largest per-scenario peak-voltage ratio; job wall s
+    held-out mean mse_task, tuned / config gains; largest per-scenario peak-voltage ratio; the scenarios
+    that diverge with the tuned gains and not with the config's; job wall s
 
-each against its target (TARGETS), met or NOT met. Writes DIR/evaluate.json (atomically).
+each against its target (TARGETS), met or NOT met. The ratios are taken over the scenarios that run
+with both sets of gains, so a tuned set that diverges somewhere is judged by the divergence count
+instead (no tuned-only divergence allowed). Writes DIR/evaluate.json (atomically).
 """
 
 from __future__ import annotations
@@ -36,12 +39,14 @@ HELD_OUT: dict[str, Any] = {
 }
 HELD_OUT_SAMPLES = 16
 HELD_OUT_SEED = 2019
-TARGETS = {"mse_task_ratio": 0.1, "max_peak_voltage_ratio": 1.1, "wall_s": 20.0}
+TARGETS = {"mse_task_ratio": 0.1, "max_peak_voltage_ratio": 1.1, "wall_s": 20.0, "diverged_only_tuned": 0}
 
 
 def held_out(pb_config: Config, best_gains: dict[str, Any], samples: int = HELD_OUT_SAMPLES, seed: int = HELD_OUT_SEED) -> dict[str, Any]:
     """The tuned gains against the config's gains on HELD_OUT: mean mse_task (and its ratio), the largest
-    per-scenario peak-voltage ratio, and the diverged counts. best_gains: {gain: value(s)}."""
+    per-scenario peak-voltage ratio (both over the scenarios neither set diverges on), the diverged counts
+    and those that diverge with the tuned gains only, with their times (s) and scenario values.
+    best_gains: {gain: value(s)}."""
     import jax.numpy as jnp
 
     from fatjax.config.load import build, use_precision
@@ -72,6 +77,11 @@ def held_out(pb_config: Config, best_gains: dict[str, Any], samples: int = HELD_
         "mse_task_ratio": float(mse1.mean() / mse0.mean()) if live.any() and mse0.mean() > 0 else math.nan,
         "max_peak_voltage_ratio": float(peak.max()) if peak.size else math.nan,
         "diverged_initial": int(d0.sum()), "diverged_tuned": int(d1.sum()),
+        "diverged_only_tuned": int((d1 & ~d0).sum()),
+        "diverged_only_tuned_scenarios": [
+            {"divergence_time_s": float(np.asarray(m1.divergence_time)[i]), **{k: float(np.asarray(v)[i]) for k, v in scen.items()}}
+            for i in np.flatnonzero(d1 & ~d0)
+        ],
     }
 
 
@@ -99,6 +109,7 @@ def evaluate_lines(r: dict[str, Any]) -> list[str]:
 
     t = TARGETS
     job = r.get("job_timing")
+    only = r["held_out"].get("diverged_only_tuned", 0)
     return [
         f"shipped job: {r['command']}: {r['wall_s']:.1f} s wall from a cold cache, compilation included "
         f"(target ≤ {t['wall_s']:g} s: {verdict(r['wall_s'] <= t['wall_s'])})",
@@ -107,7 +118,11 @@ def evaluate_lines(r: dict[str, Any]) -> list[str]:
         f"{r['held_out']['mse_task_ratio']:.4g} (target ≤ {t['mse_task_ratio']:g}: {verdict(r['held_out']['mse_task_ratio'] <= t['mse_task_ratio'])}); "
         f"largest peak-voltage ratio {r['held_out']['max_peak_voltage_ratio']:.4g} (target ≤ {t['max_peak_voltage_ratio']:g}: "
         f"{verdict(r['held_out']['max_peak_voltage_ratio'] <= t['max_peak_voltage_ratio'])}); diverged "
-        f"{r['held_out']['diverged_tuned']} tuned, {r['held_out']['diverged_initial']} config gains",
+        f"{r['held_out']['diverged_tuned']} tuned, {r['held_out']['diverged_initial']} config gains, "
+        f"{only} with the tuned gains only (target ≤ {t['diverged_only_tuned']}: {verdict(only <= t['diverged_only_tuned'])})",
+        *(f"  diverged with the tuned gains only, at t = {d['divergence_time_s']:.4g} s: "
+          + ", ".join(f"{k} = {v:.6g}" for k, v in d.items() if k != "divergence_time_s")
+          for d in r["held_out"].get("diverged_only_tuned_scenarios", [])),
     ]
 
 
