@@ -22,8 +22,10 @@ def test_all_finite_finds_one_non_finite_entry_anywhere(bad):
     base = _arrays(rng)
     f = jax.jit(all_finite)
     assert bool(f([jnp.asarray(a) for a in base]))
-    # large finite values stay finite (x * 0 is 0 for every finite x, however large)
+    # large finite values stay finite (x * 0 is 0 for every finite x, however large), also where
+    # their sum would overflow: the test multiplies before it sums
     assert bool(f([jnp.asarray(a) * 1e300 for a in base]))
+    assert bool(f([jnp.full((8,), 1.7e308), jnp.full((4, 3), -1.7e308)]))
     for i, shape in enumerate(SHAPES):
         for idx in itertools.product(*(range(n) for n in shape)):
             arrays = [a.copy() for a in base]

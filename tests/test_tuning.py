@@ -283,6 +283,26 @@ def test_held_out_scenarios_are_in_no_config():
 
 
 @pytest.mark.slow
+def test_held_out_counts_only_the_divergences_of_the_tuned_gains():
+    """diverged_only_tuned counts the scenarios that diverge with the tuned gains and not with the config's:
+    tuned gains that diverge everywhere count every scenario, each listed with its time and values, and
+    config gains that diverge where the tuned ones run count none."""
+    from tuning.evaluate import HELD_OUT, held_out
+
+    paper = {"Kp": [1200.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}
+    wild = dict(paper, Kp=[1e7, 1e7])  # forward Euler on the short run: diverges within milliseconds
+    r = held_out(short_tune(), wild, samples=2)
+    assert (r["diverged_initial"], r["diverged_tuned"], r["diverged_only_tuned"]) == (0, 2, 2)
+    listed = r["diverged_only_tuned_scenarios"]
+    assert len(listed) == 2 and all(set(d) == {"divergence_time_s", *HELD_OUT} for d in listed)
+    assert all(0.0 < d["divergence_time_s"] < 0.05 for d in listed)
+    assert listed[0]["payload.mass"] != listed[1]["payload.mass"]  # each scenario its own values
+    flipped = held_out(short_tune(**{"proposed.Kp": [1e7, 1e7], "tune.bounds.Kp": [300.0, 2e7]}), paper, samples=2)
+    assert (flipped["diverged_initial"], flipped["diverged_tuned"], flipped["diverged_only_tuned"]) == (2, 0, 0)
+    assert flipped["diverged_only_tuned_scenarios"] == []
+
+
+@pytest.mark.slow
 def test_held_out_ratio_of_the_config_gains_is_one():
     """The held-out judgement is a ratio against the config's gains: those gains score exactly 1 and a
     gain change moves it."""
@@ -327,7 +347,8 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
     timing = {"setup_s": 5.0, "compiling_iterations_s": 4.0, "compiling_iterations": 1, "other_iterations_s": 3.0, "other_s": 1.0, "total_s": 13.0}
     (out / "report.json").write_text(json.dumps({"method": "lbfgsb", "timing": timing}))
     monkeypatch.setattr(ev, "run_shipped_job", lambda *a: 25.0)
-    fake = {"samples": 16, "seed": 2019, "mse_task_ratio": 0.05, "max_peak_voltage_ratio": 1.2, "diverged_tuned": 0, "diverged_initial": 0}
+    fake = {"samples": 16, "seed": 2019, "mse_task_ratio": 0.05, "max_peak_voltage_ratio": 1.2, "diverged_tuned": 0, "diverged_initial": 0,
+            "diverged_only_tuned": 0, "diverged_only_tuned_scenarios": []}
     monkeypatch.setattr(ev, "held_out", lambda cfg, gains: dict(fake, gains=gains))
     r = ev.evaluate({"controller": {"kind": "proposed"}}, "C.toml", out, [])
     saved = json.loads((out / "evaluate.json").read_text())
