@@ -312,6 +312,12 @@ def test_held_out_ratio_of_the_config_gains_is_one():
     same = held_out(cfg, {"Kp": [1200.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
     assert same["mse_task_ratio"] == 1.0 and same["max_peak_voltage_ratio"] == 1.0
     assert same["diverged_only_tuned"] == 0 and same["diverged_only_tuned_scenarios"] == []
+    # the check on the finer grid: the same ratio of 1, on 8x the steps, and both sets' mse_task moved alike
+    fine = same["fine"]
+    assert fine["mse_task_ratio"] == 1.0 and fine["scale"] == 0.125 and fine["steps"] >= 7 * same["steps"]
+    assert same["grid_change_tuned"] == same["grid_change_initial"] and 0.0 < same["grid_change_tuned"] < 0.1
+    assert "fine" not in held_out(cfg, {"Kp": [1200.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4,
+                                        "gamma_f": 1e-4}, samples=2, fine_scale=None)
     other = held_out(cfg, {"Kp": [2400.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
     assert other["mse_task_ratio"] != 1.0
 
@@ -363,6 +369,14 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
     text = "\n".join(ev.evaluate_lines(dict(r, held_out=bad)))
     assert "diverged 1 tuned, 0 config gains, 1 with the tuned gains only (target ≤ 0: NOT met)" in text
     assert "at t = 0.4945 s: payload.mass = 4.3, wall.stiffness = 28126" in text
+    # the finer grid's check, when held_out took it, on lines of its own
+    checked = dict(bad, steps=4037, grid_change_tuned=1.1e-3, grid_change_initial=5.3e-4,
+                   fine=dict(bad, scale=0.125, steps=32218,
+                             diverged_only_tuned_scenarios=[{"divergence_time_s": 0.4948, "payload.mass": 4.3}]))
+    text = "\n".join(ev.evaluate_lines(dict(r, held_out=checked)))
+    assert "the same on a 8x finer grid (32218 steps against 4037): mse_task ratio 0.05" in text
+    assert "mse_task moved by at most 0.0011 (tuned) and 0.00053 (config gains) between the grids" in text
+    assert "on the finer grid, diverged with the tuned gains only, at t = 0.4948 s: payload.mass = 4.3" in text
 
 
 @pytest.mark.slow  # two traces of the value-and-gradient (~15 s)

@@ -11,7 +11,9 @@ other payload windows, masses and wall stiffnesses — and prints
 
 each against its target (TARGETS), met or NOT met. The ratios are taken over the scenarios that run
 with both sets of gains, so a tuned set that diverges somewhere is judged by the divergence count
-instead (no tuned-only divergence allowed). Writes DIR/evaluate.json (atomically).
+instead (no tuned-only divergence allowed). The judgement runs on the job's own grid, and its figures
+are printed again from a grid FINE_SCALE times as fine, with how far mse_task moved between the two:
+whether the grid or the controller decided. Writes DIR/evaluate.json (atomically).
 """
 
 from __future__ import annotations
@@ -42,36 +44,17 @@ HELD_OUT_SEED = 2019
 TARGETS = {"mse_task_ratio": 0.1, "max_peak_voltage_ratio": 1.1, "wall_s": 20.0, "diverged_only_tuned": 0}
 
 
-def held_out(pb_config: Config, best_gains: dict[str, Any], samples: int = HELD_OUT_SAMPLES, seed: int = HELD_OUT_SEED) -> dict[str, Any]:
-    """The tuned gains against the config's gains on HELD_OUT: mean mse_task (and its ratio), the largest
-    per-scenario peak-voltage ratio (both over the scenarios neither set diverges on), the diverged counts
-    and those that diverge with the tuned gains only, with their times (s) and scenario values.
-    best_gains: {gain: value(s)}."""
-    import jax.numpy as jnp
+FINE_SCALE = 0.125  # the check grid: every step of the job's grid about an eighth as long (TimeGrid.scaled)
 
-    from fatjax.config.load import build, use_precision
-    from fatjax.studies.sweep import parse_distributions, sample
-    from tuning.objective import initial_theta
-    from tuning.spec import parse_tune
-    from tuning.train import make_evaluator
 
-    use_precision(pb_config)
-    spec = parse_tune(pb_config)
-    params, static = build(pb_config, save_every=0)
-    scen = {k: jnp.asarray(v) for k, v in sample(parse_distributions(HELD_OUT, where="held-out"), samples, seed).items()}
-    evaluate = make_evaluator(static, spec)
-    ones = jnp.ones(samples)
-    theta0 = initial_theta(params, spec)
-    theta = {k: jnp.log(jnp.asarray(best_gains[k], dtype=float)).reshape(jnp.shape(theta0[k])) for k in spec.gains}
-    m0 = evaluate(theta0, params, scen, ones)[1][1]
-    m1 = evaluate(theta, params, scen, ones)[1][1]
+def _judged(m0: Any, m1: Any, scen: dict[str, Any]) -> dict[str, Any]:
+    """The held-out figures of one grid from the config gains' metrics m0 and the tuned gains' m1 (B,)."""
     d0, d1 = np.asarray(m0.diverged, bool), np.asarray(m1.diverged, bool)
     live = ~(d0 | d1)
     mse0, mse1 = np.asarray(m0.mse_task)[live], np.asarray(m1.mse_task)[live]
     with np.errstate(divide="ignore", invalid="ignore"):
         peak = np.asarray(m1.peak_voltage)[live] / np.asarray(m0.peak_voltage)[live]
     return {
-        "scenarios": HELD_OUT, "samples": samples, "seed": seed,
         "mse_task_initial": float(mse0.mean()) if live.any() else math.nan,
         "mse_task_tuned": float(mse1.mean()) if live.any() else math.nan,
         "mse_task_ratio": float(mse1.mean() / mse0.mean()) if live.any() and mse0.mean() > 0 else math.nan,
@@ -83,6 +66,60 @@ def held_out(pb_config: Config, best_gains: dict[str, Any], samples: int = HELD_
             for i in np.flatnonzero(d1 & ~d0)
         ],
     }
+
+
+def _grid_change(coarse: Any, fine: Any) -> float:
+    """The largest relative change of mse_task between two grids' metrics, over the scenarios neither diverges on."""
+    live = ~(np.asarray(coarse.diverged, bool) | np.asarray(fine.diverged, bool))
+    a, b = np.asarray(coarse.mse_task)[live], np.asarray(fine.mse_task)[live]
+    return float(np.max(np.abs(a / b - 1.0))) if live.any() else math.nan
+
+
+def held_out(pb_config: Config, best_gains: dict[str, Any], samples: int = HELD_OUT_SAMPLES, seed: int = HELD_OUT_SEED,
+             fine_scale: float | None = FINE_SCALE) -> dict[str, Any]:
+    """The tuned gains against the config's gains on HELD_OUT: mean mse_task (and its ratio), the largest
+    per-scenario peak-voltage ratio (both over the scenarios neither set diverges on), the diverged counts
+    and those that diverge with the tuned gains only, with their times (s) and scenario values.
+    best_gains: {gain: value(s)}.
+
+    Every scenario runs on the config's grid, as the job's did, though the grid was made for the config's
+    own plant and gains (its anchors at the config's payload switches, its largest step from the config's
+    fastest mode). So the same figures are taken again on a grid fine_scale times as fine ("fine", with its
+    step count), with the largest relative change of each set's mse_task between the two grids
+    ("grid_change_initial", "grid_change_tuned"): what the grid, not the controller, decided. None skips it."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from fatjax.config.load import build, use_precision
+    from fatjax.sim.grid import TimeGrid
+    from fatjax.studies.sweep import parse_distributions, sample
+    from tuning.objective import initial_theta
+    from tuning.spec import parse_tune
+    from tuning.train import make_evaluator
+
+    use_precision(pb_config)
+    spec = parse_tune(pb_config)
+    params, static = build(pb_config, save_every=0)
+    scen = {k: jnp.asarray(v) for k, v in sample(parse_distributions(HELD_OUT, where="held-out"), samples, seed).items()}
+    ones = jnp.ones(samples)
+    theta0 = initial_theta(params, spec)
+    theta = {k: jnp.log(jnp.asarray(best_gains[k], dtype=float)).reshape(jnp.shape(theta0[k])) for k in spec.gains}
+
+    def metrics(st: Any) -> tuple[Any, Any]:
+        evaluate = make_evaluator(st, spec)
+        return evaluate(theta0, params, scen, ones)[1][1], evaluate(theta, params, scen, ones)[1][1]
+
+    m0, m1 = metrics(static)
+    out = {"scenarios": HELD_OUT, "samples": samples, "seed": seed, "steps": static.n_steps, **_judged(m0, m1, scen)}
+    if fine_scale is not None:
+        g = static.grid
+        grid = TimeGrid.uniform(g.dt_max * fine_scale, g.duration) if g.is_uniform else g.scaled(fine_scale)
+        fine = dataclasses.replace(static, grid=grid)
+        f0, f1 = metrics(fine)
+        out["fine"] = {"scale": fine_scale, "steps": fine.n_steps, **_judged(f0, f1, scen)}
+        out["grid_change_initial"], out["grid_change_tuned"] = _grid_change(m0, f0), _grid_change(m1, f1)
+    return out
 
 
 def run_shipped_job(config_path: str, out: Path, overrides: list[str]) -> float:
@@ -120,9 +157,28 @@ def evaluate_lines(r: dict[str, Any]) -> list[str]:
         f"{verdict(r['held_out']['max_peak_voltage_ratio'] <= t['max_peak_voltage_ratio'])}); diverged "
         f"{r['held_out']['diverged_tuned']} tuned, {r['held_out']['diverged_initial']} config gains, "
         f"{only} with the tuned gains only (target ≤ {t['diverged_only_tuned']}: {verdict(only <= t['diverged_only_tuned'])})",
-        *(f"  diverged with the tuned gains only, at t = {d['divergence_time_s']:.4g} s: "
-          + ", ".join(f"{k} = {v:.6g}" for k, v in d.items() if k != "divergence_time_s")
-          for d in r["held_out"].get("diverged_only_tuned_scenarios", [])),
+        *_divergence_lines(r["held_out"]),
+        *_fine_lines(r["held_out"]),
+    ]
+
+
+def _divergence_lines(h: dict[str, Any]) -> list[str]:
+    return [f"  diverged with the tuned gains only, at t = {d['divergence_time_s']:.4g} s: "
+            + ", ".join(f"{k} = {v:.6g}" for k, v in d.items() if k != "divergence_time_s")
+            for d in h.get("diverged_only_tuned_scenarios", [])]
+
+
+def _fine_lines(h: dict[str, Any]) -> list[str]:
+    """The check on the finer grid (held_out's "fine"): its figures and how far each set's mse_task moved."""
+    f = h.get("fine")
+    if f is None:
+        return []
+    return [
+        f"  the same on a {1 / f['scale']:g}x finer grid ({f['steps']} steps against {h['steps']}): mse_task ratio "
+        f"{f['mse_task_ratio']:.4g}, largest peak-voltage ratio {f['max_peak_voltage_ratio']:.4g}, diverged "
+        f"{f['diverged_tuned']} tuned, {f['diverged_initial']} config gains, {f['diverged_only_tuned']} with the tuned gains only; "
+        f"mse_task moved by at most {h['grid_change_tuned']:.2g} (tuned) and {h['grid_change_initial']:.2g} (config gains) between the grids",
+        *(line.replace("  diverged", "  on the finer grid, diverged", 1) for line in _divergence_lines(f)),
     ]
 
 
