@@ -1,5 +1,6 @@
 """Gain tuning: objective gradients, descent, bounds, NaN skipping, exact resume, bad configs."""
 
+import math
 import subprocess
 import sys
 import threading
@@ -297,9 +298,12 @@ def test_held_out_counts_only_the_divergences_of_the_tuned_gains():
     assert len(listed) == 2 and all(set(d) == {"divergence_time_s", *HELD_OUT} for d in listed)
     assert all(0.0 < d["divergence_time_s"] < 0.05 for d in listed)
     assert listed[0]["payload.mass"] != listed[1]["payload.mass"]  # each scenario its own values
-    flipped = held_out(short_tune(**{"proposed.Kp": [1e7, 1e7], "tune.bounds.Kp": [300.0, 2e7]}), paper, samples=2)
+    fine = r["fine"]  # the finer grid counts its own divergences the same way
+    assert (fine["diverged_initial"], fine["diverged_tuned"], fine["diverged_only_tuned"]) == (0, 2, 2)
+    assert math.isnan(r["grid_change_tuned"]) and 0.0 < r["grid_change_initial"] < 0.1  # no tuned scenario survives
+    flipped = held_out(short_tune(**{"proposed.Kp": [1e7, 1e7], "tune.bounds.Kp": [300.0, 2e7]}), paper, samples=2, fine_scale=None)
     assert (flipped["diverged_initial"], flipped["diverged_tuned"], flipped["diverged_only_tuned"]) == (2, 0, 0)
-    assert flipped["diverged_only_tuned_scenarios"] == []
+    assert flipped["diverged_only_tuned_scenarios"] == [] and "fine" not in flipped
 
 
 @pytest.mark.slow
@@ -320,6 +324,10 @@ def test_held_out_ratio_of_the_config_gains_is_one():
                                         "gamma_f": 1e-4}, samples=2, fine_scale=None)
     other = held_out(cfg, {"Kp": [2400.0, 1200.0], "Kd": [70.0, 70.0], "Kc": [100.0, 100.0], "gamma_xi": 1e-4, "gamma_f": 1e-4}, samples=2)
     assert other["mse_task_ratio"] != 1.0
+    # other gains, other grids: each set's change is its own (a mispaired grid change would be of order one)
+    assert 0.0 < other["grid_change_tuned"] < 0.1 and other["grid_change_tuned"] != other["grid_change_initial"]
+    assert other["fine"]["mse_task_ratio"] != other["mse_task_ratio"]
+    assert other["fine"]["mse_task_ratio"] == pytest.approx(other["mse_task_ratio"], rel=0.1)
 
 
 def test_report_timing_splits_the_run_into_setup_compiling_iterations_and_the_rest():
@@ -371,12 +379,15 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
     assert "at t = 0.4945 s: payload.mass = 4.3, wall.stiffness = 28126" in text
     # the finer grid's check, when held_out took it, on lines of its own
     checked = dict(bad, steps=4037, grid_change_tuned=1.1e-3, grid_change_initial=5.3e-4,
-                   fine=dict(bad, scale=0.125, steps=32218,
+                   fine=dict(bad, scale=0.125, steps=32218, mse_task_ratio=0.0612, max_peak_voltage_ratio=1.095, diverged_tuned=2,
                              diverged_only_tuned_scenarios=[{"divergence_time_s": 0.4948, "payload.mass": 4.3}]))
     text = "\n".join(ev.evaluate_lines(dict(r, held_out=checked)))
-    assert "the same on a 8x finer grid (32218 steps against 4037): mse_task ratio 0.05" in text
-    assert "mse_task moved by at most 0.0011 (tuned) and 0.00053 (config gains) between the grids" in text
+    assert ("check, no verdict: the same scenarios on a grid 8x finer (32218 steps against 4037): mse_task ratio 0.0612, "
+            "largest peak-voltage ratio 1.095, diverged 2 tuned") in text  # the finer grid's figures, not the job grid's
+    assert "relative difference of a scenario's mse_task between the grids 1.1e-03 (tuned), 5.3e-04 (config gains)" in text
     assert "on the finer grid, diverged with the tuned gains only, at t = 0.4948 s: payload.mass = 4.3" in text
+    skipped = dict(bad, steps=4037, fine=None, fine_skipped="160000000 steps, beyond the limit 2e+07 on steps")
+    assert "check on a finer grid skipped: 160000000 steps" in "\n".join(ev.evaluate_lines(dict(r, held_out=skipped)))
 
 
 @pytest.mark.slow  # two traces of the value-and-gradient (~15 s)

@@ -12,8 +12,9 @@ other payload windows, masses and wall stiffnesses — and prints
 each against its target (TARGETS), met or NOT met. The ratios are taken over the scenarios that run
 with both sets of gains, so a tuned set that diverges somewhere is judged by the divergence count
 instead (no tuned-only divergence allowed). The judgement runs on the job's own grid, and its figures
-are printed again from a grid FINE_SCALE times as fine, with how far mse_task moved between the two:
-whether the grid or the controller decided. Writes DIR/evaluate.json (atomically).
+are printed again, with no verdict, from a grid whose steps are FINE_SCALE times as long, with how far
+each set's mse_task moved between the two: whether the grid or the controller decided. Writes
+DIR/evaluate.json (atomically).
 """
 
 from __future__ import annotations
@@ -83,15 +84,19 @@ def held_out(pb_config: Config, best_gains: dict[str, Any], samples: int = HELD_
     best_gains: {gain: value(s)}.
 
     Every scenario runs on the config's grid, as the job's did, though the grid was made for the config's
-    own plant and gains (its anchors at the config's payload switches, its largest step from the config's
-    fastest mode). So the same figures are taken again on a grid fine_scale times as fine ("fine", with its
-    step count), with the largest relative change of each set's mse_task between the two grids
-    ("grid_change_initial", "grid_change_tuned"): what the grid, not the controller, decided. None skips it."""
+    own plant and gains (its anchors at the config's payload switches and, with contact events, at the
+    config's own contacts; its largest step from the config's fastest mode). So the same figures are taken
+    again on the grid with every step fine_scale times as long ("fine", with its step count; each figure
+    over the scenarios that survive on that grid), with the largest relative change of each set's mse_task
+    between the two grids over the scenarios neither grid diverges on ("grid_change_initial",
+    "grid_change_tuned"): what the grid, not the controller, decided. None skips it, and so does a finer
+    grid beyond the step budget (fatjax.runs.memory's "steps": "fine" is then None, "fine_skipped" says why)."""
     import dataclasses
 
     import jax.numpy as jnp
 
     from fatjax.config.load import build, use_precision
+    from fatjax.runs.memory import limit
     from fatjax.sim.grid import TimeGrid
     from fatjax.studies.sweep import parse_distributions, sample
     from tuning.objective import initial_theta
@@ -116,6 +121,9 @@ def held_out(pb_config: Config, best_gains: dict[str, Any], samples: int = HELD_
         g = static.grid
         grid = TimeGrid.uniform(g.dt_max * fine_scale, g.duration) if g.is_uniform else g.scaled(fine_scale)
         fine = dataclasses.replace(static, grid=grid)
+        if fine.n_steps > limit("steps"):  # the job's grid passed the budget; its finer copy need not
+            out["fine"], out["fine_skipped"] = None, f"{fine.n_steps} steps, beyond the limit {limit('steps'):.4g} on steps"
+            return out
         f0, f1 = metrics(fine)
         out["fine"] = {"scale": fine_scale, "steps": fine.n_steps, **_judged(f0, f1, scen)}
         out["grid_change_initial"], out["grid_change_tuned"] = _grid_change(m0, f0), _grid_change(m1, f1)
@@ -169,15 +177,16 @@ def _divergence_lines(h: dict[str, Any]) -> list[str]:
 
 
 def _fine_lines(h: dict[str, Any]) -> list[str]:
-    """The check on the finer grid (held_out's "fine"): its figures and how far each set's mse_task moved."""
+    """The check on the finer grid (held_out's "fine"): its figures, no verdict, and how far each set's mse_task moved."""
     f = h.get("fine")
     if f is None:
-        return []
+        return [f"  check on a finer grid skipped: {h['fine_skipped']}"] if h.get("fine_skipped") else []
     return [
-        f"  the same on a {1 / f['scale']:g}x finer grid ({f['steps']} steps against {h['steps']}): mse_task ratio "
-        f"{f['mse_task_ratio']:.4g}, largest peak-voltage ratio {f['max_peak_voltage_ratio']:.4g}, diverged "
+        f"  check, no verdict: the same scenarios on a grid {1 / f['scale']:g}x finer ({f['steps']} steps against {h['steps']}): "
+        f"mse_task ratio {f['mse_task_ratio']:.4g}, largest peak-voltage ratio {f['max_peak_voltage_ratio']:.4g}, diverged "
         f"{f['diverged_tuned']} tuned, {f['diverged_initial']} config gains, {f['diverged_only_tuned']} with the tuned gains only; "
-        f"mse_task moved by at most {h['grid_change_tuned']:.2g} (tuned) and {h['grid_change_initial']:.2g} (config gains) between the grids",
+        f"the largest relative difference of a scenario's mse_task between the grids {h['grid_change_tuned']:.1e} (tuned), "
+        f"{h['grid_change_initial']:.1e} (config gains)",
         *(line.replace("  diverged", "  on the finer grid, diverged", 1) for line in _divergence_lines(f)),
     ]
 

@@ -39,7 +39,7 @@ def main(ident: str, nominal_job: str, identified_job: str) -> None:
         cfg = load_config("configs/tune_proposed.toml", dict(over))
         for label, job in (("tuned on the nominal plant", nominal_job), ("tuned on the identified plants", identified_job)):
             gains = tomllib.loads((Path(job) / "best_gains.toml").read_text())["proposed"]
-            h = held_out(cfg, gains)
+            h = held_out(cfg, gains, fine_scale=None)  # the finer grid's check is evaluate's, not printed here
             print(f"{plant}, {label}: held-out mse_task / paper gains' {h['mse_task_ratio']:.4f} "
                   f"(tuned {h['mse_task_tuned']:.4g}, paper gains {h['mse_task_initial']:.4g}), "
                   f"largest peak-voltage ratio {h['max_peak_voltage_ratio']:.4f}, diverged {h['diverged_tuned']}")
