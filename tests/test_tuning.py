@@ -347,7 +347,7 @@ def test_report_timing_splits_the_run_into_setup_compiling_iterations_and_the_re
     assert "setup 6 s" in line and "2 compiling iteration(s) 14 s" in line and "30 s" in line
 
 
-def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, monkeypatch):
+def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, monkeypatch, capsys):
     """evaluate() with the job and the held-out judgement stubbed: evaluate.json is written (it once failed
     on a stale import after the job had run), with the job's own timing from report.json, and the printed
     lines give met / NOT met and the time split."""
@@ -365,6 +365,8 @@ def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, 
             "diverged_only_tuned": 0, "diverged_only_tuned_scenarios": []}
     monkeypatch.setattr(ev, "held_out", lambda cfg, gains: dict(fake, gains=gains))
     r = ev.evaluate({"controller": {"kind": "proposed"}}, "C.toml", out, [])
+    progress = capsys.readouterr().err  # what the user sees while the job and the judgement run
+    assert "evaluate: running the shipped job" in progress and "the job took 25.0 s; judging its gains on 16 held-out" in progress
     saved = json.loads((out / "evaluate.json").read_text())
     assert saved["job_timing"] == timing and saved["held_out"]["gains"] == {"Kp": [1200.0, 1200.0]} and saved["wall_s"] == 25.0
     text = "\n".join(ev.evaluate_lines(r))

@@ -198,7 +198,10 @@ def evaluate(config: Config, config_path: str, out: Path, overrides: list[str]) 
     from fatjax.util.io import atomic_write_text, json_safe
     from fatjax.util.xla import codegen_summary
 
+    print(f"evaluate: running the shipped job (python -m tuning {config_path} --out {out}) from a cold cache ...", file=sys.stderr, flush=True)
     wall = run_shipped_job(config_path, out, overrides)
+    print(f"evaluate: the job took {wall:.1f} s; judging its gains on {HELD_OUT_SAMPLES} held-out scenarios, on the job's grid "
+          f"and on one {1 / FINE_SCALE:g}x finer ...", file=sys.stderr, flush=True)
     table = tomllib.loads((out / "best_gains.toml").read_text())
     kind = config["controller"]["kind"]
     report = json.loads((out / "report.json").read_text())
