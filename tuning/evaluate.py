@@ -170,8 +170,9 @@ def evaluate_lines(r: dict[str, Any]) -> list[str]:
     ]
 
 
-def _divergence_lines(h: dict[str, Any]) -> list[str]:
-    return [f"  diverged with the tuned gains only, at t = {d['divergence_time_s']:.4g} s: "
+def _divergence_lines(h: dict[str, Any], where: str = "") -> list[str]:
+    """A line per scenario of h that diverged with the tuned gains only; `where` names the grid ("" the job's)."""
+    return [f"  {where}diverged with the tuned gains only, at t = {d['divergence_time_s']:.4g} s: "
             + ", ".join(f"{k} = {v:.6g}" for k, v in d.items() if k != "divergence_time_s")
             for d in h.get("diverged_only_tuned_scenarios", [])]
 
@@ -187,7 +188,7 @@ def _fine_lines(h: dict[str, Any]) -> list[str]:
         f"{f['diverged_tuned']} tuned, {f['diverged_initial']} config gains, {f['diverged_only_tuned']} with the tuned gains only; "
         f"the largest relative difference of a scenario's mse_task between the grids {h['grid_change_tuned']:.1e} (tuned), "
         f"{h['grid_change_initial']:.1e} (config gains)",
-        *(line.replace("  diverged", "  on the finer grid, diverged", 1) for line in _divergence_lines(f)),
+        *_divergence_lines(f, "on the finer grid, "),
     ]
 
 
