@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from fatjax.config.load import build as build
     from fatjax.config.load import load_config as load_config
     from fatjax.runs.batch import replace as replace
+    from fatjax.runs.batch import share_equal as share_equal
     from fatjax.runs.batch import simulate_batch as simulate_batch
     from fatjax.runs.simulate import SimResult as SimResult
     from fatjax.runs.simulate import simulate as simulate
@@ -52,6 +53,7 @@ _EXPORTS = {
     "replace": "fatjax.runs.batch",
     "rollout": "fatjax.sim.rollout",
     "rollout_direct": "fatjax.sim.rollout",
+    "share_equal": "fatjax.runs.batch",
     "simulate": "fatjax.runs.simulate",
     "simulate_batch": "fatjax.runs.batch",
 }

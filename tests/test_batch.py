@@ -268,3 +268,64 @@ def test_batch_memory_estimate_refuses_what_cannot_fit():
     check_trajectory(cfg, available=10**8)
     with pytest.raises(ConfigError, match="^simulation.duration: .*simulation.save_every"):
         check_trajectory(cfg, available=10**3)
+
+
+def _stacked(params, masses, kp=None):
+    """Params stacked over scenarios (every leaf with a leading axis), as a user's jnp.stack makes."""
+    import jax
+
+    def one(i):
+        vals = {"payload.mass": masses[i]}
+        if kp is not None:
+            vals["proposed.Kp"] = kp[i]
+        return replace(params, vals)
+
+    rows = [one(i) for i in range(len(masses))]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *rows)
+
+
+def test_share_equal_takes_the_shared_leaves_once_and_keeps_the_results():
+    import jax
+
+    from fatjax import share_equal
+
+    params, static = build(_cfg(), save_every=0)
+    masses = [0.0, 2.5, 1.0]
+    stacked = _stacked(params, masses, kp=[[900.0, 900.0], [900.0, 1000.0], [900.0, 900.0]])
+    shared, axes = share_equal(stacked)
+    ax = {jax.tree_util.keystr(p): a for p, a in jax.tree_util.tree_flatten_with_path(axes, is_leaf=lambda a: a is None)[0]}
+    varied = sorted(k for k, a in ax.items() if a == 0)
+    assert varied == [".controller.gains.Kp", ".plant.payload.mass"], varied  # Kp varies in one entry only: still batched
+    assert sum(a is None for a in ax.values()) == len(ax) - 2
+    assert shared.plant.payload.mass.shape == (3,) and shared.trajectory.center.shape == params.trajectory.center.shape
+    for got, want in zip(jax.tree_util.tree_leaves(shared.plant.arm), jax.tree_util.tree_leaves(params.plant.arm), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))  # a shared leaf is the scenarios' common value
+
+    def f(p):
+        return rollout(p, static).metrics.mse_task
+
+    a = np.asarray(jax.jit(jax.vmap(f, in_axes=(axes,)))(shared))
+    b = np.asarray(jax.jit(jax.vmap(f))(stacked))
+    # to rounding: unbatched sines are libm's, batched ones fatjax.physics.trig's polynomials
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
+    assert len(set(a.tolist())) == 3
+
+
+def test_share_equal_refuses_what_it_cannot_compare():
+    import jax
+
+    from fatjax import share_equal
+
+    params, _ = build(_cfg(), save_every=0)
+    with pytest.raises(TypeError, match="stacked Params"):
+        share_equal({"payload.mass": jnp.zeros(3)})
+    with pytest.raises(ValueError, match=r"leading batch axis"):
+        share_equal(params)  # not stacked: 0-d leaves
+    stacked = _stacked(params, [0.0, 1.0])
+    bad = stacked._replace(trajectory=stacked.trajectory._replace(radius=jnp.zeros(3)))
+    with pytest.raises(ValueError, match=r"\.trajectory\.radius.*of size 2"):
+        share_equal(bad)
+    with pytest.raises(TypeError, match="outside jit"):
+        jax.jit(lambda p: share_equal(p)[0].plant.payload.mass)(stacked)
+    nan = stacked._replace(trajectory=stacked.trajectory._replace(radius=jnp.full(2, jnp.nan)))
+    assert share_equal(nan)[1].trajectory.radius == 0  # NaN never equals itself: varying

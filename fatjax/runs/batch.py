@@ -160,6 +160,47 @@ def replace(params: Params, values: Mapping[str, Any]) -> Params:
     return Params(plant, controller, put(params.trajectory, "trajectory"))
 
 
+def share_equal(stacked: Params) -> tuple[Params, Params]:
+    """A stacked batch with the leaves its scenarios share taken once: (params, axes).
+
+    stacked: Params whose every leaf has the same leading batch axis B (what jnp.stack over B
+    Params, or a jax.vmap that returns Params, makes). Each leaf whose B entries are all equal
+    (bit for bit; a NaN counts as varying) becomes its first entry; axes is the matching in_axes
+    tree, 0 for a leaf that varies and None for a shared one, so that
+
+        params, axes = fatjax.share_equal(stacked)
+        jax.vmap(f, in_axes=(axes,))(params)     # = jax.vmap(f)(stacked), to rounding
+
+    Why: a batch computes a shared leaf's work once. Above all, the time-only signals (h_d and
+    the FAT basis at each step's stage times) are the batch's one copy when trajectory.* and the
+    basis period are shared, and every scenario's own copy when they are batched: a B = 1024 step
+    of the bench's case took 2.6-2.7x as long stacked (`python docs/probes/batch_shared_leaves.py`;
+    docs/sweeps.md, "A Params you stacked yourself"). Results agree to rounding, not to the bit:
+    unbatched sines are libm's, batched ones fatjax.physics.trig's polynomials.
+
+    It compares values, so it takes concrete arrays: call it outside jit and vmap. A TypeError for
+    a traced or non-Params input, a ValueError naming the leaf whose leading axis differs."""
+    if not isinstance(stacked, Params):
+        raise TypeError(f"share_equal: expected a stacked Params, got {type(stacked).__name__}")
+    flat, treedef = jax.tree_util.tree_flatten_with_path(stacked)
+    if any(isinstance(leaf, jax.core.Tracer) for _, leaf in flat):
+        raise TypeError("share_equal: compares the scenarios' values, so it needs concrete arrays: call it outside jit and vmap")
+    size = None
+    for path, leaf in flat:
+        shape = np.shape(leaf)
+        if not shape or (size is not None and shape[0] != size):
+            raise ValueError(f"share_equal: leaf {jax.tree_util.keystr(path)} has shape {shape}; every leaf needs the leading "
+                             f"batch axis{'' if size is None else f' of size {size}'}")
+        size = shape[0]
+    out, axes = [], []
+    for _, leaf in flat:
+        a = np.asarray(leaf)
+        shared = bool(np.array_equal(a, np.broadcast_to(a[:1], a.shape)))
+        out.append(leaf[0] if shared else leaf)
+        axes.append(None if shared else 0)
+    return jax.tree_util.tree_unflatten(treedef, out), jax.tree_util.tree_unflatten(treedef, axes)
+
+
 
 
 # ----------------------------------------------------------------------------- compiled batch
