@@ -423,6 +423,19 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path, capsys):
         losses = [float(row["train_loss"]) for row in rows if row["method"] == name and row["train_loss"] != "nan"]
         assert g[side] == min(losses)
     assert f"training loss {g['its_best_train_loss']:.10g} vs {g['cmaes_best_train_loss']:.10g}" in md
+    # each method's first row within 1e-4 of the lowest final of any method (the one that ends lowest has one)
+    best_final = min(r["final_val_loss"] for r in saved["results"].values())
+    assert saved["reach_best"] == {"tolerance": 1e-4, "best_final_val_loss": best_final}
+    for name in METHODS:
+        mine = [row for row in rows if row["method"] == name]
+        hit = next((row for row in mine if float(row["best_val_loss"]) <= best_final * (1 + 1e-4)), None)
+        near = saved["results"][name]["reach_best"]
+        assert (near is None) == (hit is None), name
+        if hit is not None:
+            assert near["wall_s"] == float(hit["wall_s"]) and near["rollouts"] == int(hit["rollouts"])
+    winner = min(saved["results"], key=lambda n: saved["results"][n]["final_val_loss"])
+    assert saved["results"][winner]["reach_best"] is not None
+    assert "time to within 0.0001 of the best final" in md
 
 
 # ----------------------------------------------------------------------------- lbfgsb (scipy's L-BFGS-B, reverse communication)

@@ -38,6 +38,8 @@ from tuning.train import drive, evaluator_of, make_evaluator, objective_of, prob
 
 RACE_FILES = ("race.csv", "race.json", "race.md", "race.png")
 DEFAULT_BUDGET_S = 20.0
+# race.md's "time to within REACH_TOL of the best final": relative to the lowest final validation loss of any method
+REACH_TOL = 1e-4
 GRADIENT_METHODS = ("adam", "lbfgs", "lbfgsb", "gauss_newton", "sqp")
 CSV_FIELDS = ("method", "iteration", "wall_s", "rollouts", "grad_evals", "rollout_equiv", "train_loss", "val_loss", "best_val_loss")
 
@@ -125,9 +127,14 @@ def run_race(
             "history": history,
         }
     ref = results.get("cmaes")
+    best_final = min((r["final_val_loss"] for r in results.values()), default=math.nan)
     for r in results.values():
         hit = first_reaching(r["history"], ref["final_val_loss"]) if ref else None
         r["reach_cmaes"] = None if hit is None else {"wall_s": hit["wall_s"], "rollouts": hit["rollouts"], "rollout_equiv": hit["rollout_equiv"]}
+        # Where methods end in one basin, which ends lowest is the validation set's pick among equally good
+        # points (gaps of 1e-8 of the loss, far below the grid's 1e-4 accuracy); this says how fast each got there.
+        hit = first_reaching(r["history"], best_final * (1.0 + REACH_TOL)) if math.isfinite(best_final) else None
+        r["reach_best"] = None if hit is None else {"wall_s": hit["wall_s"], "rollouts": hit["rollouts"], "rollout_equiv": hit["rollout_equiv"]}
     race = {
         "config": str(config.source),
         "controller": spec.controller,
@@ -143,6 +150,7 @@ def run_race(
         "initial_validation": s_init,
         "results": results,
         "goals": goals(results),
+        "reach_best": {"tolerance": REACH_TOL, "best_final_val_loss": best_final},
         "total_wall_s": time.perf_counter() - t_start,
     }
     return race
@@ -234,6 +242,7 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
     b = race["budget"]
     budget = f"{b['seconds']:g} s inside each method's iterations" if b["seconds"] is not None else f"{b['rollout_equiv']:g} rollout-equivalents"
     c = race["cost"]
+    tol = race.get("reach_best", {}).get("tolerance", REACH_TOL)
     lines = [
         f"# Tuning race — {race['controller']} controller",
         "",
@@ -245,17 +254,19 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
         + (f" Code generation: {race['codegen']}." if race.get("codegen") else ""),
         "",
         "| method | final val loss | / initial | mse_task / paper | peak V / paper | iterations | wall s | rollouts | grad evals "
-        "| rollout-equiv | time to CMA-ES final | rollout-equiv to CMA-ES final | tuned gains |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| rollout-equiv | time to CMA-ES final | rollout-equiv to CMA-ES final | time to within {tol:g} of the best final | tuned gains |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in race["results"].items():
         reach = r["reach_cmaes"]
         t_reach = "—" if reach is None else f"{reach['wall_s']:.1f} s"
         c_reach = "—" if reach is None else f"{reach['rollout_equiv']:.0f}"
+        near = r.get("reach_best")
+        t_near = "—" if near is None else f"{near['wall_s']:.1f} s"
         lines.append(
             f"| {name} | {fmt(r['final_val_loss'])} | {fmt(r['final_val_loss'] / r['initial_val_loss'])} | {fmt(r['mse_task_ratio'])} "
             f"| {fmt(r['max_peak_voltage_ratio'])} | {r['iterations']} | {r['wall_s']:.1f} | {r['rollouts']} | {r['grad_evals']} "
-            f"| {r['rollout_equiv']:.0f} | {t_reach} | {c_reach} | {_gains_text(r['best_gains'])} |"
+            f"| {r['rollout_equiv']:.0f} | {t_reach} | {c_reach} | {t_near} | {_gains_text(r['best_gains'])} |"
         )
     lines += ["", *(f"- {n}: {bounds_line(r.get('on_bounds', []))}." for n, r in race["results"].items())]
     lines += ["", "Goals:", *goal_lines(race)]
