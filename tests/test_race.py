@@ -423,6 +423,15 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path, capsys):
         losses = [float(row["train_loss"]) for row in rows if row["method"] == name and row["train_loss"] != "nan"]
         assert g[side] == min(losses)
     assert f"training loss {g['its_best_train_loss']:.10g} vs {g['cmaes_best_train_loss']:.10g}" in md
+    # the end points: the last row of each method's history, and CMA-ES's is its lowest training loss
+    for name in METHODS:
+        mine = [row for row in rows if row["method"] == name]
+        assert saved["results"][name]["end_val_loss"] == float(mine[-1]["val_loss"])
+        assert saved["results"][name]["end_train_loss"] == float(mine[-1]["train_loss"])
+    cm = [float(row["train_loss"]) for row in rows if row["method"] == "cmaes" and row["train_loss"] != "nan"]
+    assert saved["results"]["cmaes"]["end_train_loss"] == min(cm)
+    assert g["its_end_val_loss"] == best["end_val_loss"] and g["cmaes_end_val_loss"] == c["end_val_loss"]
+    assert f"CMA-ES {g['cmaes_end_val_loss']:.10g}: " in md
     # each method's first row within 1e-4 of the lowest final of any method (the one that ends lowest has one)
     best_final = min(r["final_val_loss"] for r in saved["results"].values())
     assert saved["reach_best"] == {"tolerance": 1e-4, "best_final_val_loss": best_final}

@@ -117,6 +117,10 @@ def run_race(
             "skipped": skipped,
             "initial_val_loss": history[0]["val_loss"],
             "final_val_loss": last["best_val_loss"],
+            # the point the method ends on (method.point: CMA-ES's and random search's lowest training loss so far,
+            # a gradient method's last iterate), validated: final_val_loss is the lowest of every point validated
+            "end_val_loss": last["val_loss"],
+            "end_train_loss": last["loss"],
             # the method's own answer on the training set: the lowest training loss of its history
             "best_train_loss": min((h["loss"] for h in history if math.isfinite(h["loss"])), default=math.nan),
             "best_gains": {k: np.asarray(v).tolist() for k, v in gains_of(best_theta).items()},
@@ -187,6 +191,10 @@ def goals(results: dict[str, Any]) -> dict[str, Any]:
             "its_time_to_cmaes_final_s": None if reach is None else reach["wall_s"],
             "cmaes_wall_s": c["wall_s"],
             "within_third": fast,
+            # not the goal: each side's end point (its own answer to the training loss) on the validation set,
+            # which no selection among validated points has touched
+            "its_end_val_loss": b["end_val_loss"],
+            "cmaes_end_val_loss": c["end_val_loss"],
         }
     ok = {m: bool(r["mse_task_ratio"] <= 0.3 and r["max_peak_voltage_ratio"] <= 1.1) for m, r in results.items()}
     out["mse_task_0.3_at_peak_voltage_1.1"] = {"met": any(ok.values()), "by": [m for m, v in ok.items() if v]}
@@ -208,6 +216,13 @@ def goal_lines(race: dict[str, Any]) -> list[str]:
             f"training loss {x['its_best_train_loss']:.10g} vs {x['cmaes_best_train_loss']:.10g}; reached CMA-ES's final loss: {reach}, "
             f"against 1/3 of {x['cmaes_wall_s']:.1f} s = {x['cmaes_wall_s'] / 3:.1f} s)."
         )
+        if "its_end_val_loss" in x:  # race.json files of earlier versions lack it
+            e, ce = x["its_end_val_loss"], x["cmaes_end_val_loss"]
+            lines.append(
+                f"  Not the goal: at the points they end on (each one's answer to its training loss, validated once; the final "
+                f"validation loss above is the lowest of every point a method validated) {x['best_gradient_method']} "
+                f"{e:.10g} vs CMA-ES {ce:.10g}: {'below' if e < ce else 'not below'}."
+            )
     else:
         lines.append("- gradient vs CMA-ES: not measured (race cmaes and at least one of " + ", ".join(GRADIENT_METHODS) + ").")
     x = g["mse_task_0.3_at_peak_voltage_1.1"]
