@@ -46,3 +46,29 @@ def test_all_finite_under_vmap_is_per_scenario():
     np.testing.assert_array_equal(np.asarray(got), expect)
     loop = [bool(all_finite([jnp.asarray(a[b]) for a in arrays])) for b in range(batch)]
     assert loop == expect.tolist()
+
+
+def test_project_is_w_z_transpose_for_one_scenario_and_under_every_batching():
+    from fatjax.sim.scalar import project
+
+    rng = np.random.default_rng(3)
+    w, z = jnp.asarray(rng.normal(size=(4, 2, 22))), jnp.asarray(rng.normal(size=(4, 3, 22)))
+    want = np.einsum("brk,bmk->brm", np.asarray(w), np.asarray(z))
+    np.testing.assert_allclose(np.asarray(project(w[1], z[1])), want[1], rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(jax.vmap(project)(w, z)), want, rtol=1e-13, atol=1e-14)  # both batched
+    np.testing.assert_allclose(np.asarray(jax.vmap(project, in_axes=(0, None))(w, z[0])),
+                               np.einsum("brk,mk->brm", np.asarray(w), np.asarray(z[0])), rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(jax.vmap(project, in_axes=(None, 0))(w[0], z)),
+                               np.einsum("rk,bmk->brm", np.asarray(w[0]), np.asarray(z)), rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(project))(w, z)), want, rtol=1e-13, atol=1e-14)
+
+
+def test_project_derivative_is_the_bilinear_rule_under_vmap():
+    from fatjax.sim.scalar import project
+
+    rng = np.random.default_rng(4)
+    w, z = jnp.asarray(rng.normal(size=(3, 2, 5))), jnp.asarray(rng.normal(size=(3, 3, 5)))
+    dw, dz = jnp.asarray(rng.normal(size=w.shape)), jnp.asarray(rng.normal(size=z.shape))
+    _, got = jax.jvp(jax.vmap(project), (w, z), (dw, dz))
+    want = np.einsum("brk,bmk->brm", np.asarray(dw), np.asarray(z)) + np.einsum("brk,bmk->brm", np.asarray(w), np.asarray(dz))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-13, atol=1e-14)

@@ -76,11 +76,26 @@ def _project_dispatch(w: Array, z: Array) -> Array:
 
 
 # einsum specs by which of (w, z) carry the batch axis (a vmap rule is called only when one does)
-_BATCHED_SPECS = {(True, False): "brk,mk->brm", (True, True): "brk,bmk->brm", (False, True): "rk,bmk->brm"}
+_BATCHED_SPECS = {(True, False): "brk,mk->brm", (False, True): "rk,bmk->brm"}
+
+
+def _sum_over_k(w: Array, z: Array) -> Array:
+    """(B, rows, m) from w (B, rows, K) and z (B, m, K), as K multiply-adds of (B, rows, m) slices."""
+    acc = w[:, :, 0, None] * z[:, None, :, 0]
+    for k in range(1, w.shape[-1]):
+        acc = acc + w[:, :, k, None] * z[:, None, :, k]
+    return acc
 
 
 @_project_dispatch.def_vmap
 def _project_batched(axis_size: int, in_batched: list[bool], w: Array, z: Array) -> tuple[Array, bool]:
+    if all(in_batched):
+        # z batched too (a batch whose basis period or trajectory is per scenario): a dot per scenario of
+        # these small sizes is a batched matrix product, which XLA:CPU hands to YNNPACK and runs slower than
+        # K multiply-adds fused into one loop (a B = 1024 step of the bench's case with every leaf batched:
+        # 0.60-0.67 us against 0.70-0.76 us in five alternated rounds,
+        # `python docs/probes/batch_shared_leaves.py 5 1024 stacked,stacked-einsum`)
+        return _sum_over_k(w, z), True
     return jnp.einsum(_BATCHED_SPECS[tuple(in_batched)], w, z, precision=jax.lax.Precision.HIGHEST), True
 
 
