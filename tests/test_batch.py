@@ -327,5 +327,22 @@ def test_share_equal_refuses_what_it_cannot_compare():
         share_equal(bad)
     with pytest.raises(TypeError, match="outside jit"):
         jax.jit(lambda p: share_equal(p)[0].plant.payload.mass)(stacked)
-    nan = stacked._replace(trajectory=stacked.trajectory._replace(radius=jnp.full(2, jnp.nan)))
-    assert share_equal(nan)[1].trajectory.radius == 0  # NaN never equals itself: varying
+    signed = stacked._replace(trajectory=stacked.trajectory._replace(radius=jnp.asarray([0.0, -0.0])))
+    assert share_equal(signed)[1].trajectory.radius == 0  # bit for bit: -0.0 is not 0.0
+    empty = jax.tree_util.tree_map(lambda a: a[:0], stacked)
+    with pytest.raises(ValueError, match="at least one scenario"):
+        share_equal(empty)
+
+
+def test_share_equal_keeps_the_batch_of_identical_scenarios():
+    import jax
+
+    from fatjax import share_equal
+
+    params, static = build(_cfg(), save_every=0)
+    stacked = _stacked(params, [1.0, 1.0, 1.0])
+    shared, axes = share_equal(stacked)
+    batched = [a for a in jax.tree_util.tree_leaves(axes, is_leaf=lambda a: a is None) if a == 0]
+    assert batched == [0]  # one leaf keeps the batch axis, so that vmap knows B
+    out = jax.vmap(lambda p: rollout(p, static).metrics.mse_task, in_axes=(axes,))(shared)
+    assert out.shape == (3,) and len(set(np.asarray(out).tolist())) == 1

@@ -423,13 +423,13 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path, capsys):
         losses = [float(row["train_loss"]) for row in rows if row["method"] == name and row["train_loss"] != "nan"]
         assert g[side] == min(losses)
     assert f"training loss {g['its_best_train_loss']:.10g} vs {g['cmaes_best_train_loss']:.10g}" in md
-    # the end points: the last row of each method's history, and CMA-ES's is its lowest training loss
+    # the end points: each method's own answer (end_gains), validated again here
     for name in METHODS:
-        mine = [row for row in rows if row["method"] == name]
-        assert saved["results"][name]["end_val_loss"] == float(mine[-1]["val_loss"])
-        assert saved["results"][name]["end_train_loss"] == float(mine[-1]["train_loss"])
-    cm = [float(row["train_loss"]) for row in rows if row["method"] == "cmaes" and row["train_loss"] != "nan"]
-    assert saved["results"]["cmaes"]["end_train_loss"] == min(cm)
+        r = saved["results"][name]
+        theta = {k: jnp.log(jnp.asarray(v, dtype=float)) for k, v in r["end_gains"].items()}
+        again = float(evaluate(theta, problem.params, problem.val, problem.val_limits)[0])
+        assert again == pytest.approx(r["end_val_loss"], rel=1e-9, abs=0), name
+        assert r["end_val_loss"] >= r["final_val_loss"]  # the final is the lowest of every point validated
     assert g["its_end_val_loss"] == best["end_val_loss"] and g["cmaes_end_val_loss"] == c["end_val_loss"]
     assert f"CMA-ES {g['cmaes_end_val_loss']:.10g}: " in md
     # each method's first row within 1e-4 of the lowest final of any method (the one that ends lowest has one)
@@ -442,9 +442,13 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path, capsys):
         assert (near is None) == (hit is None), name
         if hit is not None:
             assert near["wall_s"] == float(hit["wall_s"]) and near["rollouts"] == int(hit["rollouts"])
-    winner = min(saved["results"], key=lambda n: saved["results"][n]["final_val_loss"])
-    assert saved["results"][winner]["reach_best"] is not None
-    assert "time to within 0.0001 of the best final" in md
+    assert "time to within 0.0001 (relative) of the best final" in md
+    # a race.json of an earlier version (no reach_best) renders without the column
+    from tuning.race import race_markdown
+
+    old = json.loads(json.dumps(saved))
+    del old["reach_best"]
+    assert "time to within" not in race_markdown(old) and race_markdown(old).count("| cmaes |") == 1
 
 
 # ----------------------------------------------------------------------------- lbfgsb (scipy's L-BFGS-B, reverse communication)

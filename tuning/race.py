@@ -97,7 +97,7 @@ def run_race(
         compile_s = time.perf_counter() - t0
         if progress:
             print(f"race: {name} compiled in {compile_s:.1f} s; running", file=sys.stderr)
-        _, best_theta, history, skipped = drive(
+        end_theta, best_theta, history, skipped = drive(
             pb, method, iterations=None, budget_s=budget_s, budget_cost=budget_rollouts,
             grad_cost=cost["grad_cost"], validate_every=1, progress=progress, label=f"race ({name})",
         )
@@ -117,10 +117,11 @@ def run_race(
             "skipped": skipped,
             "initial_val_loss": history[0]["val_loss"],
             "final_val_loss": last["best_val_loss"],
-            # the point the method ends on (method.point: CMA-ES's and random search's lowest training loss so far,
-            # a gradient method's last iterate), validated: final_val_loss is the lowest of every point validated
+            # the point the method ends on (method.point: the lowest training loss it evaluated, for adam and
+            # lbfgs their last iterate) and its validation loss (the race validates every iteration, so the
+            # last row's); final_val_loss is the lowest of every point the method validated
+            "end_gains": {k: np.asarray(v).tolist() for k, v in gains_of(end_theta).items()},
             "end_val_loss": last["val_loss"],
-            "end_train_loss": last["loss"],
             # the method's own answer on the training set: the lowest training loss of its history
             "best_train_loss": min((h["loss"] for h in history if math.isfinite(h["loss"])), default=math.nan),
             "best_gains": {k: np.asarray(v).tolist() for k, v in gains_of(best_theta).items()},
@@ -219,7 +220,7 @@ def goal_lines(race: dict[str, Any]) -> list[str]:
         if "its_end_val_loss" in x:  # race.json files of earlier versions lack it
             e, ce = x["its_end_val_loss"], x["cmaes_end_val_loss"]
             lines.append(
-                f"  Not the goal: at the points they end on (each one's answer to its training loss, validated once; the final "
+                f"  Not the goal: at the points they end on (each method's own answer, validated once; the final "
                 f"validation loss above is the lowest of every point a method validated) {x['best_gradient_method']} "
                 f"{e:.10g} vs CMA-ES {ce:.10g}: {'below' if e < ce else 'not below'}."
             )
@@ -257,7 +258,7 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
     b = race["budget"]
     budget = f"{b['seconds']:g} s inside each method's iterations" if b["seconds"] is not None else f"{b['rollout_equiv']:g} rollout-equivalents"
     c = race["cost"]
-    tol = race.get("reach_best", {}).get("tolerance", REACH_TOL)
+    tol = race.get("reach_best", {}).get("tolerance")  # None: a race.json of an earlier version
     lines = [
         f"# Tuning race — {race['controller']} controller",
         "",
@@ -269,8 +270,9 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
         + (f" Code generation: {race['codegen']}." if race.get("codegen") else ""),
         "",
         "| method | final val loss | / initial | mse_task / paper | peak V / paper | iterations | wall s | rollouts | grad evals "
-        f"| rollout-equiv | time to CMA-ES final | rollout-equiv to CMA-ES final | time to within {tol:g} of the best final | tuned gains |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| rollout-equiv | time to CMA-ES final | rollout-equiv to CMA-ES final | "
+        + ("" if tol is None else f"time to within {tol:g} (relative) of the best final | ") + "tuned gains |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|" + ("" if tol is None else "---|") + "---|",
     ]
     for name, r in race["results"].items():
         reach = r["reach_cmaes"]
@@ -281,7 +283,7 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
         lines.append(
             f"| {name} | {fmt(r['final_val_loss'])} | {fmt(r['final_val_loss'] / r['initial_val_loss'])} | {fmt(r['mse_task_ratio'])} "
             f"| {fmt(r['max_peak_voltage_ratio'])} | {r['iterations']} | {r['wall_s']:.1f} | {r['rollouts']} | {r['grad_evals']} "
-            f"| {r['rollout_equiv']:.0f} | {t_reach} | {c_reach} | {t_near} | {_gains_text(r['best_gains'])} |"
+            f"| {r['rollout_equiv']:.0f} | {t_reach} | {c_reach} | " + ("" if tol is None else f"{t_near} | ") + f"{_gains_text(r['best_gains'])} |"
         )
     lines += ["", *(f"- {n}: {bounds_line(r.get('on_bounds', []))}." for n, r in race["results"].items())]
     lines += ["", "Goals:", *goal_lines(race)]

@@ -4,20 +4,24 @@
 
 The bench's case cut to 0.3 s (payload window 0.1-0.2 s, 744 steps, as docs/probes/batch_profile.py),
 over B payload masses 0..4 kg (default 1024), ROUNDS alternations (default 2) of:
-- mass: only payload.mass batched, fatjax.replace inside the vmapped function (fatjax.simulate_batch's way);
 - stacked: every leaf batched, jax.vmap over the stacked Params (the bench's "every parameter batched" rows);
+- mass: only payload.mass batched, fatjax.replace inside the vmapped function (fatjax.simulate_batch's way);
 - time-shared: stacked, but trajectory.* and the basis period passed unbatched (in_axes None);
 - share_equal: stacked, through fatjax.share_equal (every leaf equal across the batch unbatched);
 - stacked-einsum: stacked, with the weights' projections under a batched basis one einsum (a batched matrix
   product, the code before 2026-12-24) instead of fatjax.sim.scalar's K multiply-adds.
 Prints the median of 3 calls per scenario-step (wall and CPU, us), and the largest relative difference of
-mse_task from the stacked way's (the ways must agree to rounding).
+mse_task from the stacked way's in its latest round (the shipped code; the ways must agree to rounding).
 """
 
+import os
 import subprocess
 import sys
+import tempfile
 
-WAYS = ("mass", "stacked", "time-shared", "share_equal", "stacked-einsum")
+import numpy as np
+
+WAYS = ("stacked", "mass", "time-shared", "share_equal", "stacked-einsum")
 CODE = r'''
 import sys
 import numpy as np
@@ -30,6 +34,9 @@ from fatjax.sim.rollout import rollout
 from fatjax.studies.bench import _payload_batch, _problem
 from fatjax.util.timing import timed
 way, b = sys.argv[1], int(sys.argv[2])
+params, static = _problem({"simulation.duration": 0.3, "payload.t_on": 0.1, "payload.t_off": 0.2})
+stacked = _payload_batch(params, b)
+f = lambda p: rollout(p, static).metrics.mse_task
 if way == "stacked-einsum":
     import fatjax.sim.scalar as sc
 
@@ -37,9 +44,6 @@ if way == "stacked-einsum":
     def _einsum(axis_size, in_batched, w, z):
         spec = {(True, False): "brk,mk->brm", (True, True): "brk,bmk->brm", (False, True): "rk,bmk->brm"}[tuple(in_batched)]
         return jnp.einsum(spec, w, z, precision=jax.lax.Precision.HIGHEST), True
-params, static = _problem({"simulation.duration": 0.3, "payload.t_on": 0.1, "payload.t_off": 0.2})
-stacked = _payload_batch(params, b)
-f = lambda p: rollout(p, static).metrics.mse_task
 if way == "mass":
     fn, x = jax.jit(jax.vmap(lambda m: f(replace(params, {"payload.mass": m})))), jnp.linspace(0.0, 4.0, b)
 elif way in ("stacked", "stacked-einsum"):
@@ -55,10 +59,9 @@ else:
     x, axes = share_equal(stacked)
     fn = jax.jit(jax.vmap(f, in_axes=(axes,)))
 t = timed(lambda: fn(x), 3)
-ref = np.asarray(jax.jit(jax.vmap(f))(stacked))
 per = 1e6 / (b * static.n_steps)
-dev = float(np.max(np.abs(np.asarray(t["value"]) - ref) / np.abs(ref)))
-print("ROW", t["wall_s"] * per, t["cpu_s"] * per, dev)
+np.save(sys.argv[3], np.asarray(t["value"]))
+print("ROW", t["wall_s"] * per, t["cpu_s"] * per)
 '''
 
 
@@ -67,11 +70,18 @@ def main() -> None:
     b = sys.argv[2] if len(sys.argv) > 2 else "1024"
     ways = sys.argv[3].split(",") if len(sys.argv) > 3 else WAYS
     print(f"B = {b}, 744 steps; per scenario-step, median of 3 calls: wall us (CPU us), max relative difference from stacked")
+    tmp = tempfile.mkdtemp()
     for r in range(rounds):
         for way in ways:
-            out = subprocess.run([sys.executable, "-c", CODE, way, b], capture_output=True, text=True, check=True).stdout
-            wall, cpu, dev = (float(v) for v in out.split("ROW")[1].split())
-            print(f"round {r + 1}  {way:12s} {wall:7.3f} ({cpu:.3f})   {dev:.1e}")
+            path = os.path.join(tmp, f"{way}.npy")
+            out = subprocess.run([sys.executable, "-c", CODE, way, b, path], capture_output=True, text=True, check=True).stdout
+            wall, cpu = (float(v) for v in out.split("ROW")[1].split())
+            ref = os.path.join(tmp, "stacked.npy")
+            dev = "n/a (no stacked run yet)"
+            if os.path.exists(ref):
+                x, y = np.load(path), np.load(ref)
+                dev = f"{float(np.max(np.abs(x - y) / np.abs(y))):.1e}"
+            print(f"round {r + 1}  {way:16s} {wall:7.3f} ({cpu:.3f})   {dev}", flush=True)
 
 
 if __name__ == "__main__":

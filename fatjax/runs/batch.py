@@ -163,23 +163,28 @@ def replace(params: Params, values: Mapping[str, Any]) -> Params:
 def share_equal(stacked: Params) -> tuple[Params, Params]:
     """A stacked batch with the leaves its scenarios share taken once: (params, axes).
 
-    stacked: Params whose every leaf has the same leading batch axis B (what jnp.stack over B
-    Params, or a jax.vmap that returns Params, makes). Each leaf whose B entries are all equal
-    (bit for bit; a NaN counts as varying) becomes its first entry; axes is the matching in_axes
-    tree, 0 for a leaf that varies and None for a shared one, so that
+    stacked: Params whose every leaf has the same leading batch axis B >= 1 (what jnp.stack over B
+    Params, or a jax.vmap that returns Params, makes). Each leaf whose B entries are bit for bit
+    the same (so -0.0 and 0.0 differ) becomes its first entry; axes is the matching in_axes tree,
+    0 for a leaf that varies and None for a shared one, so that
 
         params, axes = fatjax.share_equal(stacked)
         jax.vmap(f, in_axes=(axes,))(params)     # = jax.vmap(f)(stacked), to rounding
 
+    When every leaf is shared (B identical scenarios), the first leaf in tree order stays batched,
+    so that the vmap keeps its B.
+
     Why: a batch computes a shared leaf's work once. Above all, the time-only signals (h_d and
     the FAT basis at each step's stage times) are the batch's one copy when trajectory.* and the
-    basis period are shared, and every scenario's own copy when they are batched: a B = 1024 step
-    of the bench's case took 2.6-2.7x as long stacked (`python docs/probes/batch_shared_leaves.py`;
-    docs/sweeps.md, "A Params you stacked yourself"). Results agree to rounding, not to the bit:
-    unbatched sines are libm's, batched ones fatjax.physics.trig's polynomials.
+    basis period are shared, and every scenario's own copy when they are batched
+    (`python docs/probes/batch_shared_leaves.py`; docs/sweeps.md, "A Params you stacked yourself").
+    Results agree to rounding, not to the bit: unbatched sines are libm's, batched ones
+    fatjax.physics.trig's polynomials.
 
     It compares values, so it takes concrete arrays: call it outside jit and vmap. A TypeError for
-    a traced or non-Params input, a ValueError naming the leaf whose leading axis differs."""
+    a traced or non-Params input, a ValueError naming the leaf whose leading axis differs or is empty."""
+    import jax.numpy as jnp
+
     if not isinstance(stacked, Params):
         raise TypeError(f"share_equal: expected a stacked Params, got {type(stacked).__name__}")
     flat, treedef = jax.tree_util.tree_flatten_with_path(stacked)
@@ -188,16 +193,19 @@ def share_equal(stacked: Params) -> tuple[Params, Params]:
     size = None
     for path, leaf in flat:
         shape = np.shape(leaf)
-        if not shape or (size is not None and shape[0] != size):
+        if not shape or shape[0] == 0 or (size is not None and shape[0] != size):
             raise ValueError(f"share_equal: leaf {jax.tree_util.keystr(path)} has shape {shape}; every leaf needs the leading "
-                             f"batch axis{'' if size is None else f' of size {size}'}")
+                             f"batch axis{' (of at least one scenario)' if size is None else f' of size {size}'}")
         size = shape[0]
     out, axes = [], []
     for _, leaf in flat:
-        a = np.asarray(leaf)
-        shared = bool(np.array_equal(a, np.broadcast_to(a[:1], a.shape)))
-        out.append(leaf[0] if shared else leaf)
+        a = np.ascontiguousarray(np.asarray(leaf))
+        bits = a.reshape(a.shape[0], -1).view(np.uint8)  # bit patterns, one row a scenario
+        shared = bool((bits == bits[:1]).all())
+        out.append(jnp.asarray(leaf[0]) if shared else jnp.asarray(leaf))
         axes.append(None if shared else 0)
+    if all(a is None for a in axes):
+        out[0], axes[0] = jnp.asarray(flat[0][1]), 0
     return jax.tree_util.tree_unflatten(treedef, out), jax.tree_util.tree_unflatten(treedef, axes)
 
 

@@ -104,11 +104,13 @@ def project(w: Array, z: Array) -> Array:
     """w z^T, (rows, m) from w (rows, K) and z (m, K): the weights' products with the regressor.
 
     One scenario: a multiply-and-sum, which XLA:CPU fuses with its neighbours (a dot of these small
-    sizes is a kernel of its own, and was slower). Under jax.vmap (custom_vmap): one dot over the whole
-    batch, a single matrix product when z is shared (time-only), which XLA:CPU runs faster than the
-    multiply-and-sum it hands to its YNNPACK library with z broadcast to the batch
-    (`python docs/probes/batch_variants.py 3 base,dot`; docs/performance.md). The two round
-    differently in the last bits. Derivatives (custom_jvp): the bilinear identity, as multiply-and-sums."""
+    sizes is a kernel of its own, and was slower). Under jax.vmap (custom_vmap), when only one of w and
+    z is batched: one dot over the whole batch, a single matrix product when z is shared (time-only),
+    which XLA:CPU runs faster than the multiply-and-sum it hands to its YNNPACK library with z broadcast
+    to the batch (`python docs/probes/batch_variants.py 3 base,dot`; docs/performance.md); when both
+    are (a batched basis period or trajectory): K multiply-adds, fused into one loop (_project_batched).
+    They round differently in the last bits. Derivatives (custom_jvp): the bilinear identity, as
+    multiply-and-sums."""
     return _project_dispatch(w, z)
 
 
