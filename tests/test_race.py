@@ -431,7 +431,8 @@ def test_race_outputs_are_written_and_consistent(problem, tmp_path, capsys):
         assert again == pytest.approx(r["end_val_loss"], rel=1e-9, abs=0), name
         assert r["end_val_loss"] >= r["final_val_loss"]  # the final is the lowest of every point validated
     assert g["its_end_val_loss"] == best["end_val_loss"] and g["cmaes_end_val_loss"] == c["end_val_loss"]
-    assert f"CMA-ES {g['cmaes_end_val_loss']:.10g}: " in md
+    ce = g["cmaes_end_val_loss"]
+    assert f"CMA-ES {ce:.10g}, {(g['its_end_val_loss'] - ce) / ce:+.2g} of it." in md
     # each method's first row within 1e-4 of the lowest final of any method (the one that ends lowest has one)
     best_final = min(r["final_val_loss"] for r in saved["results"].values())
     assert saved["reach_best"] == {"tolerance": 1e-4, "best_final_val_loss": best_final}

@@ -222,7 +222,7 @@ def goal_lines(race: dict[str, Any]) -> list[str]:
             lines.append(
                 f"  Not the goal: at the points they end on (each method's own answer, validated once; the final "
                 f"validation loss above is the lowest of every point a method validated) {x['best_gradient_method']} "
-                f"{e:.10g} vs CMA-ES {ce:.10g}: {'below' if e < ce else 'not below'}."
+                f"{e:.10g} vs CMA-ES {ce:.10g}, {(e - ce) / ce:+.2g} of it."
             )
     else:
         lines.append("- gradient vs CMA-ES: not measured (race cmaes and at least one of " + ", ".join(GRADIENT_METHODS) + ").")
