@@ -1,9 +1,10 @@
 """Probe: a B-scenario batch by how its Params are batched, each way in fresh processes, alternated.
 
-    python docs/probes/batch_shared_leaves.py [ROUNDS] [B] [WAY,WAY,...]
+    python docs/probes/batch_shared_leaves.py [ROUNDS] [B] [WAY,WAY,...] [full]
 
 The bench's case cut to 0.3 s (payload window 0.1-0.2 s, 744 steps, as docs/probes/batch_profile.py),
-over B payload masses 0..4 kg (default 1024), ROUNDS alternations (default 2) of:
+over B payload masses 0..4 kg (default 1024), ROUNDS alternations (default 2) of the ways below (default all;
+`full`: the bench's whole 2 s case, 2971 steps, instead of the cut):
 - stacked: every leaf batched, jax.vmap over the stacked Params (the bench's "every parameter batched" rows);
 - mass: only payload.mass batched, fatjax.replace inside the vmapped function (fatjax.simulate_batch's way);
 - time-shared: stacked, but trajectory.* and the basis period passed unbatched (in_axes None);
@@ -34,7 +35,7 @@ from fatjax.sim.rollout import rollout
 from fatjax.studies.bench import _payload_batch, _problem
 from fatjax.util.timing import timed
 way, b = sys.argv[1], int(sys.argv[2])
-params, static = _problem({"simulation.duration": 0.3, "payload.t_on": 0.1, "payload.t_off": 0.2})
+params, static = _problem({} if sys.argv[4] == "full" else {"simulation.duration": 0.3, "payload.t_on": 0.1, "payload.t_off": 0.2})
 stacked = _payload_batch(params, b)
 f = lambda p: rollout(p, static).metrics.mse_task
 if way == "stacked-einsum":
@@ -69,12 +70,13 @@ def main() -> None:
     rounds = int(sys.argv[1]) if len(sys.argv) > 1 else 2
     b = sys.argv[2] if len(sys.argv) > 2 else "1024"
     ways = sys.argv[3].split(",") if len(sys.argv) > 3 else WAYS
-    print(f"B = {b}, 744 steps; per scenario-step, median of 3 calls: wall us (CPU us), max relative difference from stacked")
+    case = sys.argv[4] if len(sys.argv) > 4 else "cut"
+    print(f"B = {b}, {'the whole case' if case == 'full' else '744 steps'}; per scenario-step, median of 3 calls: wall us (CPU us), max relative difference from stacked")
     tmp = tempfile.mkdtemp()
     for r in range(rounds):
         for way in ways:
             path = os.path.join(tmp, f"{way}.npy")
-            out = subprocess.run([sys.executable, "-c", CODE, way, b, path], capture_output=True, text=True, check=True).stdout
+            out = subprocess.run([sys.executable, "-c", CODE, way, b, path, case], capture_output=True, text=True, check=True).stdout
             wall, cpu = (float(v) for v in out.split("ROW")[1].split())
             ref = os.path.join(tmp, "stacked.npy")
             dev = "n/a (no stacked run yet)"
