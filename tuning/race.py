@@ -63,6 +63,12 @@ def first_reaching(history: list[dict[str, Any]], target: float) -> dict[str, An
     return None
 
 
+def _reach(history: list[dict[str, Any]], target: float) -> dict[str, Any] | None:
+    """When the history first reached target (first_reaching): its wall_s, rollouts and rollout_equiv, or None."""
+    hit = first_reaching(history, target)
+    return None if hit is None else {"wall_s": hit["wall_s"], "rollouts": hit["rollouts"], "rollout_equiv": hit["rollout_equiv"]}
+
+
 def run_race(
     config: Config,
     methods: list[str] | tuple[str, ...] = METHODS,
@@ -134,12 +140,10 @@ def run_race(
     ref = results.get("cmaes")
     best_final = min((r["final_val_loss"] for r in results.values()), default=math.nan)
     for r in results.values():
-        hit = first_reaching(r["history"], ref["final_val_loss"]) if ref else None
-        r["reach_cmaes"] = None if hit is None else {"wall_s": hit["wall_s"], "rollouts": hit["rollouts"], "rollout_equiv": hit["rollout_equiv"]}
+        r["reach_cmaes"] = _reach(r["history"], ref["final_val_loss"]) if ref else None
         # Where methods end in one basin, which ends lowest is the validation set's pick among equally good
         # points (gaps of 1e-8 of the loss, far below the grid's 1e-4 accuracy); this says how fast each got there.
-        hit = first_reaching(r["history"], best_final * (1.0 + REACH_TOL)) if math.isfinite(best_final) else None
-        r["reach_best"] = None if hit is None else {"wall_s": hit["wall_s"], "rollouts": hit["rollouts"], "rollout_equiv": hit["rollout_equiv"]}
+        r["reach_best"] = _reach(r["history"], best_final * (1.0 + REACH_TOL)) if math.isfinite(best_final) else None
     race = {
         "config": str(config.source),
         "controller": spec.controller,
