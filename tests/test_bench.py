@@ -204,3 +204,46 @@ def test_forward_mode_gradient_row_and_its_target():
     old = _fake(jvp=None)  # a bench.json from before the row existed: no forward-mode line, no error
     assert old["ratios"]["jvp_over_forward"] is None and old["ratios"]["met"]["jvp_over_forward"] is None
     assert "forward mode" not in report(old)
+
+
+def test_ratios_of_alternated_rows_are_taken_round_by_round():
+    """Rows timed in turn (fatjax.util.timing.alternated, "walls" per round): each target ratio is the
+    median of its rounds' ratios. Here a slow spell in two of five rounds stretches both programs, so
+    the rounds' ratios stay at 12x while the ratio of the medians would read 3x (NOT met)."""
+    spell = [1.0, 1.0, 1.0, 4.0, 4.0]
+
+    def row(wall, **extra):
+        walls = [wall * f for f in spell]
+        return {"wall_s": sorted(walls)[2], "cpu_s": sorted(walls)[2], "walls": walls, "cpus": walls, **extra}
+
+    res = _fake()
+    # one rollout: fatjax 12x diffrax in every round, but its median falls in the slow spell and
+    # diffrax's in the fast one (as two blocks of calls, one after the other, could take them)
+    ours = {"walls": [0.01, 0.04, 0.04, 0.04, 0.01], "wall_s": 0.04}
+    dfx = {"walls": [0.12, 0.48, 0.48, 0.48, 0.12], "wall_s": 0.12}
+    for x in (ours, dfx):
+        x["cpus"], x["cpu_s"] = x["walls"], x["wall_s"]
+    res["single"] = {"fatjax graded (default)": {**ours, "first_call_s": 1.0},
+                     "fatjax graded, straightforward": {**row(0.03), "first_call_s": 1.0},
+                     "diffrax Tsit5 rtol 0.0001": {**dfx, "first_call_s": 1.0}}
+    # the batch: fatjax B=1024 against diffrax B=16 in the same rounds, per rollout 20x
+    res["batch"]["fatjax"] = {**res["batch"]["fatjax"], **row(1.024), "per_rollout_s": 0.001, "per_rollout_cpu_s": 0.001}
+    res["batch"]["diffrax"] = [{"batch": 16, **row(0.32), "per_rollout_s": 0.02, "per_rollout_cpu_s": 0.02}]
+    res["batch"]["diffrax_best"] = res["batch"]["diffrax"][0]
+    # the gradient: reverse mode 2x its forward and 7x faster than diffrax's, round by round
+    for name, wall in (("fatjax_forward", 0.02), ("fatjax_grad", 0.04), ("fatjax_jvp", 0.05), ("diffrax_grad", 0.28)):
+        res["gradient"][name].update(row(wall))
+    r = ratios(res)
+    assert r["single_vs_diffrax"] == pytest.approx(12.0, rel=1e-12) and r["met"]["single_vs_diffrax"]
+    assert dfx["wall_s"] / ours["wall_s"] == pytest.approx(3.0)  # the medians' ratio, not the one taken
+    assert r["rounds"]["single_vs_diffrax"] == {"median": pytest.approx(12.0), "low": pytest.approx(12.0),
+                                                "high": pytest.approx(12.0), "rounds": 5}
+    # the straightforward formulation took 0.03 s outside the spell, 0.12 s in it: rounds' ratios 3, 0.75, 0.75, 3, 12
+    assert r["fast_over_straightforward"] == pytest.approx(3.0)
+    assert r["batch_vs_diffrax"] == pytest.approx(20.0) and r["met"]["batch_vs_diffrax"]
+    assert r["grad_over_forward"] == pytest.approx(2.0) and r["grad_vs_diffrax"] == pytest.approx(7.0)
+    assert r["jvp_over_forward"] == pytest.approx(2.5) and r["jvp_vs_diffrax"] == pytest.approx(5.6)
+    res["ratios"] = r
+    text = report(res)
+    assert "called in turn" in text and "12.0x  (cpu 12.0x; 5 rounds 12.0-12.0x)" in text
+    assert "the single-rollout ratios' programs, called in turn (5 rounds; medians)" in text

@@ -28,7 +28,7 @@ import numpy as np
 
 from fatjax.config.load import Config
 from fatjax.util.io import json_safe
-from fatjax.util.timing import timed
+from fatjax.util.timing import alternated, round_ratio
 from fatjax.util.xla import codegen_summary
 from tuning.methods import full_value_and_grad
 from tuning.objective import gains_of, initial_theta
@@ -45,14 +45,17 @@ CSV_FIELDS = ("method", "iteration", "wall_s", "rollouts", "grad_evals", "rollou
 
 
 def measure_grad_cost(pb: Any) -> dict[str, float]:
-    """Seconds of one forward evaluation and one value_and_grad (tune.mode) on the training set, and their ratio."""
+    """Seconds of one forward evaluation and one value_and_grad (tune.mode) on the training set (medians),
+    and their ratio: the median of 5 rounds' ratios, the two called in turn (fatjax.util.timing.alternated),
+    so that a change of the machine's speed during the measurement cancels."""
     obj = objective_of(pb)
     theta0 = initial_theta(pb.params, pb.spec)
     evaluate = evaluator_of(pb)  # the same loss, already compiled by setup for the training set
-    t_fwd = timed(lambda: evaluate(theta0, pb.params, pb.train, pb.train_limits), 3)["wall_s"]
     grad = full_value_and_grad(obj, pb.spec.mode)
-    t_grad = timed(lambda: grad(theta0, obj.data), 3)["wall_s"]
-    return {"forward_s": t_fwd, "value_and_grad_s": t_grad, "grad_cost": t_grad / t_fwd}
+    t = alternated({"forward": lambda: evaluate(theta0, pb.params, pb.train, pb.train_limits),
+                    "value_and_grad": lambda: grad(theta0, obj.data)}, 5)
+    return {"forward_s": t["forward"]["wall_s"], "value_and_grad_s": t["value_and_grad"]["wall_s"],
+            "grad_cost": round_ratio(t["value_and_grad"], t["forward"])["median"]}
 
 
 def first_reaching(history: list[dict[str, Any]], target: float) -> dict[str, Any] | None:
@@ -269,8 +272,8 @@ def race_markdown(race: dict[str, Any], command: str = "") -> str:
         *([f"Printed by `{command}`.", ""] if command else []),
         f"Budget per method: {budget}; {race['train_samples']} training and {race['validation_samples']} held-out scenarios "
         f"(validation seed {race['validation_seed']}); seed {race['seed']}. Measured cost on this machine: forward "
-        f"{c['forward_s']:.3g} s, value_and_grad {c['value_and_grad_s']:.3g} s for the training set, so one scenario-gradient "
-        f"= {c['grad_cost']:.2f} rollouts (`rollout_equiv`)."
+        f"{c['forward_s']:.3g} s, value_and_grad {c['value_and_grad_s']:.3g} s for the training set (medians), so one scenario-gradient "
+        f"= {c['grad_cost']:.2f} rollouts (`rollout_equiv`; the median of the rounds' ratios, the two called in turn)."
         + (f" Code generation: {race['codegen']}." if race.get("codegen") else ""),
         "",
         "| method | final val loss | / initial | mse_task / paper | peak V / paper | iterations | wall s | rollouts | grad evals "

@@ -19,7 +19,11 @@ through fatjax.studies.peers) on one case: the paper's circle with the 4 kg payl
 
 Times are medians over repeats of wall-clock time, with the process CPU time beside them
 (on a shared machine the wall clock also counts waiting for a core: the load average and
-the steal time of the run are printed). Ratios are taken within this one run.
+the steal time of the run are printed). Ratios are taken within this one run, and each target
+ratio of two programs (fatjax against diffrax, a gradient against its forward pass, the two
+formulations) round by round: the programs are called in turn (fatjax.util.timing.alternated)
+and the ratio is the median of the rounds' ratios, so that the machine's speed, which can
+change by 2x within a minute here, cancels; the range over the rounds is printed beside it.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from typing import Any
 
 from fatjax.config.load import CONVERGED_GRID
 from fatjax.controllers import registry
-from fatjax.util.timing import once, timed
+from fatjax.util.timing import alternated, once, round_ratio, timed
 from fatjax.util.xla import codegen_summary
 
 TARGETS = {
@@ -287,36 +291,36 @@ def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...], s
 
     params, static = _problem()
 
-    def fatjax_row(fn, x, b):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(x))
-        compile_s = time.perf_counter() - t0
-        t = timed(lambda: fn(x), repeats, warmup=0)
-        return {"batch": b, "wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": compile_s,
-                "per_rollout_s": t["wall_s"] / b, "per_rollout_cpu_s": t["cpu_s"] / b}
-
-    def diffrax_rows(fn, batch_of):
-        rows = []
+    def rows(fatjax_fn, diffrax_fn, batch_of) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+        # fatjax's batch and diffrax's batches, each compiled by a first call, then called in turn
+        # (alternated): the batch ratio is taken round by round.
+        calls = {("fatjax", fatjax_batch): (fatjax_fn, batch_of(fatjax_batch)),
+                 **{("diffrax", b): (diffrax_fn, batch_of(b)) for b in diffrax_batches}}
+        first = once(lambda: fatjax_fn(calls["fatjax", fatjax_batch][1]))[0]
         for b in diffrax_batches:
-            x = batch_of(b)
-            td = timed(lambda x=x: fn(x), max(1, repeats - 1))
-            rows.append({"batch": b, "wall_s": td["wall_s"], "cpu_s": td["cpu_s"], "per_rollout_s": td["wall_s"] / b,
-                         "per_rollout_cpu_s": td["cpu_s"] / b})
-        return rows
+            jax.block_until_ready(diffrax_fn(calls["diffrax", b][1]))
+        t = alternated({key: (lambda f=fn, x=x: f(x)) for key, (fn, x) in calls.items()}, repeats, warmup=0)
 
-    out: dict[str, Any] = {"fatjax": fatjax_row(jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task)),
-                                                _payload_batch(params, fatjax_batch), fatjax_batch)}
-    out["diffrax"] = diffrax_rows(jax.jit(jax.vmap(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])),
-                                  lambda b: _payload_batch(params, b))
+        def row(key):
+            b, x = key[1], t[key]
+            return {"batch": b, "wall_s": x["wall_s"], "cpu_s": x["cpu_s"], "per_rollout_s": x["wall_s"] / b,
+                    "per_rollout_cpu_s": x["cpu_s"] / b, "walls": x["walls"], "cpus": x["cpus"]}
+
+        return {**row(("fatjax", fatjax_batch)), "first_call_s": first}, [row(("diffrax", b)) for b in diffrax_batches]
+
+    out: dict[str, Any] = {}
+    out["fatjax"], out["diffrax"] = rows(jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task)),
+                                         jax.jit(jax.vmap(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])),
+                                         lambda b: _payload_batch(params, b))
     out["diffrax_best"] = min(out["diffrax"], key=lambda r: r["per_rollout_s"])
     if shared:
         def masses(b):
             return jnp.linspace(0.0, 4.0, b)
 
-        out["fatjax_shared"] = fatjax_row(jax.jit(jax.vmap(lambda m: rollout(replace(params, {"payload.mass": m}), static).metrics.mse_task)),
-                                          masses(fatjax_batch), fatjax_batch)
-        out["diffrax_shared"] = diffrax_rows(jax.jit(jax.vmap(
-            lambda m: diffrax_solve(replace(params, {"payload.mass": m}), static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])), masses)
+        out["fatjax_shared"], out["diffrax_shared"] = rows(
+            jax.jit(jax.vmap(lambda m: rollout(replace(params, {"payload.mass": m}), static).metrics.mse_task)),
+            jax.jit(jax.vmap(lambda m: diffrax_solve(replace(params, {"payload.mass": m}), static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])),
+            masses)
         out["diffrax_shared_best"] = min(out["diffrax_shared"], key=lambda r: r["per_rollout_s"])
     return out
 
@@ -350,15 +354,18 @@ def gradients(repeats: int, batch: int) -> dict[str, Any]:
         return jnp.mean(jax.vmap(lambda p: diffrax_solve(with_kp(p, kp), static, 1e-4, 1e-7, "tsit5")[0]["mse_task"])(pb))
 
     kp0 = params.controller.gains.Kp[0]
+    fns = {"fatjax_forward": jax.jit(obj_fatjax), "fatjax_grad": jax.jit(jax.grad(obj_fatjax)),
+           "fatjax_jvp": jax.jit(grad_forward_mode), "diffrax_grad": jax.jit(jax.grad(obj_diffrax))}
+    first = {}
+    for name, fn in fns.items():
+        comp, _, value = once(lambda f=fn: f(kp0))
+        first[name] = (comp, float(value))
+    t = alternated({name: (lambda f=fn: f(kp0)) for name, fn in fns.items()}, repeats, warmup=0)  # the ratios round by round
     out: dict[str, Any] = {"batch": batch}
-    for name, fn in (("fatjax_forward", jax.jit(obj_fatjax)), ("fatjax_grad", jax.jit(jax.grad(obj_fatjax))),
-                     ("fatjax_jvp", jax.jit(grad_forward_mode)), ("diffrax_grad", jax.jit(jax.grad(obj_diffrax)))):
-        t0 = time.perf_counter()
-        first = float(jax.block_until_ready(fn(kp0)))
-        comp = time.perf_counter() - t0
-        t = timed(lambda f=fn: f(kp0), repeats, warmup=0)
-        out[name] = {"wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": comp, "value": first,
-                     "per_scenario_s": t["wall_s"] / batch, "per_scenario_cpu_s": t["cpu_s"] / batch}
+    for name in fns:
+        out[name] = {"wall_s": t[name]["wall_s"], "cpu_s": t[name]["cpu_s"], "first_call_s": first[name][0], "value": first[name][1],
+                     "per_scenario_s": t[name]["wall_s"] / batch, "per_scenario_cpu_s": t[name]["cpu_s"] / batch,
+                     "walls": t[name]["walls"], "cpus": t[name]["cpus"]}
     return out
 
 
@@ -381,6 +388,29 @@ def tuning_job(config: str = "tune_proposed.toml") -> dict[str, Any]:
     return {"config": config, "cold": runs[0], "warm": runs[1], "compile_s": runs[0]["wall_s"] - runs[1]["wall_s"]}
 
 
+SINGLE = ("fatjax graded (default)", "fatjax graded, straightforward", "diffrax Tsit5 rtol 0.0001")
+
+
+def single_rows(rounds: int) -> dict[str, Any]:
+    """One rollout of the bench's case by the three programs of the single-rollout ratios (`SINGLE`:
+    fatjax's two formulations, diffrax Tsit5 rtol 1e-4), each compiled by its first call
+    ("first_call_s"), then called in turn for `rounds` rounds (fatjax.util.timing.alternated: the
+    ratios are taken round by round, so a change of the machine's speed cancels)."""
+    import jax
+
+    from fatjax.sim.rollout import rollout, rollout_reference
+    from fatjax.studies.peers import diffrax_solve
+
+    params, static = _problem()
+    fns = {SINGLE[0]: jax.jit(lambda p: rollout(p, static).metrics),
+           SINGLE[1]: jax.jit(lambda p: rollout_reference(p, static).metrics),
+           SINGLE[2]: jax.jit(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5"))}
+    first = {label: once(lambda f=fn: f(params))[0] for label, fn in fns.items()}  # the first call, compilation included
+    timings = alternated({label: (lambda f=fn: f(params)) for label, fn in fns.items()}, rounds, warmup=0)
+    return {label: {k: t[k] for k in ("wall_s", "cpu_s", "walls", "cpus")} | {"first_call_s": first[label]}
+            for label, t in timings.items()}
+
+
 def codegen_rows(repeats: int, batch: int, diffrax_batches: tuple[int, ...] = (16,)) -> dict[str, Any]:
     """The rows that XLA:CPU's loop code generation moves (fatjax.util.xla), in this process's setting:
     one rollout of fatjax (both formulations) and of diffrax Tsit5 rtol 1e-4, a fatjax batch of
@@ -388,22 +418,11 @@ def codegen_rows(repeats: int, batch: int, diffrax_batches: tuple[int, ...] = (1
     arithmetic is the main run's, to rounding."""
     import jax
 
-    from fatjax.sim.rollout import rollout, rollout_reference
-    from fatjax.studies.peers import diffrax_solve
-
     if not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
-    params, static = _problem()
-    rows: dict[str, Any] = {"codegen": codegen_summary()}
-    fns = {"fatjax graded (default)": jax.jit(lambda p: rollout(p, static).metrics),
-           "fatjax graded, straightforward": jax.jit(lambda p: rollout_reference(p, static).metrics),
-           "diffrax Tsit5 rtol 0.0001": jax.jit(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5"))}
-    for label, fn in fns.items():
-        first = once(lambda f=fn: f(params))[0]  # the first call, compilation included
-        t = timed(lambda f=fn: f(params), repeats, warmup=0)
-        rows[label] = {"wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "first_call_s": first}
-    rows["batch"] = batches(max(1, repeats - 2), batch, diffrax_batches)
-    rows["gradient"] = gradients(max(1, repeats - 2), 8)
+    rows: dict[str, Any] = {"codegen": codegen_summary(), **single_rows(3 * repeats)}
+    rows["batch"] = batches(repeats, batch, diffrax_batches)
+    rows["gradient"] = gradients(repeats, 8)
     return rows
 
 
@@ -506,11 +525,13 @@ def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | Non
     say("scipy solve_ivp (seconds each) ...")
     points += scipy_points(ref, 1, (("RK45", 1e-6),) if quick else (("RK45", 1e-6), ("DOP853", 1e-8), ("LSODA", 1e-6)))
     res["points"] = points
+    say("the single-rollout ratios' three programs, called in turn ...")
+    res["single"] = single_rows(3 * r)
     say("batches ...")
-    res["batch"] = batches(max(1, r - 2), 256 if quick else 1024, (16,) if quick else (16, 64), shared=True)
+    res["batch"] = batches(r, 256 if quick else 1024, (16,) if quick else (16, 64), shared=True)
     res["floor"] = batch_floor()
     say("gradients ...")
-    res["gradient"] = gradients(max(1, r - 2), 8)
+    res["gradient"] = gradients(r, 8)
     say("the other XLA:CPU loop setting, in a fresh process ...")
     res["other_codegen"] = other_codegen(r, 256 if quick else 1024, (16,) if quick else (16, 64))
     res["gpu"] = bench_gpu(2)
@@ -546,35 +567,49 @@ def batch_us_per_scenario_step(res: dict[str, Any]) -> float:
     return _us_per_step(res["batch"]["fatjax"], _point(res, "fatjax graded (default)")["steps"])
 
 
+def _ratio(num: dict[str, Any], den: dict[str, Any], key: str, scale: float) -> float:
+    """scale * num / den of two timed rows (key "walls": wall time, "cpus": CPU time): the median of
+    the ratios round by round where the two were called in turn (fatjax.util.timing.alternated),
+    else (a bench.json from before 2026-12-24) the ratio of their medians."""
+    rr = round_ratio(num, den, key, scale)
+    if rr is not None:
+        return rr["median"]
+    if "per_rollout_s" in num and "per_rollout_s" in den:  # batch rows: their per-rollout times carry the scale
+        k = "per_rollout_s" if key == "walls" else "per_rollout_cpu_s"
+        return num[k] / den[k]
+    k = "wall_s" if key == "walls" else "cpu_s"
+    return scale * num[k] / den[k]
+
+
 def _speed_ratios(ours: dict[str, Any], dfx: dict[str, Any], straight: dict[str, Any] | None, batch: dict[str, Any],
                   gradient: dict[str, Any], steps: int, equal: bool) -> dict[str, Any]:
     """The speed ratios of one code generation's rows (the main run's, or `other_codegen`'s) and,
     under "met", whether each speed target is met (the ones against diffrax only at equal accuracy)."""
     b, g = batch, gradient
-    r: dict[str, Any] = {
-        "single_vs_diffrax": dfx["wall_s"] / ours["wall_s"],
-        "single_vs_diffrax_cpu": dfx["cpu_s"] / ours["cpu_s"],
-        "fast_over_straightforward": None if straight is None else straight["wall_s"] / ours["wall_s"],
-        "fast_over_straightforward_cpu": None if straight is None else straight["cpu_s"] / ours["cpu_s"],
-        "batch_vs_diffrax": b["diffrax_best"]["per_rollout_s"] / b["fatjax"]["per_rollout_s"],
-        "batch_vs_diffrax_cpu": b["diffrax_best"]["per_rollout_cpu_s"] / b["fatjax"]["per_rollout_cpu_s"],
+    bs = b.get("fatjax_shared")  # the batch as fatjax.simulate_batch runs it (a bench.json from before has none)
+    # name: (numerator row, denominator row, scale); a ratio is None where a row is absent (an older bench.json)
+    pairs: dict[str, tuple[Any, Any, float]] = {
+        "single_vs_diffrax": (dfx, ours, 1.0),
+        "fast_over_straightforward": (straight, ours, 1.0),
+        "batch_vs_diffrax": (b["diffrax_best"], b["fatjax"], b["fatjax"]["batch"] / b["diffrax_best"]["batch"]),
+        "batch_shared_vs_diffrax": (None if bs is None else b["diffrax_shared_best"], bs,
+                                    1.0 if bs is None else bs["batch"] / b["diffrax_shared_best"]["batch"]),
+        "grad_vs_diffrax": (g["diffrax_grad"], g["fatjax_grad"], 1.0),
+        "grad_over_forward": (g["fatjax_grad"], g["fatjax_forward"], 1.0),
+        "jvp_over_forward": (g.get("fatjax_jvp"), g["fatjax_forward"], 1.0),
+        "jvp_vs_diffrax": (g["diffrax_grad"], g.get("fatjax_jvp"), 1.0),
+    }
+    r: dict[str, Any] = {"rounds": {}}
+    for name, (num, den, scale) in pairs.items():
+        for suffix, key in (("", "walls"), ("_cpu", "cpus")):
+            r[name + suffix] = None if num is None or den is None else _ratio(num, den, key, scale)
+        if num is not None and den is not None:
+            r["rounds"][name] = round_ratio(num, den, "walls", scale)
+    r.update({
         "batch_diffrax_best": b["diffrax_best"]["batch"],
         "batch_us_per_scenario_step": _us_per_step(b["fatjax"], steps),
         "batch_scenario_steps_per_s": steps / b["fatjax"]["per_rollout_s"],
-        "grad_vs_diffrax": g["diffrax_grad"]["wall_s"] / g["fatjax_grad"]["wall_s"],
-        "grad_vs_diffrax_cpu": g["diffrax_grad"]["cpu_s"] / g["fatjax_grad"]["cpu_s"],
-        "grad_over_forward": g["fatjax_grad"]["wall_s"] / g["fatjax_forward"]["wall_s"],
-        "grad_over_forward_cpu": g["fatjax_grad"]["cpu_s"] / g["fatjax_forward"]["cpu_s"],
-        # forward mode (a bench.json from before it was measured has no such row)
-        "jvp_over_forward": g["fatjax_jvp"]["wall_s"] / g["fatjax_forward"]["wall_s"] if "fatjax_jvp" in g else None,
-        "jvp_over_forward_cpu": g["fatjax_jvp"]["cpu_s"] / g["fatjax_forward"]["cpu_s"] if "fatjax_jvp" in g else None,
-        "jvp_vs_diffrax": g["diffrax_grad"]["wall_s"] / g["fatjax_jvp"]["wall_s"] if "fatjax_jvp" in g else None,
-        "jvp_vs_diffrax_cpu": g["diffrax_grad"]["cpu_s"] / g["fatjax_jvp"]["cpu_s"] if "fatjax_jvp" in g else None,
-    }
-    # The batch as fatjax.simulate_batch runs it (only the varied leaf batched; a bench.json from before has none)
-    bs = b.get("fatjax_shared")
-    r["batch_shared_vs_diffrax"] = None if bs is None else b["diffrax_shared_best"]["per_rollout_s"] / bs["per_rollout_s"]
-    r["batch_shared_vs_diffrax_cpu"] = None if bs is None else b["diffrax_shared_best"]["per_rollout_cpu_s"] / bs["per_rollout_cpu_s"]
+    })
     r["batch_shared_diffrax_best"] = None if bs is None else b["diffrax_shared_best"]["batch"]
     r["batch_shared_us_per_scenario_step"] = None if bs is None else _us_per_step(bs, steps)
     r["met"] = {
@@ -599,7 +634,11 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
     worst_ours = max(ours["errors"].values())
     equal = worst_ours <= max(dfx["errors"].values())  # accuracy = the worse of the two metrics' relative errors
     straight = next((p for p in res["points"] if p["method"] == "fatjax graded, straightforward"), None)
-    speed = _speed_ratios(ours, dfx, straight, res["batch"], res["gradient"], ours["steps"], equal)
+    single = res.get("single")  # the three programs called in turn (a bench.json from before 2026-12-24 has none)
+    if single:
+        speed = _speed_ratios(single[SINGLE[0]], single[SINGLE[2]], single[SINGLE[1]], res["batch"], res["gradient"], ours["steps"], equal)
+    else:
+        speed = _speed_ratios(ours, dfx, straight, res["batch"], res["gradient"], ours["steps"], equal)
     out: dict[str, Any] = {
         "accuracy_default": worst_ours,
         "as_accurate_as_diffrax": equal,
@@ -650,6 +689,13 @@ def _gradient_lines(g: dict[str, Any], unit: str = "") -> list[str]:
                                ("fatjax_jvp", "fatjax forward mode (jvp)"), ("diffrax_grad", "diffrax default adjoint")) if key in g]
 
 
+def _rng(rt: dict[str, Any], name: str, digits: int = 1) -> str:
+    """"; rounds LOW-HIGHx": the range of a target ratio over the rounds of its alternated timing
+    (empty for a bench.json from before 2026-12-24, whose ratios are of medians)."""
+    rr = (rt.get("rounds") or {}).get(name)
+    return "" if not rr else f"; {rr['rounds']} rounds {rr['low']:.{digits}f}-{rr['high']:.{digits}f}x"
+
+
 def _mark(ok: bool | None) -> str:
     return "not run" if ok is None else "met" if ok else "NOT met"
 
@@ -692,6 +738,10 @@ def report(res: dict[str, Any]) -> str:
     for p in res["points"]:
         n = f"{p['steps']:>6} steps" if "steps" in p else f"{p['nfev']:>6} f-evals"
         lines.append(f"  {p['method']:<30} {n}  {_t(p['wall_s'], p['cpu_s'])}   task {p['errors']['mse_task']:.1e}  current {p['errors']['mse_current']:.1e}")
+    if res.get("single"):
+        sg = res["single"]
+        lines += ["", f"the single-rollout ratios' programs, called in turn ({len(sg[SINGLE[0]]['walls'])} rounds; medians)"]
+        lines += [f"  {label:<30} {_t(sg[label]['wall_s'], sg[label]['cpu_s'])}" for label in SINGLE]
     b = res["batch"]
     lines += ["", "batches (vmap over payload masses 0-4 kg), per rollout; every parameter batched (the whole Params per scenario)",
               f"  fatjax  B={b['fatjax']['batch']:<5} {_t(b['fatjax']['per_rollout_s'], b['fatjax']['per_rollout_cpu_s'])}"
@@ -749,29 +799,32 @@ def report(res: dict[str, Any]) -> str:
     met = rt["met"]
     lines += ["", "targets (at equal or better accuracy than diffrax Tsit5 rtol 1e-4, the worse metric's error against the worse: "
               + ("yes" if rt["as_accurate_as_diffrax"] else "NO, so the speed targets count as not met") + ")",
+              *(["  each speed ratio against diffrax or fatjax's own forward pass is the median of its rounds' ratios: the two programs",
+                 "  called in turn, so that a change of the machine's speed falls on both (the range over the rounds beside it)"]
+                if rt.get("rounds") else []),
               f"  accuracy at the defaults       {rt['accuracy_default']:9.1e}    target <= 1e-4: {_mark(met['accuracy'])}",
-              f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  (cpu {rt['single_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['single_vs_diffrax'])}",
+              f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  (cpu {rt['single_vs_diffrax_cpu']:.1f}x{_rng(rt, 'single_vs_diffrax')})  target >= 10x: {_mark(met['single_vs_diffrax'])}",
               f"  one rollout vs scipy RK45      {rt['single_vs_scipy']:9.1f}x  (cpu {rt['single_vs_scipy_cpu']:.1f}x)  target >= 500x: {_mark(met['single_vs_scipy'])}",
-              f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
+              f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x{_rng(rt, 'batch_vs_diffrax')})  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
               f"  batch, per scenario-step       {rt['batch_us_per_scenario_step']:9.2f} us ({rt['batch_scenario_steps_per_s']:.3g} scenario-steps/s, "
               f"B = {b['fatjax']['batch']})  target <= 0.5 us: {_mark(met['batch_us_per_scenario_step'])}",
-              *([f"  batch per rollout vs diffrax   {rt['batch_shared_vs_diffrax']:9.1f}x  (cpu {rt['batch_shared_vs_diffrax_cpu']:.1f}x)  target >= 10x: "
+              *([f"  batch per rollout vs diffrax   {rt['batch_shared_vs_diffrax']:9.1f}x  (cpu {rt['batch_shared_vs_diffrax_cpu']:.1f}x{_rng(rt, 'batch_shared_vs_diffrax')})  target >= 10x: "
                  f"{_mark(met['batch_shared_vs_diffrax'])}   (only the mass batched; diffrax's best B = {rt['batch_shared_diffrax_best']})",
                  f"  batch, per scenario-step       {rt['batch_shared_us_per_scenario_step']:9.2f} us  target <= 0.5 us: "
                  f"{_mark(met['batch_shared_us_per_scenario_step'])}   (only the mass batched)"]
                 if rt.get("batch_shared_vs_diffrax") is not None else []),
-              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}"
+              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x{_rng(rt, 'grad_vs_diffrax')})  target >= 10x: {_mark(met['grad_vs_diffrax'])}"
               "   (reverse mode)",
-              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"
+              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x{_rng(rt, 'grad_over_forward', 2)})  target <= 3x: {_mark(met['grad_over_forward'])}"
               "   (reverse mode)"]
     if rt.get("jvp_vs_diffrax") is not None:
-        lines.append(f"  gradient vs diffrax            {rt['jvp_vs_diffrax']:9.1f}x  (cpu {rt['jvp_vs_diffrax_cpu']:.1f}x)  target >= 10x: "
+        lines.append(f"  gradient vs diffrax            {rt['jvp_vs_diffrax']:9.1f}x  (cpu {rt['jvp_vs_diffrax_cpu']:.1f}x{_rng(rt, 'jvp_vs_diffrax')})  target >= 10x: "
                      f"{_mark(met['jvp_vs_diffrax'])}   (forward mode)")
     if rt.get("jvp_over_forward") is not None:
-        lines.append(f"  gradient / own forward         {rt['jvp_over_forward']:9.2f}x  (cpu {rt['jvp_over_forward_cpu']:.2f}x)  target <= 3x: "
+        lines.append(f"  gradient / own forward         {rt['jvp_over_forward']:9.2f}x  (cpu {rt['jvp_over_forward_cpu']:.2f}x{_rng(rt, 'jvp_over_forward', 2)})  target <= 3x: "
                      f"{_mark(met['jvp_over_forward'])}   (forward mode: tune.mode = \"auto\" for this one tuned scalar)")
     if rt.get("fast_over_straightforward") is not None:
-        lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  (cpu {rt['fast_over_straightforward_cpu']:.2f}x)  "
+        lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  (cpu {rt['fast_over_straightforward_cpu']:.2f}x{_rng(rt, 'fast_over_straightforward', 2)})  "
                      "kept while >= 2x (it must pay for itself)")
     o = rt.get("other")
     if rt.get("other_error"):

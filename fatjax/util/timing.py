@@ -47,3 +47,49 @@ def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any
         "repeats": repeats,
         "value": value,
     }
+
+
+def alternated(fns: dict[str, Callable[[], Any]], rounds: int, warmup: int = 1) -> dict[str, dict[str, Any]]:
+    """Each fn() of `fns` timed once a round for `rounds` (>= 1) rounds, in turn, after `warmup`
+    untimed calls each.
+
+    A ratio of two programs' medians timed one after the other is the ratio of two spells of a
+    shared machine, whose speed can change by 2x within a minute; called in turn, a change falls
+    on every program alike, and the ratio of each round's two times (`round_ratio`) cancels it.
+    The round's first program rotates, so none always runs first.
+
+    Returns, per name, `timed`'s dict plus "walls" and "cpus": each round's wall and process-CPU
+    seconds, in round order (the same rounds for every name).
+    """
+    import jax
+
+    names = list(fns)
+    value = {}
+    for name in names:
+        for _ in range(warmup):
+            value[name] = jax.block_until_ready(fns[name]())
+    runs: dict[str, list[tuple[float, float]]] = {name: [] for name in names}
+    for i in range(max(rounds, 1)):
+        for name in names[i % len(names):] + names[: i % len(names)]:
+            wall, cpu, value[name] = once(fns[name])
+            runs[name].append((wall, cpu))
+    out = {}
+    for name in names:
+        walls, cpus = [w for w, _ in runs[name]], [c for _, c in runs[name]]
+        best = min(runs[name])
+        out[name] = {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "best_wall_s": best[0],
+                     "best_cpu_s": best[1], "repeats": len(walls), "walls": walls, "cpus": cpus, "value": value.get(name)}
+    return out
+
+
+def round_ratio(num: dict[str, Any], den: dict[str, Any], key: str = "walls", scale: float = 1.0) -> dict[str, float] | None:
+    """scale * num / den in each round of an `alternated` timing (key "walls" or "cpus"): their
+    median, smallest and largest ({"median", "low", "high", "rounds"}); None when the two rows
+    were not timed in the same rounds (no such key, or other lengths)."""
+    a, b = num.get(key), den.get(key)
+    if not a or not b or len(a) != len(b):
+        return None
+    r = [scale * x / y for x, y in zip(a, b, strict=True) if y > 0]
+    if not r:
+        return None
+    return {"median": statistics.median(r), "low": min(r), "high": max(r), "rounds": len(r)}
