@@ -226,13 +226,16 @@ def test_ratios_of_alternated_rows_are_taken_round_by_round():
     res["single"] = {"fatjax graded (default)": {**ours, "first_call_s": 1.0},
                      "fatjax graded, straightforward": {**row(0.03), "first_call_s": 1.0},
                      "diffrax Tsit5 rtol 0.0001": {**dfx, "first_call_s": 1.0}}
-    # the batch: fatjax B=1024 against diffrax B=16 in the same rounds, per rollout 20x
-    res["batch"]["fatjax"] = {**res["batch"]["fatjax"], **row(1.024), "per_rollout_s": 0.001, "per_rollout_cpu_s": 0.001}
+    # the batch: fatjax B=1024 against diffrax B=16 in the same rounds, per rollout 20x; the rows'
+    # medians (per_rollout_s) are set to read 10x, so that the test tells which the ratio took
+    res["batch"]["fatjax"] = {**res["batch"]["fatjax"], **row(1.024), "per_rollout_s": 0.002, "per_rollout_cpu_s": 0.002}
     res["batch"]["diffrax"] = [{"batch": 16, **row(0.32), "per_rollout_s": 0.02, "per_rollout_cpu_s": 0.02}]
     res["batch"]["diffrax_best"] = res["batch"]["diffrax"][0]
-    # the gradient: reverse mode 2x its forward and 7x faster than diffrax's, round by round
+    # the gradient: reverse mode 2x its forward and 7x faster than diffrax's, round by round (the
+    # medians set to read otherwise: forward 0.01 s)
     for name, wall in (("fatjax_forward", 0.02), ("fatjax_grad", 0.04), ("fatjax_jvp", 0.05), ("diffrax_grad", 0.28)):
         res["gradient"][name].update(row(wall))
+    res["gradient"]["fatjax_forward"]["wall_s"] = 0.01
     r = ratios(res)
     assert r["single_vs_diffrax"] == pytest.approx(12.0, rel=1e-12) and r["met"]["single_vs_diffrax"]
     assert dfx["wall_s"] / ours["wall_s"] == pytest.approx(3.0)  # the medians' ratio, not the one taken
@@ -245,5 +248,9 @@ def test_ratios_of_alternated_rows_are_taken_round_by_round():
     assert r["jvp_over_forward"] == pytest.approx(2.5) and r["jvp_vs_diffrax"] == pytest.approx(5.6)
     res["ratios"] = r
     text = report(res)
-    assert "called in turn" in text and "12.0x  (cpu 12.0x; 5 rounds 12.0-12.0x)" in text
+    assert "each speed ratio against diffrax or fatjax's own forward pass is the median of its rounds' ratios" in text
+    assert "12.0x  (5 rounds 12.0-12.0x, cpu 12.0x)" in text
+    # rows timed on their own (a bench.json from before 2026-12-24): no claim of rounds in the report
+    old = report(_fake())
+    assert "median of its rounds' ratios" not in old and " rounds " not in old
     assert "the single-rollout ratios' programs, called in turn (5 rounds; medians)" in text

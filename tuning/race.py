@@ -8,7 +8,8 @@ the point the method would return now, evaluated after every iteration) are outs
 Costs: `rollouts` counts every scenario simulated (forward, or as part of a gradient),
 `grad_evals` the scenario-gradients among them, and `rollout_equiv` charges a scenario-
 gradient the measured cost ratio `grad_cost` (value_and_grad / forward on the training set,
-timed on this machine before the race), so a gradient is counted as measured, not assumed.
+timed on this machine before the race: the median of five rounds' ratios, the two called in
+turn), so a gradient is counted as measured, not assumed.
 `--budget-rollouts N` limits rollout_equiv, `--budget-s S` the seconds inside iterations.
 
 Writes race.csv, race.json, race.md and race.png (atomically) into --out.

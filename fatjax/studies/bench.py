@@ -528,10 +528,10 @@ def run(quick: bool = False, tune: bool = True, log: Callable[[str], None] | Non
     say("the single-rollout ratios' three programs, called in turn ...")
     res["single"] = single_rows(3 * r)
     say("batches ...")
-    res["batch"] = batches(r, 256 if quick else 1024, (16,) if quick else (16, 64), shared=True)
+    res["batch"] = batches(2 * r, 256 if quick else 1024, (16,) if quick else (16, 64), shared=True)
     res["floor"] = batch_floor()
     say("gradients ...")
-    res["gradient"] = gradients(r, 8)
+    res["gradient"] = gradients(3 * r, 8)
     say("the other XLA:CPU loop setting, in a fresh process ...")
     res["other_codegen"] = other_codegen(r, 256 if quick else 1024, (16,) if quick else (16, 64))
     res["gpu"] = bench_gpu(2)
@@ -690,10 +690,10 @@ def _gradient_lines(g: dict[str, Any], unit: str = "") -> list[str]:
 
 
 def _rng(rt: dict[str, Any], name: str, digits: int = 1) -> str:
-    """"; rounds LOW-HIGHx": the range of a target ratio over the rounds of its alternated timing
-    (empty for a bench.json from before 2026-12-24, whose ratios are of medians)."""
+    """"N rounds LOW-HIGHx, ": the range of a target ratio (of wall times) over the N rounds of its
+    alternated timing (empty for a bench.json from before 2026-12-24, whose ratios are of medians)."""
     rr = (rt.get("rounds") or {}).get(name)
-    return "" if not rr else f"; {rr['rounds']} rounds {rr['low']:.{digits}f}-{rr['high']:.{digits}f}x"
+    return "" if not rr else f"{rr['rounds']} rounds {rr['low']:.{digits}f}-{rr['high']:.{digits}f}x, "
 
 
 def _mark(ok: bool | None) -> str:
@@ -801,30 +801,30 @@ def report(res: dict[str, Any]) -> str:
               + ("yes" if rt["as_accurate_as_diffrax"] else "NO, so the speed targets count as not met") + ")",
               *(["  each speed ratio against diffrax or fatjax's own forward pass is the median of its rounds' ratios: the two programs",
                  "  called in turn, so that a change of the machine's speed falls on both (the range over the rounds beside it)"]
-                if rt.get("rounds") else []),
+                if any((rt.get("rounds") or {}).values()) else []),
               f"  accuracy at the defaults       {rt['accuracy_default']:9.1e}    target <= 1e-4: {_mark(met['accuracy'])}",
-              f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  (cpu {rt['single_vs_diffrax_cpu']:.1f}x{_rng(rt, 'single_vs_diffrax')})  target >= 10x: {_mark(met['single_vs_diffrax'])}",
+              f"  one rollout vs diffrax         {rt['single_vs_diffrax']:9.1f}x  ({_rng(rt, 'single_vs_diffrax')}cpu {rt['single_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['single_vs_diffrax'])}",
               f"  one rollout vs scipy RK45      {rt['single_vs_scipy']:9.1f}x  (cpu {rt['single_vs_scipy_cpu']:.1f}x)  target >= 500x: {_mark(met['single_vs_scipy'])}",
-              f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  (cpu {rt['batch_vs_diffrax_cpu']:.1f}x{_rng(rt, 'batch_vs_diffrax')})  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
+              f"  batch per rollout vs diffrax   {rt['batch_vs_diffrax']:9.1f}x  ({_rng(rt, 'batch_vs_diffrax')}cpu {rt['batch_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['batch_vs_diffrax'])}",
               f"  batch, per scenario-step       {rt['batch_us_per_scenario_step']:9.2f} us ({rt['batch_scenario_steps_per_s']:.3g} scenario-steps/s, "
               f"B = {b['fatjax']['batch']})  target <= 0.5 us: {_mark(met['batch_us_per_scenario_step'])}",
-              *([f"  batch per rollout vs diffrax   {rt['batch_shared_vs_diffrax']:9.1f}x  (cpu {rt['batch_shared_vs_diffrax_cpu']:.1f}x{_rng(rt, 'batch_shared_vs_diffrax')})  target >= 10x: "
+              *([f"  batch per rollout vs diffrax   {rt['batch_shared_vs_diffrax']:9.1f}x  ({_rng(rt, 'batch_shared_vs_diffrax')}cpu {rt['batch_shared_vs_diffrax_cpu']:.1f}x)  target >= 10x: "
                  f"{_mark(met['batch_shared_vs_diffrax'])}   (only the mass batched; diffrax's best B = {rt['batch_shared_diffrax_best']})",
                  f"  batch, per scenario-step       {rt['batch_shared_us_per_scenario_step']:9.2f} us  target <= 0.5 us: "
                  f"{_mark(met['batch_shared_us_per_scenario_step'])}   (only the mass batched)"]
                 if rt.get("batch_shared_vs_diffrax") is not None else []),
-              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  (cpu {rt['grad_vs_diffrax_cpu']:.1f}x{_rng(rt, 'grad_vs_diffrax')})  target >= 10x: {_mark(met['grad_vs_diffrax'])}"
+              f"  gradient vs diffrax            {rt['grad_vs_diffrax']:9.1f}x  ({_rng(rt, 'grad_vs_diffrax')}cpu {rt['grad_vs_diffrax_cpu']:.1f}x)  target >= 10x: {_mark(met['grad_vs_diffrax'])}"
               "   (reverse mode)",
-              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  (cpu {rt['grad_over_forward_cpu']:.2f}x{_rng(rt, 'grad_over_forward', 2)})  target <= 3x: {_mark(met['grad_over_forward'])}"
+              f"  gradient / own forward         {rt['grad_over_forward']:9.2f}x  ({_rng(rt, 'grad_over_forward', 2)}cpu {rt['grad_over_forward_cpu']:.2f}x)  target <= 3x: {_mark(met['grad_over_forward'])}"
               "   (reverse mode)"]
     if rt.get("jvp_vs_diffrax") is not None:
-        lines.append(f"  gradient vs diffrax            {rt['jvp_vs_diffrax']:9.1f}x  (cpu {rt['jvp_vs_diffrax_cpu']:.1f}x{_rng(rt, 'jvp_vs_diffrax')})  target >= 10x: "
+        lines.append(f"  gradient vs diffrax            {rt['jvp_vs_diffrax']:9.1f}x  ({_rng(rt, 'jvp_vs_diffrax')}cpu {rt['jvp_vs_diffrax_cpu']:.1f}x)  target >= 10x: "
                      f"{_mark(met['jvp_vs_diffrax'])}   (forward mode)")
     if rt.get("jvp_over_forward") is not None:
-        lines.append(f"  gradient / own forward         {rt['jvp_over_forward']:9.2f}x  (cpu {rt['jvp_over_forward_cpu']:.2f}x{_rng(rt, 'jvp_over_forward', 2)})  target <= 3x: "
+        lines.append(f"  gradient / own forward         {rt['jvp_over_forward']:9.2f}x  ({_rng(rt, 'jvp_over_forward', 2)}cpu {rt['jvp_over_forward_cpu']:.2f}x)  target <= 3x: "
                      f"{_mark(met['jvp_over_forward'])}   (forward mode: tune.mode = \"auto\" for this one tuned scalar)")
     if rt.get("fast_over_straightforward") is not None:
-        lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  (cpu {rt['fast_over_straightforward_cpu']:.2f}x{_rng(rt, 'fast_over_straightforward', 2)})  "
+        lines.append(f"  fast / straightforward formulation {rt['fast_over_straightforward']:5.2f}x  ({_rng(rt, 'fast_over_straightforward', 2)}cpu {rt['fast_over_straightforward_cpu']:.2f}x)  "
                      "kept while >= 2x (it must pay for itself)")
     o = rt.get("other")
     if rt.get("other_error"):

@@ -49,7 +49,7 @@ def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any
     }
 
 
-def alternated(fns: dict[str, Callable[[], Any]], rounds: int, warmup: int = 1) -> dict[str, dict[str, Any]]:
+def alternated(fns: dict[Any, Callable[[], Any]], rounds: int, warmup: int = 1) -> dict[Any, dict[str, Any]]:
     """Each fn() of `fns` timed once a round for `rounds` (>= 1) rounds, in turn, after `warmup`
     untimed calls each.
 
@@ -84,8 +84,9 @@ def alternated(fns: dict[str, Callable[[], Any]], rounds: int, warmup: int = 1) 
 
 def round_ratio(num: dict[str, Any], den: dict[str, Any], key: str = "walls", scale: float = 1.0) -> dict[str, float] | None:
     """scale * num / den in each round of an `alternated` timing (key "walls" or "cpus"): their
-    median, smallest and largest ({"median", "low", "high", "rounds"}); None when the two rows
-    were not timed in the same rounds (no such key, or other lengths)."""
+    median, smallest and largest ({"median", "low", "high", "rounds": how many rounds counted, a
+    round whose den is not positive left out}); None when the two rows were not timed in the
+    same rounds (no such key, or other lengths) or no round counts."""
     a, b = num.get(key), den.get(key)
     if not a or not b or len(a) != len(b):
         return None
