@@ -647,7 +647,10 @@ def test_gains_on_a_bound_are_flagged():
     bounds = {"Kp": (300.0, 8000.0), "gamma_xi": (1e-6, 1e-2)}
     flags = on_bounds({"Kp": np.array([8000.0, 1000.0]), "gamma_xi": np.array(1e-6 * (1 + 1e-12))}, bounds)
     assert [(f["gain"], f["side"]) for f in flags] == [("Kp[0]", "upper"), ("gamma_xi", "lower")]
-    assert on_bounds({"Kp": np.array([7990.0, 301.0]), "gamma_xi": np.array(1e-4)}, bounds) == []
+    assert on_bounds({"Kp": np.array([7900.0, 310.0]), "gamma_xi": np.array(1e-4)}, bounds) == []
+    # next to a bound, as CMA-ES ends (its bound handling approaches one): within 0.1% of the log-width
+    near = on_bounds({"Kp": np.array([7980.0, 300.5]), "gamma_xi": np.array(1e-4)}, bounds)
+    assert [(f["gain"], f["side"]) for f in near] == [("Kp[0]", "upper"), ("Kp[1]", "lower")]
     line = bounds_line(flags)
     assert "Kp[0] (upper 8000)" in line and "gamma_xi (lower 1e-06)" in line and "\n" not in line
 

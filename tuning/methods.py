@@ -415,8 +415,9 @@ class Cmaes(Method):
         self._losses = _batched_losses(self, box)
 
     def init(self, theta0: Theta) -> Any:
-        import cma
+        from fatjax.util.imports import import_serially
 
+        cma = import_serially("cma")  # pycma imports matplotlib.pyplot, maybe beside setup's plotting import
         z0 = np.clip(self.box.from_theta(theta0), 0.0, 1.0)
         seed = self.seed % (2**32 - 1) + 1
         # pycma draws through opts["randn"]: our own RandomState seeded here, so the strategy is a

@@ -45,10 +45,12 @@ def mse_task_ratio(s_tuned: dict[str, Any], s_init: dict[str, Any]) -> float:
     return b / a if math.isfinite(a) and a > 0 else math.nan
 
 
-def on_bounds(gains: dict[str, Any], bounds: dict[str, tuple[float, float]], rel: float = 1e-6) -> list[dict[str, Any]]:
-    """Every tuned gain entry that ends on its box bound (within rel of the log-bound width):
-    [{"gain": "Kp[0]", "side": "upper", "bound": 8000.0, "value": ...}]. A gain on a bound means the
-    box, not the controller, decided it."""
+def on_bounds(gains: dict[str, Any], bounds: dict[str, tuple[float, float]], rel: float = 1e-3) -> list[dict[str, Any]]:
+    """Every tuned gain entry that ends on its box bound, or within rel (0.1%) of the log-bound width
+    of it: [{"gain": "Kp[0]", "side": "upper", "bound": 8000.0, "value": ...}]. A gain on a bound means
+    the box, not the controller, decided it. The gradient methods project onto the box and end on a
+    bound exactly; CMA-ES's bound handling only approaches one (Kc = 10.000235 on a bound of 10, 7e-6
+    of the width away, in a 250-generation job), hence the tolerance."""
     out = []
     for k, v in gains.items():
         lo, hi = bounds[k]
@@ -77,8 +79,12 @@ def evaluate_gains(result: TuneResult, theta: Theta) -> Any:
 
 
 def import_plotting() -> None:
-    """Import what write_outputs draws with (matplotlib: about 0.45 s), ahead of time (setup's idle)."""
-    import fatjax.studies.plots  # noqa: F401
+    """Import what write_outputs draws with (matplotlib: about 0.45 s), ahead of time (setup's idle),
+    one import at a time with the method's thread (pycma's `import cma` imports matplotlib too:
+    fatjax.util.imports)."""
+    from fatjax.util.imports import import_serially
+
+    import_serially("fatjax.studies.plots")
 
 
 def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
