@@ -347,6 +347,36 @@ def test_report_timing_splits_the_run_into_setup_compiling_iterations_and_the_re
     assert "setup 6 s" in line and "2 compiling iteration(s) 14 s" in line and "30 s" in line
 
 
+def test_compare_states_each_controllers_voltage_limit_and_when_they_differ():
+    """compare.md names the effort limit each controller was tuned under (report.json "voltage_limit",
+    from the validation set's limits) and says when the two differ: with voltage_limit = "initial" the
+    proposed controller's paper gains allow it 4.6x the standard's voltage."""
+    from types import SimpleNamespace
+
+    from tuning.cli import compare_markdown
+    from tuning.report import voltage_limits
+
+    spec = SimpleNamespace(voltage_limit="initial", effort="peak", voltage_margin=1.0)
+    v_p = voltage_limits(spec, jnp.array([480.0, 479.0, 481.0]))
+    assert v_p == {"setting": "initial", "effort": "peak", "margin": 1.0, "mean": 480.0, "min": 479.0, "max": 481.0}
+    v_s = voltage_limits(SimpleNamespace(voltage_limit=104.7, effort="peak", voltage_margin=1.0), jnp.full((3,), 104.7))
+    stats = {"mean": 1e-3, "p95": 1e-3}
+    val = {k: stats for k in ("mse_task", "mse_current", "peak_voltage", "rms_voltage")} | {"diverged": {"count": 0, "of": 3}}
+
+    def report(controller, limit):
+        return {"controller": controller, "method": "lbfgsb", "budget": {"method": "lbfgsb"}, "validation": {"initial": val, "tuned": val},
+                "mse_task_ratio": 0.5, "max_peak_voltage_ratio": 1.0, "wall_time_s": 10.0, "on_bounds": [], "voltage_limit": limit}
+
+    text = compare_markdown([report("proposed", v_p), report("standard", v_s)])
+    assert "- proposed: peak voltage limit 480 V on average over the validation scenarios (479-481 V; its initial gains' own" in text
+    assert "- standard: peak voltage limit 104.7 V" in text and "tune.voltage_limit = 104.7" in text
+    assert "**the limits differ**: the proposed controller was tuned with 4.58x the standard controller's voltage" in text
+    same = compare_markdown([report("proposed", v_s), report("standard", v_s)])
+    assert "limits differ" not in same and "- proposed: peak voltage limit 104.7 V" in same
+    older = compare_markdown([report("proposed", None), report("standard", None)])  # reports without the field
+    assert "voltage limit" not in older
+
+
 def test_evaluate_writes_evaluate_json_and_prints_the_jobs_time_split(tmp_path, monkeypatch, capsys):
     """evaluate() with the job and the held-out judgement stubbed: evaluate.json is written (it once failed
     on a stale import after the job had run), with the job's own timing from report.json, and the printed

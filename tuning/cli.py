@@ -237,7 +237,28 @@ def compare_markdown(reports: list[dict]) -> str:
     for r in reports:
         lines.append(f"- {r['controller']} ({r['method']}): mse_task tuned/initial {fmt(r['mse_task_ratio'])}, largest peak-voltage ratio "
                      f"{fmt(r['max_peak_voltage_ratio'])}, {r['wall_time_s']:.0f} s; {bounds_line(r.get('on_bounds', []))}")
+    lines += voltage_limit_lines(reports)
     return "\n".join(lines) + "\n"
+
+
+def voltage_limit_lines(reports: list[dict]) -> list[str]:
+    """The effort limit each controller was tuned under (report.json's "voltage_limit"), and a line
+    when the two differ by more than 1%: `voltage_limit = "initial"` holds each controller to its own
+    initial gains' voltage, so one may be tuned with several times the other's."""
+    lims = [r.get("voltage_limit") for r in reports]
+    if any(v is None for v in lims):
+        return []
+    out = [""]
+    for r, v in zip(reports, lims, strict=True):
+        how = "its initial gains' own, per scenario" if v["setting"] == "initial" else f"tune.voltage_limit = {v['setting']:g}"
+        out.append(f"- {r['controller']}: {v['effort']} voltage limit {v['mean']:.4g} V on average over the validation scenarios "
+                   f"({v['min']:.4g}-{v['max']:.4g} V; {how}, margin {v['margin']:g})")
+    (big, v_big), (small, v_small) = sorted(((r["controller"], v["mean"]) for r, v in zip(reports, lims, strict=True)),
+                                            key=lambda cv: -cv[1])
+    if v_small > 0 and v_big / v_small > 1.01:
+        out.append(f"- **the limits differ**: the {big} controller was tuned with {v_big / v_small:.2f}x the {small} controller's voltage; "
+                   "for one limit, --set tune.voltage_limit=V (docs/tuning.md, \"Results: the fair comparison\")")
+    return out
 
 
 def _evaluate_parser() -> argparse.ArgumentParser:

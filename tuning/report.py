@@ -64,6 +64,16 @@ def on_bounds(gains: dict[str, Any], bounds: dict[str, tuple[float, float]], rel
     return out
 
 
+def voltage_limits(spec: Any, limits: Any) -> dict[str, Any]:
+    """The effort limits the objective held the validation scenarios to (V, margin included):
+    {"setting": tune.voltage_limit ("initial" or a number), "effort": "peak" | "rms", "margin",
+    "mean", "min", "max"}. With "initial" each controller is held to its own initial gains'
+    voltage, so two controllers' limits can differ (`fatjax-tune compare` says so)."""
+    x = np.asarray(limits, float)
+    return {"setting": spec.voltage_limit, "effort": spec.effort, "margin": float(spec.voltage_margin),
+            "mean": float(x.mean()), "min": float(x.min()), "max": float(x.max())}
+
+
 def bounds_line(flags: list[dict[str, Any]]) -> str:
     """One line naming the gains on a bound (the terminal's and report.md's)."""
     if not flags:
@@ -119,6 +129,7 @@ def write_outputs(result: TuneResult, out: str | Path) -> dict[str, Any]:
         "mse_task_ratio": mse_task_ratio(s_tuned, s_init),
         "max_peak_voltage_ratio": float(peak_ratio.max()) if peak_ratio.size else math.nan,
         "on_bounds": on_bounds(best, dict(spec.bounds)),
+        "voltage_limit": voltage_limits(spec, pb.val_limits),
         "iterations": spec.iterations,
         "iterations_run": result.history[-1]["step"],
         "skipped_steps": result.skipped,
