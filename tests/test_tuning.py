@@ -373,6 +373,9 @@ def test_compare_states_each_controllers_voltage_limit_and_when_they_differ():
     assert "**the limits differ**: the proposed controller was tuned with 4.58x the standard controller's voltage" in text
     same = compare_markdown([report("proposed", v_s), report("standard", v_s)])
     assert "limits differ" not in same and "- proposed: peak voltage limit 104.7 V" in same
+    zero = voltage_limits(SimpleNamespace(voltage_limit="initial", effort="rms", voltage_margin=1.0), jnp.zeros(3))
+    assert "a positive limit against 0 V for the standard controller's voltage" in compare_markdown(
+        [report("proposed", v_p), report("standard", zero)])
     older = compare_markdown([report("proposed", None), report("standard", None)])  # reports without the field
     assert "voltage limit" not in older
 

@@ -253,10 +253,13 @@ def voltage_limit_lines(reports: list[dict]) -> list[str]:
         how = "its initial gains' own, per scenario" if v["setting"] == "initial" else f"tune.voltage_limit = {v['setting']:g}"
         out.append(f"- {r['controller']}: {v['effort']} voltage limit {v['mean']:.4g} V on average over the validation scenarios "
                    f"({v['min']:.4g}-{v['max']:.4g} V; {how}, margin {v['margin']:g})")
+    if len(reports) != 2:
+        return out
     (big, v_big), (small, v_small) = sorted(((r["controller"], v["mean"]) for r, v in zip(reports, lims, strict=True)),
                                             key=lambda cv: -cv[1])
-    if v_small > 0 and v_big / v_small > 1.01:
-        out.append(f"- **the limits differ**: the {big} controller was tuned with {v_big / v_small:.2f}x the {small} controller's voltage; "
+    if v_big > 1.01 * v_small:  # a zero limit against a positive one counts too
+        times = f"{v_big / v_small:.2f}x" if v_small > 0 else "a positive limit against 0 V for"
+        out.append(f"- **the limits differ**: the {big} controller was tuned with {times} the {small} controller's voltage; "
                    "for one limit, --set tune.voltage_limit=V (docs/tuning.md, \"Results: the fair comparison\")")
     return out
 

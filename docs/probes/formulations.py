@@ -55,7 +55,7 @@ def main() -> None:
         out = subprocess.run([sys.executable, "-c", CODE, str(i % 2), str(b)], capture_output=True, text=True, check=True, env=env).stdout
         fw, fc, sw, sc, rw, rc = (float(x) for x in next(line for line in out.splitlines() if line.startswith("ROW")).split()[1:])
         ratios.append(rw)
-        first = "fast first" if i % 2 == 0 else "straightforward first"
+        first = "fast first in the odd rounds" if i % 2 == 0 else "straightforward first in the odd rounds"
         print(f"process {i + 1} ({first}, B = {b}): fast {1e3 * fw:.1f} ms (cpu {1e3 * fc:.1f}), straightforward {1e3 * sw:.1f} ms "
               f"(cpu {1e3 * sc:.1f}); straightforward / fast, the median of 9 rounds: {rw:.2f}x wall, {rc:.2f}x cpu", flush=True)
     print(f"median ratio {statistics.median(ratios):.2f}x wall (range {min(ratios):.2f}-{max(ratios):.2f}) over {n} processes")

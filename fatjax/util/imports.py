@@ -20,6 +20,10 @@ _LOCK = threading.RLock()  # re-entrant: an import under the lock may import ano
 
 def import_serially(name: str) -> ModuleType:
     """importlib.import_module(name), under one process-wide lock (a module already imported
-    returns at once, after the lock)."""
+    returns at once, after the lock).
+
+    Call it at call time, never from a module's top level: Python detects deadlocks between its
+    own module locks, not with this one, so a thread that took it while importing a module could
+    wait forever for a thread importing that same module."""
     with _LOCK:
         return importlib.import_module(name)
