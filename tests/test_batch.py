@@ -284,6 +284,7 @@ def _stacked(params, masses, kp=None):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *rows)
 
 
+@pytest.mark.slow  # 12-16 s: compiles (docs/testing.md, the nineteenth session's fast-tier row)
 def test_share_equal_takes_the_shared_leaves_once_and_keeps_the_results():
     import jax
 

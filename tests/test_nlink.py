@@ -173,6 +173,7 @@ def test_desired_gains_a_constant_orientation_entry():
     np.testing.assert_array_equal(task_start(p, 2), [0.8, 0.75])
 
 
+@pytest.mark.slow  # 12-16 s: compiles (docs/testing.md, the nineteenth session's fast-tier row)
 def test_three_link_config_and_initial_state():
     cfg = load_config("configs/circle_3link.toml")
     assert cfg.n_links == 3

@@ -479,6 +479,7 @@ def test_setup_compiles_the_methods_programs_beside_the_initial_gains_and_change
         setup(cfg, warm="no-such-method")
 
 
+@pytest.mark.slow  # 12-16 s: compiles (docs/testing.md, the nineteenth session's fast-tier row)
 def test_the_split_loss_is_the_batch_loss_and_its_gradient():
     """tuning.train.SplitLoss (rolled stages in reverse mode for lbfgsb: fatjax-tune's training): its forward
     gives the batch loss and metrics of jit(batch_loss), its value_and_grad jit(value_and_grad(loss))'s, and
