@@ -1101,3 +1101,17 @@ def test_sqp_counts_a_non_finite_jacobian_at_an_accepted_trial():
     state, info = m.step(state, 1)
     assert (info.rollouts, info.grad_evals, info.skipped) == (2 + 2 * 2, 2 * 2, 1)
     np.testing.assert_array_equal(state["z"], box.from_theta(th0))  # not taken
+
+
+def test_grad_cost_table_takes_the_rounds_ratios_where_it_has_them():
+    """fatjax-tune grad-cost's table: the value-and-gradient / forward ratios are the medians of the rounds'
+    (grad_costs "ratios", the three programs called in turn), not the ratio of the medians; a row without
+    them (timed in blocks) falls back to the medians."""
+    from tuning.sensitivity import table
+
+    row = {"gains": ["Kp"], "scalars": 2, "scenarios": 8, "forward": (1.0, 0.05, 0.05), "reverse": (9.0, 0.30, 0.5),
+           "jacfwd": (8.0, 0.10, 0.2), "ratios": {"reverse": 4.0, "jacfwd": 1.5}}
+    text = table([row, {k: v for k, v in row.items() if k != "ratios"}])
+    lines = text.splitlines()
+    assert "| 4.00 | 1.50 | 9, 8 |" in lines[2]  # the rounds' medians
+    assert "| 6.00 | 2.00 | 9, 8 |" in lines[3]  # 0.30 / 0.05 and 0.10 / 0.05: the medians' ratios

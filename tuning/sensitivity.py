@@ -1,6 +1,7 @@
 """`fatjax-tune grad-cost CONFIG`: what a gradient costs in forward and reverse mode, against a forward rollout.
 
-For the config's training set it times (medians of repeats, compilation excluded) one forward
+For the config's training set it times (medians of repeats, compilation excluded; the three called
+in turn, each ratio the median of the rounds' ratios) one forward
 evaluation of the batch loss, and value-and-gradient in reverse mode and in forward mode, with
 all tuned gains and with the first `--subset` of them, and prints the ratios; from them, where
 forward mode (its cost grows with the tuned scalars, one tangent each) stops being cheaper than
@@ -15,6 +16,7 @@ from typing import Any
 
 import jax
 
+from fatjax.util.timing import alternated, once, round_ratio
 from tuning.objective import initial_theta, make_batch_loss, n_scalars
 from tuning.train import Problem, evaluator_of
 
@@ -35,7 +37,7 @@ def _cpu_timed(fn: Any, *args: Any, reps: int = 3) -> tuple[float, float, float]
     return first, walls[len(walls) // 2], cpus[len(cpus) // 2]
 
 
-def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3) -> dict[str, Any]:
+def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 5) -> dict[str, Any]:
     """Times of forward, reverse value-and-grad and forward value-and-grad on pb's training set,
     tuning `gains` (default: all of tune.gains; the others stay at the config's values)."""
     spec = pb.spec if gains is None else dataclasses.replace(pb.spec, gains=tuple(gains))
@@ -48,7 +50,6 @@ def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3)
     evaluate = evaluator_of(pb)
     full = initial_theta(pb.params, pb.spec)
     out: dict[str, Any] = {"gains": list(spec.gains), "scalars": n_scalars(theta), "scenarios": pb.spec.train_samples}
-    out["forward"] = _cpu_timed(evaluate, full, *args, reps=reps)
 
     def rev(th: Any, *a: Any) -> Any:
         return jax.value_and_grad(lambda t: loss_rev(t, *a)[0])(th)
@@ -57,9 +58,21 @@ def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 3)
         g, v = jax.jacfwd(lambda t: (loss_fwd(t, *a)[0],) * 2, has_aux=True)(th)
         return v, g
 
-    out["reverse"] = _cpu_timed(jax.jit(rev), theta, *args, reps=reps)
-    out["jacfwd"] = _cpu_timed(jax.jit(fwd), theta, *args, reps=reps)
+    # Each compiled by its first call, then the three called in turn (fatjax.util.timing.alternated), so
+    # that each ratio to the forward pass is taken round by round, a change of the machine's speed cancelled.
+    calls = {"forward": (evaluate, full), "reverse": (jax.jit(rev), theta), "jacfwd": (jax.jit(fwd), theta)}
+    first = {name: once(lambda f=f, th=th: f(th, *args))[0] for name, (f, th) in calls.items()}
+    t = alternated({name: (lambda f=f, th=th: f(th, *args)) for name, (f, th) in calls.items()}, reps, warmup=0)
+    for name in calls:
+        out[name] = (first[name], t[name]["wall_s"], t[name]["cpu_s"])
+    out["ratios"] = {name: round_ratio(t[name], t["forward"])["median"] for name in ("reverse", "jacfwd")}
     return out
+
+
+def ratio(row: dict[str, Any], name: str, num: tuple[float, float, float], den: tuple[float, float, float]) -> float:
+    """A row's value-and-gradient / forward wall ratio: the median of its rounds' ratios (grad_costs'
+    "ratios"), or for a row without them the ratio of the medians."""
+    return (row.get("ratios") or {}).get(name, num[1] / den[1])
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -71,7 +84,7 @@ def table(rows: list[dict[str, Any]]) -> str:
         f, rv, fm = r["forward"], r["reverse"], r["jacfwd"]
         lines.append(
             f"| {r['scalars']} | {', '.join(r['gains'])} | {f[1]:.3g} ({f[2]:.3g}) | {rv[1]:.3g} ({rv[2]:.3g}) | {fm[1]:.3g} ({fm[2]:.3g}) "
-            f"| {rv[1] / f[1]:.2f} | {fm[1] / f[1]:.2f} | {rv[0]:.0f}, {fm[0]:.0f} |"
+            f"| {ratio(r, 'reverse', rv, f):.2f} | {ratio(r, 'jacfwd', fm, f):.2f} | {rv[0]:.0f}, {fm[0]:.0f} |"
         )
     return "\n".join(lines) + "\n"
 
