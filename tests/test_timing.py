@@ -46,6 +46,8 @@ def test_alternated_calls_in_turn_rotating_the_first_and_keeps_every_round():
         x = t[name]
         assert x["repeats"] == 4 and len(x["walls"]) == len(x["cpus"]) == 4 and x["value"] == name
         assert min(x["walls"]) >= sleep and x["best_wall_s"] == min(x["walls"])
+        assert x["first_call_s"] >= sleep  # the first warm-up call, timed (a compilation, in the bench)
+    assert alternated({"a": fn("a", 0.0)}, rounds=1, warmup=0)["a"]["first_call_s"] is None
     rr = round_ratio(t["b"], t["a"])
     assert rr["rounds"] == 4 and rr["low"] <= rr["median"] <= rr["high"] and rr["median"] > 1.0
 

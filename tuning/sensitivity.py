@@ -16,7 +16,7 @@ from typing import Any
 
 import jax
 
-from fatjax.util.timing import alternated, once, round_ratio
+from fatjax.util.timing import alternated, round_ratio
 from tuning.objective import initial_theta, make_batch_loss, n_scalars
 from tuning.train import Problem, evaluator_of
 
@@ -61,10 +61,9 @@ def grad_costs(pb: Problem, gains: tuple[str, ...] | None = None, reps: int = 5)
     # Each compiled by its first call, then the three called in turn (fatjax.util.timing.alternated), so
     # that each ratio to the forward pass is taken round by round, a change of the machine's speed cancelled.
     calls = {"forward": (evaluate, full), "reverse": (jax.jit(rev), theta), "jacfwd": (jax.jit(fwd), theta)}
-    first = {name: once(lambda f=f, th=th: f(th, *args))[0] for name, (f, th) in calls.items()}
-    t = alternated({name: (lambda f=f, th=th: f(th, *args)) for name, (f, th) in calls.items()}, reps, warmup=0)
+    t = alternated({name: (lambda f=f, th=th: f(th, *args)) for name, (f, th) in calls.items()}, reps)
     for name in calls:
-        out[name] = (first[name], t[name]["wall_s"], t[name]["cpu_s"])
+        out[name] = (t[name]["first_call_s"], t[name]["wall_s"], t[name]["cpu_s"])
     out["ratios"] = {name: round_ratio(t[name], t["forward"])["median"] for name in ("reverse", "jacfwd")}
     return out
 

@@ -41,7 +41,7 @@ from typing import Any
 
 from fatjax.config.load import CONVERGED_GRID
 from fatjax.controllers import registry
-from fatjax.util.timing import alternated, once, round_ratio, timed
+from fatjax.util.timing import alternated, round_ratio, timed
 from fatjax.util.xla import codegen_summary
 
 TARGETS = {
@@ -296,17 +296,15 @@ def batches(repeats: int, fatjax_batch: int, diffrax_batches: tuple[int, ...], s
         # (alternated): the batch ratio is taken round by round.
         calls = {("fatjax", fatjax_batch): (fatjax_fn, batch_of(fatjax_batch)),
                  **{("diffrax", b): (diffrax_fn, batch_of(b)) for b in diffrax_batches}}
-        first = once(lambda: fatjax_fn(calls["fatjax", fatjax_batch][1]))[0]
-        for b in diffrax_batches:
-            jax.block_until_ready(diffrax_fn(calls["diffrax", b][1]))
-        t = alternated({key: (lambda f=fn, x=x: f(x)) for key, (fn, x) in calls.items()}, repeats, warmup=0)
+        t = alternated({key: (lambda f=fn, x=x: f(x)) for key, (fn, x) in calls.items()}, repeats)  # first call: compilation
 
         def row(key):
             b, x = key[1], t[key]
             return {"batch": b, "wall_s": x["wall_s"], "cpu_s": x["cpu_s"], "per_rollout_s": x["wall_s"] / b,
                     "per_rollout_cpu_s": x["cpu_s"] / b, "walls": x["walls"], "cpus": x["cpus"]}
 
-        return {**row(("fatjax", fatjax_batch)), "first_call_s": first}, [row(("diffrax", b)) for b in diffrax_batches]
+        return ({**row(("fatjax", fatjax_batch)), "first_call_s": t["fatjax", fatjax_batch]["first_call_s"]},
+                [row(("diffrax", b)) for b in diffrax_batches])
 
     out: dict[str, Any] = {}
     out["fatjax"], out["diffrax"] = rows(jax.jit(jax.vmap(lambda p: rollout(p, static).metrics.mse_task)),
@@ -356,14 +354,11 @@ def gradients(repeats: int, batch: int) -> dict[str, Any]:
     kp0 = params.controller.gains.Kp[0]
     fns = {"fatjax_forward": jax.jit(obj_fatjax), "fatjax_grad": jax.jit(jax.grad(obj_fatjax)),
            "fatjax_jvp": jax.jit(grad_forward_mode), "diffrax_grad": jax.jit(jax.grad(obj_diffrax))}
-    first = {}
-    for name, fn in fns.items():
-        comp, _, value = once(lambda f=fn: f(kp0))
-        first[name] = (comp, float(value))
-    t = alternated({name: (lambda f=fn: f(kp0)) for name, fn in fns.items()}, repeats, warmup=0)  # the ratios round by round
+    t = alternated({name: (lambda f=fn: f(kp0)) for name, fn in fns.items()}, repeats)  # the ratios round by round
     out: dict[str, Any] = {"batch": batch}
     for name in fns:
-        out[name] = {"wall_s": t[name]["wall_s"], "cpu_s": t[name]["cpu_s"], "first_call_s": first[name][0], "value": first[name][1],
+        out[name] = {"wall_s": t[name]["wall_s"], "cpu_s": t[name]["cpu_s"], "first_call_s": t[name]["first_call_s"],
+                     "value": float(t[name]["value"]),
                      "per_scenario_s": t[name]["wall_s"] / batch, "per_scenario_cpu_s": t[name]["cpu_s"] / batch,
                      "walls": t[name]["walls"], "cpus": t[name]["cpus"]}
     return out
@@ -405,10 +400,8 @@ def single_rows(rounds: int) -> dict[str, Any]:
     fns = {SINGLE[0]: jax.jit(lambda p: rollout(p, static).metrics),
            SINGLE[1]: jax.jit(lambda p: rollout_reference(p, static).metrics),
            SINGLE[2]: jax.jit(lambda p: diffrax_solve(p, static, 1e-4, 1e-7, "tsit5"))}
-    first = {label: once(lambda f=fn: f(params))[0] for label, fn in fns.items()}  # the first call, compilation included
-    timings = alternated({label: (lambda f=fn: f(params)) for label, fn in fns.items()}, rounds, warmup=0)
-    return {label: {k: t[k] for k in ("wall_s", "cpu_s", "walls", "cpus")} | {"first_call_s": first[label]}
-            for label, t in timings.items()}
+    timings = alternated({label: (lambda f=fn: f(params)) for label, fn in fns.items()}, rounds)  # first call: compilation
+    return {label: {k: t[k] for k in ("wall_s", "cpu_s", "walls", "cpus", "first_call_s")} for label, t in timings.items()}
 
 
 def codegen_rows(repeats: int, batch: int, diffrax_batches: tuple[int, ...] = (16,)) -> dict[str, Any]:

@@ -59,15 +59,16 @@ def alternated(fns: dict[Any, Callable[[], Any]], rounds: int, warmup: int = 1) 
     The round's first program rotates, so none always runs first.
 
     Returns, per name, `timed`'s dict plus "walls" and "cpus": each round's wall and process-CPU
-    seconds, in round order (the same rounds for every name).
+    seconds, in round order (the same rounds for every name), and "first_call_s": the wall seconds
+    of its first warm-up call (compilation included; None without a warm-up).
     """
-    import jax
-
     names = list(fns)
-    value = {}
+    value, first = {}, {}
     for name in names:
-        for _ in range(warmup):
-            value[name] = jax.block_until_ready(fns[name]())
+        for i in range(warmup):
+            wall, _, value[name] = once(fns[name])
+            if i == 0:
+                first[name] = wall
     runs: dict[str, list[tuple[float, float]]] = {name: [] for name in names}
     for i in range(max(rounds, 1)):
         for name in names[i % len(names):] + names[: i % len(names)]:
@@ -78,7 +79,8 @@ def alternated(fns: dict[Any, Callable[[], Any]], rounds: int, warmup: int = 1) 
         walls, cpus = [w for w, _ in runs[name]], [c for _, c in runs[name]]
         best = min(runs[name])
         out[name] = {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "best_wall_s": best[0],
-                     "best_cpu_s": best[1], "repeats": len(walls), "walls": walls, "cpus": cpus, "value": value.get(name)}
+                     "best_cpu_s": best[1], "repeats": len(walls), "walls": walls, "cpus": cpus, "value": value.get(name),
+                     "first_call_s": first.get(name)}
     return out
 
 
