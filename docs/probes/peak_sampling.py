@@ -1,4 +1,4 @@
-# Diagnostic probe behind docs/tuning.md ("The voltage wall, ninth session"); run from the repository root:
+# Diagnostic probe behind docs/tuning.md ("The voltage wall: why the gradient methods stop short of CMA-ES"); run from the repository root:
 #     python docs/probes/peak_sampling.py configs/tune_proposed.toml out/race_p90_s8/race.json lbfgsb sqp cmaes
 """Each named method's tuned gains from a race.json: the first training scenario's peak voltage over its limit
 on the config's grid and on a grid of 1 us steps over the first 3.9 ms (where the tuned gains put the peak): the

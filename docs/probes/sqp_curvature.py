@@ -1,4 +1,4 @@
-# Diagnostic probe behind docs/tuning.md ("The voltage wall, ninth session"); run from the repository root:
+# Diagnostic probe behind docs/tuning.md ("The voltage wall: why the gradient methods stop short of CMA-ES"); run from the repository root:
 #     python docs/probes/sqp_curvature.py configs/tune_proposed.toml 60
 """The shipped sqp (its CMA-ES exploration, then trust-region SQP) for N iterations, printing each trial's
 radius, step and loss; then, at its point, the eigenvalues of its BFGS matrix against the Lagrangian's

@@ -1,4 +1,4 @@
-# Diagnostic probe behind docs/tuning.md ("Where the standard controller's basin is"); run from the repository root:
+# Diagnostic probe behind docs/tuning.md ("Peaks as candidates, and the model solved exactly"); run from the repository root:
 #   python docs/probes/start_probe.py CONFIG MAXFUN START [START ...]
 # START: config (the config's gains), center (z = 0.5), corner:<c> (every z = c), race:<race.json>:<method>
 # (that method's best gains), race:<race.json>:<method>:<iteration> (its point then), or z:<z1>,<z2>,... (box coordinates in the Box's flat order).

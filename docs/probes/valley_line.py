@@ -1,4 +1,4 @@
-# Diagnostic probe behind docs/tuning.md ("The voltage limit is a wall ~1e-3 wide"); run from the repository root:
+# Diagnostic probe behind docs/tuning.md ("SQP: the voltage limit in the model"); run from the repository root:
 #     python docs/probes/valley_line.py configs/tune_proposed.toml
 """The training loss along its steepest descent direction at CMA-ES's best point after 8 generations
 (the seed's own run): (f - f0) / f0, and its departure from the linear prediction, at three scales."""

@@ -1,4 +1,4 @@
-# Diagnostic probe behind docs/tuning.md ("The voltage wall, ninth session"); run from the repository root:
+# Diagnostic probe behind docs/tuning.md ("The voltage wall: why the gradient methods stop short of CMA-ES"); run from the repository root:
 #     python docs/probes/wall_line.py configs/tune_proposed.toml out/race_p90_s8/race.json lbfgsb cmaes
 """The training loss, mse_task and the largest peak / limit - 1 on the straight line (in box coordinates z)
 from method A's tuned gains (s = 0) to method B's (s = 1), s from -0.2 to 1.2: one batched call."""
