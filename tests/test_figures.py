@@ -122,6 +122,7 @@ def _job_dir(path, cfg, report_extra=None):
     return path
 
 
+@pytest.mark.slow  # two 0.2 s rollouts' compiles (11 s); the fast tier keeps plot's refusals and the figure's parts
 def test_plot_draws_a_jobs_responses_from_its_report_as_it_ran(tmp_path, monkeypatch, capsys):
     """fatjax-tune plot DIR: response.png from report.json, the config rebuilt from its "config_tables"
     (so the job's --set overrides hold: here a 0.3 s run, where the file says 2 s) on the typical scenario

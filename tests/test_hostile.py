@@ -103,6 +103,14 @@ def _deep_includes(d: Path) -> str:
     return str(d / "c39.toml")
 
 
+LOGNORMAL_OVERFLOW = _sweep_cfg('[sweep]\nsamples = 4\n[sweep.dist."wall.stiffness"]\nkind = "lognormal"\nmean = 1000.0\nstd = 1.0')
+
+
+def _fifo(d: Path) -> str:
+    os.mkfifo(d / "fifo.toml")  # opening it to read would block until a writer comes
+    return str(d / "fifo.toml")
+
+
 LIST_KIND = _sweep_cfg('[sweep]\nsamples = 4\n[sweep.dist."payload.mass"]\nkind = ["uniform"]\nlow = 0.0\nhigh = 1.0')
 LONG = "x" * 300
 
@@ -194,7 +202,35 @@ CLI_CASES = [
     ("bench-json-is-dir", lambda d: ["bench", "--quick", "--json", str(d)], "--json"),
     ("bench-json-dir-missing", lambda d: ["bench", "--quick", "--json", str(d / "no" / "b.json")], "--json"),
     ("bench-json-device", lambda d: ["bench", "--quick", "--json", "/dev/null"], "--json"),
+    # found by a review of the commands (twenty-first session)
+    ("simulate-config-is-a-device", lambda d: ["simulate", "/dev/zero"], "/dev/zero: not a regular file"),
+    ("simulate-config-is-a-fifo", lambda d: ["simulate", _fifo(d)], "fifo.toml: not a regular file"),
+    ("simulate-set-without-a-key", lambda d: ["simulate", CIRCLE, "--set", "=5"], "--set =5: no key before '='"),
+    ("simulate-duration-below-dt-min", lambda d: ["simulate", CIRCLE, "--set", "simulation.duration=5e-7"], "simulation.duration: 5e-07 s is shorter than simulation.dt_min"),
+    ("simulate-period-tiny", lambda d: ["simulate", CIRCLE, "--set", "trajectory.period=1e-300"], "trajectory.period: 1e-300 is outside the plausible range"),
+    ("sweep-distributed-without-a-cluster", lambda d: ["sweep", SWEEP, "--distributed", "--out", str(d / "o")], "--distributed: could not join the processes"),
+    ("sweep-coordinator-not-host-port", lambda d: ["sweep", SWEEP, "--coordinator", "not a host", "--num-processes", "1", "--process-id", "0",
+                                                   "--out", str(d / "o")], "--coordinator: expected HOST:PORT"),
+    ("sweep-throughput-beyond-budget", lambda d: [*SWEEP_ARGS, "--throughput", "1000000000"], "--throughput (with --repeats)"),
+    ("sweep-throughput-repeats-beyond-budget", lambda d: [*SWEEP_ARGS, "--throughput", "8", "--repeats", "1000000000"], "--throughput (with --repeats)"),
+    ("sweep-lognormal-overflow", lambda d: ["sweep", LOGNORMAL_OVERFLOW(d), "--out", str(d / "o")], "sweep.dist.wall.stiffness.mean: a lognormal's mean and std are of log(value)"),
+    ("scaling-repeats-beyond-budget", lambda d: ["scaling", "--repeats", "1000000000", "--out", str(d / "o")], "--repeats (with --steps)"),
+    ("reproduce-repeats-beyond-budget", lambda d: ["reproduce", "--repeats", "1000000000", "--no-figures", "--out", str(d / "o")], "--repeats: "),
+    ("reproduce-configs-empty", lambda d: ["reproduce", "--configs", "", "--out", str(d / "o")], "argument --configs: empty path"),
+    ("convergence-dt-max-inf", lambda d: ["convergence", CIRCLE, "--dt-max", "inf"], "--dt-max: values must be positive finite numbers"),
+    ("convergence-dt-max-below-dt-min", lambda d: ["convergence", CIRCLE, "--dt-max", "1e-12"], "--dt-max 1e-12: simulation.dt_min"),
+    ("convergence-growth-below-one", lambda d: ["convergence", CIRCLE, "--growth", "0.5"], "--growth 0.5: simulation.growth"),
+    ("convergence-uniform-beyond-duration", lambda d: ["convergence", CIRCLE, "--uniform", "3.0"], "--uniform 3: simulation.dt"),
+    ("convergence-uniform-beyond-budget", lambda d: ["convergence", CIRCLE, "--uniform", "1e-12"], "--uniform 1e-12: simulation.duration"),
 ]
+
+
+def _exit_status(main, argv: list[str]) -> int:
+    """main's return value, or the status of the SystemExit argparse raises for an argument's own type check."""
+    try:
+        return main(argv)
+    except SystemExit as e:
+        return e.code
 
 
 @pytest.mark.parametrize("argv_of,key", [c[1:] for c in CLI_CASES], ids=[c[0] for c in CLI_CASES])
@@ -204,7 +240,7 @@ def test_cli_refuses_hostile_input(argv_of, key, tmp_path, capsys, no_work):
     argv = argv_of(tmp_path)
     before = _tree(tmp_path)
     capsys.readouterr()
-    rc = main(argv)
+    rc = _exit_status(main, argv)
     out, err = capsys.readouterr()
     assert rc == 2, (rc, err)
     assert err.count("\n") == 1 and err.endswith("\n"), err
@@ -627,6 +663,7 @@ def test_identification_that_explains_nothing_is_not_called_identified(s, fitted
 
 
 TUNE = str(REPO / "configs" / "tune_proposed.toml")
+STANDARD = str(REPO / "configs" / "tune_standard.toml")
 TUNE_CASES = [
     ("tune-no-distribution", lambda d: [TUNE, "--set", "tune.dist={}", "--out", str(d / "o")], "tune.dist: no scenario distribution"),
     ("race-no-distribution", lambda d: ["race", TUNE, "--set", "tune.dist={}", "--out", str(d / "o")], "tune.dist: no scenario distribution"),
@@ -636,6 +673,19 @@ TUNE_CASES = [
     ("race-subtable-unknown-key", lambda d: ["race", TUNE, "--set", "tune.lbfgsb.nope=4", "--out", str(d / "o")], "tune.lbfgsb.nope"),
     ("race-subtable-bad-value", lambda d: ["race", TUNE, "--set", "tune.lbfgsb.starts=0", "--out", str(d / "o")], "tune.lbfgsb.starts"),
     ("tune-four-part-key", lambda d: [TUNE, "--set", "tune.lbfgsb.starts.x=1", "--out", str(d / "o")], "tune.lbfgsb.starts.x"),
+    # an empty path is not the current directory (argparse's Path("") would be)
+    ("tune-out-empty", lambda d: [TUNE, "--out", ""], "argument --out: empty path"),
+    ("race-out-empty", lambda d: ["race", TUNE, "--out", ""], "argument --out: empty path"),
+    ("compare-out-empty", lambda d: ["compare", TUNE, STANDARD, "--out", ""], "argument --out: empty path"),
+    ("evaluate-out-empty", lambda d: ["evaluate", TUNE, "--out", ""], "argument --out: empty path"),
+    ("grad-cost-out-empty", lambda d: ["grad-cost", TUNE, "--out", ""], "argument --out: empty path"),
+    ("plot-dir-empty", lambda d: ["plot", ""], "argument dir: empty path"),
+    # the budgets of evaluate and grad-cost, in their own process and before setup
+    ("evaluate-iterations-beyond-budget", lambda d: ["evaluate", TUNE, "--set", "tune.iterations=100000000", "--out", str(d / "o")], "tune.iterations"),
+    ("grad-cost-train-samples-beyond-budget", lambda d: ["grad-cost", TUNE, "--set", "tune.train_samples=1000000000"], "tune.train_samples"),
+    ("grad-cost-starts-beyond-budget", lambda d: ["grad-cost", TUNE, "--starts", "1000000000"], "--starts (with tune.train_samples)"),
+    # 1e5 starts: within the work budget, a reverse-mode batch of terabytes on any machine
+    ("grad-cost-starts-beyond-memory", lambda d: ["grad-cost", TUNE, "--starts", "100000"], "--starts (with tune.train_samples): a reverse-mode gradient"),
 ]
 
 
@@ -645,7 +695,7 @@ def test_tune_refuses_a_run_that_would_do_nothing_useful(argv_of, key, tmp_path,
 
     argv = argv_of(tmp_path)
     before = _tree(tmp_path)
-    assert main(argv) == 2
+    assert _exit_status(main, argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err and key in err, err
     assert _tree(tmp_path) == before

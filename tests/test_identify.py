@@ -142,6 +142,7 @@ IDENTIFY_CASES = {
     "table key": ('fit = ["wall.stiffness"]\nwindows = 0.1', "identify.windows: unknown key; did you mean 'window'?"),
     "noise length": ('fit = ["wall.stiffness"]\n[identify.noise]\nq = [1e-3, 1e-3, 1e-3]', "identify.noise.q: expected 2 values"),
     "short window": ('fit = ["wall.stiffness"]\nwindow = 0.002', "identify.window: window 0"),
+    "tiny window": ('fit = ["wall.stiffness"]\nwindow = 1e-12', "identify.window: 1e-12 s cuts"),
     "tiny max_step": ('fit = ["wall.stiffness"]\nwindow = 0.02\nmax_step = 1e-9', "identify.max_step: the record's longest interval 0.001 s needs RK4 sub-steps"),
 }
 
@@ -151,6 +152,23 @@ def test_bad_identify_table_exits_2_before_compiling(tmp_path, capsys, case):
     table, message = IDENTIFY_CASES[case]
     err = _run_bad(tmp_path, capsys, _config(tmp_path, f"[identify]\n{table}\n"), _npz(tmp_path))
     assert message in err
+
+
+@pytest.mark.slow
+def test_a_record_the_model_cannot_replay_is_one_line(tmp_path, capsys):
+    """Finite but absurd samples (q x 1e300): the residuals are not finite at the initial parameters. One
+    line and exit 2 (the covariance's eigen-solve raised a LinAlgError traceback before), no outputs."""
+    rec = _tiny_record()
+    rec["q"] = rec["q"] * 1e300
+    data = tmp_path / "absurd.npz"
+    np.savez(data, **rec)
+    cfg = _config(tmp_path, '[identify]\nfit = ["wall.stiffness"]\nwindow = 0.01\n')
+    rc = main([str(cfg), "--data", str(data), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert err[-1].startswith("fatjax-identify: error: identify: the residuals against the record are not finite at the initial parameters"), err
+    assert not any("Traceback" in line for line in err)
+    assert not (tmp_path / "out" / "report.json").exists()
 
 
 def test_bad_input_from_a_real_command_line(tmp_path):

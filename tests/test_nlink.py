@@ -194,8 +194,8 @@ def test_three_link_config_and_initial_state():
 @pytest.mark.parametrize(
     "over, message",
     [
-        ({"trajectory.orientation": math.pi}, r"trajectory.center: the path leaves the reachable workspace .* \(wrist point"),
-        ({"simulation.singularity_margin": 0.9}, r"trajectory.center: .*singularity margin .* \(wrist point.*\|sin q2\| = 0.839"),
+        ({"trajectory.orientation": math.pi}, r"trajectory.center / trajectory.radius: the path leaves the reachable workspace .* \(wrist point"),
+        ({"simulation.singularity_margin": 0.9}, r"trajectory.center / trajectory.radius: .*singularity margin .* \(wrist point.*\|sin q2\| = 0.839"),
         ({"robot.link_com": [0.375, 0.375, 0.5]}, "robot.link_com: entry 3"),
         ({"proposed.Kp": [1200.0, 1200.0]}, r"proposed.Kp: expected 3 entries"),
     ],

@@ -228,3 +228,17 @@ def test_output_names_are_the_files_reproduce_writes(tmp_path):
     files = make_figures(fake, tmp_path, stream=None)
     assert sorted({f.name for f in files} | set(REPORT_FILES)) == sorted(output_names(cases))
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f.name for f in files)  # atomic: no temporaries left
+
+
+def test_the_default_configs_are_found_from_any_working_directory(tmp_path, monkeypatch):
+    """`fatjax reproduce` without --configs, run outside the repository: the repository's configs/ (the
+    layout move had left the lookup one folder short, so it failed everywhere but the repository root)."""
+    from pathlib import Path
+
+    from fatjax.studies.reproduce import SCENARIOS, default_config_dir
+
+    repo_configs = Path(__file__).resolve().parents[1] / "configs"
+    monkeypatch.chdir(tmp_path)
+    found = default_config_dir()
+    assert found == repo_configs
+    assert all((found / f"{s.name}.toml").is_file() for s in SCENARIOS)

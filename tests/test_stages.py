@@ -52,9 +52,10 @@ def _short(stages, **over):
     return build(cfg, save_every=0)
 
 
-# etd4: a second integrator (a compile of 10-14 s), so slow and exhaustive; rk4's runs in the fast tier, and
-# every tableau's rolled step is checked against its inlined one above
-@pytest.mark.parametrize("integrator", ["rk4", pytest.param("etd4", marks=[pytest.mark.slow, pytest.mark.exhaustive])])
+# Slow (a 10-12 s compile of both layouts): the fast tier keeps every tableau's rolled step against its
+# inlined one above. etd4 is a second integrator, so exhaustive too.
+@pytest.mark.slow
+@pytest.mark.parametrize("integrator", ["rk4", pytest.param("etd4", marks=[pytest.mark.exhaustive])])
 def test_a_rolled_rollout_equals_the_inlined_one(integrator):
     params, rolled = _short("rolled", **{"simulation.integrator": integrator})
     inline = dataclasses.replace(rolled, stages="inline")

@@ -43,7 +43,7 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
     starts; tune.mode = "auto" counted as reverse mode); gauss_newton
     holds its residual Jacobian (training scenarios x steps x stages x links, by tuned scalar); sqp with
     candidate peaks or the Gauss-Newton matrix its Jacobian over the recorded rollout."""
-    from fatjax.runs.memory import BATCH_STATE_COPIES, _gb, available_bytes, check_batch, check_run, scenario_bytes
+    from fatjax.runs.memory import _gb, available_bytes, check_batch, check_run
 
     methods = methods or (spec.method,)
     steps = check_run(cfg, spec.train_samples, 1, "tune.train_samples")
@@ -90,14 +90,22 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
     grad = [sizes[m] for m in methods if m in sizes]
     if grad and spec.mode in ("reverse", "auto"):
         b = max(grad)
-        need = b * steps * scenario_bytes(cfg) // BATCH_STATE_COPIES * 2  # the carry saved per step, and its cotangent
-        have = available_bytes()
-        if need > have:
-            if "adam" in methods and b == sizes["adam"]:
-                key = "tune.batch"
-            elif "lbfgsb" in methods and b == sizes["lbfgsb"] and b > spec.train_samples:
-                key = "tune.lbfgsb.starts"
-            else:
-                key = "tune.train_samples"
-            raise ConfigError(f"{key}: a reverse-mode gradient over {b} scenarios of {steps} steps needs about {_gb(need)}, more than the "
-                              f"{_gb(have)} of memory available; lower {key}, shorten simulation.duration, or set tune.mode = \"forward\"")
+        if "adam" in methods and b == sizes["adam"]:
+            key = "tune.batch"
+        elif "lbfgsb" in methods and b == sizes["lbfgsb"] and b > spec.train_samples:
+            key = "tune.lbfgsb.starts"
+        else:
+            key = "tune.train_samples"
+        check_gradient_memory(cfg, b, steps, key)
+
+
+def check_gradient_memory(cfg: Any, scenarios: int, steps: int, key: str) -> None:
+    """A reverse-mode gradient over `scenarios` rollouts of `steps` steps keeps about one state a step
+    for each, and its cotangent: ConfigError naming `key` when that exceeds the memory available."""
+    from fatjax.runs.memory import BATCH_STATE_COPIES, _gb, available_bytes, scenario_bytes
+
+    need = scenarios * steps * scenario_bytes(cfg) // BATCH_STATE_COPIES * 2  # the carry saved per step, and its cotangent
+    have = available_bytes()
+    if need > have:
+        raise ConfigError(f"{key}: a reverse-mode gradient over {scenarios} scenarios of {steps} steps needs about {_gb(need)}, more than the "
+                          f"{_gb(have)} of memory available; lower {key}, shorten simulation.duration, or set tune.mode = \"forward\"")

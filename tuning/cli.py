@@ -18,14 +18,14 @@ from typing import Any
 from fatjax.cli.main import Parser, UsageError, run_with_subcommands
 from fatjax.config.load import ConfigError, check_running_gains, load_config, parse_override
 from fatjax.util.interrupt import entry_point
-from fatjax.util.io import json_safe
+from fatjax.util.io import json_safe, path_argument
 from tuning.spec import METHODS
 
 
 def _tune_parser() -> argparse.ArgumentParser:
     p = Parser(prog="fatjax-tune", description="Tune controller gains by gradient descent through the rollout.")
     p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
-    p.add_argument("--out", type=Path, required=True, help="output and checkpoint directory")
+    p.add_argument("--out", type=path_argument, required=True, help="output and checkpoint directory")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--force", action="store_true", help="start afresh, replacing an earlier run's checkpoint in --out")
     p.add_argument("--seed", type=_int_arg, default=None, help="overrides tune.seed")
@@ -39,7 +39,7 @@ def _race_parser() -> argparse.ArgumentParser:
 
     p = Parser(prog="fatjax-tune race", description="Race adam, lbfgs, cmaes and random search from the same gains under the same budget.")
     p.add_argument("config", help="TOML config with a [tune] table (configs/tune_proposed.toml)")
-    p.add_argument("--out", type=Path, required=True, help="directory for race.csv, race.json, race.md, race.png")
+    p.add_argument("--out", type=path_argument, required=True, help="directory for race.csv, race.json, race.md, race.png")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--budget-s", type=float, default=None, help=f"seconds inside each method's iterations (default {DEFAULT_BUDGET_S:g})")
     budget.add_argument("--budget-rollouts", type=float, default=None, help="rollout-equivalents per method (a scenario-gradient costs its measured ratio)")
@@ -65,7 +65,7 @@ COMPARE_FILES = ("compare.json", "compare.md", "compare.png")
 def _compare_parser() -> argparse.ArgumentParser:
     p = Parser(prog="fatjax-tune compare", description="Tune both controllers with the same budget and scenarios, then compare.")
     p.add_argument("configs", nargs="*", default=["configs/tune_proposed.toml", "configs/tune_standard.toml"], help="two tune configs")
-    p.add_argument("--out", type=Path, default=Path("out/compare"))
+    p.add_argument("--out", type=path_argument, default=Path("out/compare"))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE", help="applied to both")
     p.add_argument("--force", action="store_true", help="replace an earlier comparison's checkpoints in --out")
     p.set_defaults(func=run_compare)
@@ -283,7 +283,7 @@ def voltage_limit_lines(reports: list[dict]) -> list[str]:
 def _plot_parser() -> argparse.ArgumentParser:
     p = Parser(prog="fatjax-tune plot", description="Draw a finished tuning job's (or compare run's) responses at its initial "
                "and tuned gains: DIR/response.png (DIR/compare.png for a compare run).")
-    p.add_argument("dir", type=Path, help="the --out directory of fatjax-tune CONFIG or fatjax-tune compare")
+    p.add_argument("dir", type=path_argument, help="the --out directory of fatjax-tune CONFIG or fatjax-tune compare")
     p.set_defaults(func=run_plot)
     return p
 
@@ -299,7 +299,7 @@ def run_plot(args: argparse.Namespace) -> int:
 def _evaluate_parser() -> argparse.ArgumentParser:
     p = Parser(prog="fatjax-tune evaluate", description="Run the shipped tuning job from a cold cache; print its wall time and held-out ratio.")
     p.add_argument("config", nargs="?", default="configs/tune_proposed.toml", help="tune config (default configs/tune_proposed.toml)")
-    p.add_argument("--out", type=Path, required=True, help="directory for the job's outputs and evaluate.json")
+    p.add_argument("--out", type=path_argument, required=True, help="directory for the job's outputs and evaluate.json")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE", help="passed to the job")
     p.set_defaults(func=run_evaluate)
     return p
@@ -307,11 +307,14 @@ def _evaluate_parser() -> argparse.ArgumentParser:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     from fatjax.util.io import check_output_dir
+    from tuning.checks import check_tune_budget, check_validation_set
     from tuning.evaluate import evaluate, evaluate_lines
 
     out = check_output_dir(args.out, "--out", TUNE_FILES + ("evaluate.json",))
     cfg, spec = _load(args.config, args.overrides)
     _need_cma([spec.method], spec)
+    check_validation_set(spec)  # here, in one line, not after "running the shipped job" in the job's own process
+    check_tune_budget(cfg, spec)
     try:
         r = evaluate(cfg, args.config, out, list(args.overrides))
     except RuntimeError as err:
@@ -324,7 +327,7 @@ def _grad_cost_parser() -> argparse.ArgumentParser:
     p = Parser(prog="fatjax-tune grad-cost", description="Time a gradient in forward and reverse mode against a forward rollout of the training set.")
     p.add_argument("config", help="tune config")
     p.add_argument("--subset", default="", help="comma-separated gains to time as a second, smaller tuning problem (the crossover)")
-    p.add_argument("--out", type=Path, default=None, help="also write grad_cost.md and grad_cost.json here")
+    p.add_argument("--out", type=path_argument, default=None, help="also write grad_cost.md and grad_cost.json here")
     p.add_argument("--starts", type=_int_arg, default=0, help="also time lbfgsb's batched call at this many starts against one")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
     p.set_defaults(func=run_grad_cost)
@@ -342,6 +345,14 @@ def run_grad_cost(args: argparse.Namespace) -> int:
     for g in subset:
         if g not in spec.gains:
             raise UsageError(f"--subset: {g!r} is not among tune.gains ({', '.join(spec.gains)})")
+    from fatjax.runs.memory import check_run
+    from tuning.checks import check_gradient_memory, check_tune_budget, check_validation_set
+
+    check_validation_set(spec)
+    check_tune_budget(cfg, spec)  # the training set it times, before setup compiles it
+    if args.starts > 1:  # the batched value-and-gradient over --starts x the training set
+        steps = check_run(cfg, args.starts * spec.train_samples, 3, "--starts (with tune.train_samples)")
+        check_gradient_memory(cfg, args.starts * spec.train_samples, steps, "--starts (with tune.train_samples)")
     from tuning.sensitivity import grad_costs, table
     from tuning.train import setup
 

@@ -12,6 +12,7 @@ estimated error beside the measured one).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 METRICS = ("mse_task", "mse_current", "peak_voltage")
@@ -34,8 +35,8 @@ def _floats(text: str, key: str) -> list[float]:
         vals = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise UsageError(f"{key}: expected comma-separated numbers, got {text!r}") from None
-    if any(not v > 0 for v in vals):
-        raise UsageError(f"{key}: values must be positive, got {text!r}")
+    if any(not (v > 0 and math.isfinite(v)) for v in vals):
+        raise UsageError(f"{key}: values must be positive finite numbers, got {text!r}")
     return vals
 
 
@@ -44,25 +45,36 @@ def run(args: argparse.Namespace) -> int:
 
     dt_maxes, growths, uniforms = _floats(args.dt_max, "--dt-max"), _floats(args.growth, "--growth"), _floats(args.uniform, "--uniform")
     base = load_config(args.config, args.overrides)  # every config error before any compilation
-    variants: list[tuple[str, dict]] = [("the config's grid", {})]
+    from fatjax.cli.main import UsageError
+
+    # (label, overrides, the option and value that made the grid: None for the config's own)
+    variants: list[tuple[str, dict, str | None]] = [("the config's grid", {}, None)]
     # The other grids set their steps, so a config's simulation.tolerance does not apply to them.
     unfit = {"simulation.tolerance": None}
-    variants += [(f"graded dt_max {v:g}", {"simulation.grid": "graded", "simulation.dt_max": v, **unfit}) for v in dt_maxes]
-    variants += [(f"graded growth {g:g}", {"simulation.grid": "graded", "simulation.growth": g, **unfit}) for g in growths]
-    variants += [(f"uniform dt {u:g}", {"simulation.dt": u, "simulation.events": "none", **unfit}) for u in uniforms]
+    variants += [(f"graded dt_max {v:g}", {"simulation.grid": "graded", "simulation.dt_max": v, **unfit}, f"--dt-max {v:g}") for v in dt_maxes]
+    variants += [(f"graded growth {g:g}", {"simulation.grid": "graded", "simulation.growth": g, **unfit}, f"--growth {g:g}") for g in growths]
+    variants += [(f"uniform dt {u:g}", {"simulation.dt": u, "simulation.events": "none", **unfit}, f"--uniform {u:g}") for u in uniforms]
     configs = []
-    for label, over in variants:
+    for label, over, option in variants:
         try:
             configs.append((label, base.with_values(over)))
-        except ConfigError as err:  # e.g. beyond the stability limit: report, do not run
+        except ConfigError as err:
+            # A grid beyond the integrator's stability limit is a finding: its row says so, the others run.
+            # Any other invalid grid (growth outside (1, 2], dt_max below dt_min, dt beyond the duration) is
+            # the option's mistake: refused now, before the reference's minutes.
+            if option is None or "stability" not in str(err):
+                raise UsageError(f"{option}: {err}" if option else str(err)) from None
             configs.append((label, str(err)))
     fine = base.with_values({**CONVERGED_GRID, **unfit})
     from fatjax.runs.memory import check_run
 
     check_run(fine)  # the converged reference is the longest run: its steps bound the command's work
-    for _, cfg in configs:
+    for (_, _, option), (_, cfg) in zip(variants, configs, strict=True):
         if not isinstance(cfg, str):
-            check_run(cfg)
+            try:
+                check_run(cfg)
+            except ConfigError as err:
+                raise UsageError(f"{option}: {err}" if option else str(err)) from None
 
     import jax
 

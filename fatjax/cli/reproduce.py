@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
+
+from fatjax.util.io import path_argument
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -15,7 +16,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "registered controller (the baselines, an extra column); write DIR/report.md, DIR/report.json and the figures.",
     )
     p.add_argument("--out", default="out/reproduce", help="output directory (default out/reproduce)")
-    p.add_argument("--configs", type=Path, default=None, help="directory holding circle.toml, circle_payload.toml, square.toml, square_payload.toml (default: ./configs, else the repository's)")
+    p.add_argument("--configs", type=path_argument, default=None, help="directory holding circle.toml, circle_payload.toml, square.toml, square_payload.toml (default: ./configs, else the repository's)")
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE",
         help="override a value in every case's config (TOML literal), e.g. --set standard.Lam=[5.0,5.0]",

@@ -32,6 +32,10 @@ def run(args: argparse.Namespace) -> int:
     from fatjax.runs.memory import check_limit
 
     check_limit("steps", args.steps, "--steps", "a timing of")
+    from fatjax.studies.scaling import CONTROLLERS, SUPPORTED_N
+
+    runs = len(SUPPORTED_N) * len(CONTROLLERS) * (1 + args.repeats) * (1 if args.no_gradient else 2)  # compile call + rounds, forward (+ gradient)
+    check_limit("scenario_steps", runs * args.steps, "--repeats (with --steps)", f"{runs} timed rollouts of {args.steps} steps:")
     from fatjax.util.io import check_output_dir
 
     check_output_dir(args.out, "--out", ["scaling.md", "scaling.json", "scaling.png"])  # before the timings (minutes)

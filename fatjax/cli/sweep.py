@@ -52,10 +52,25 @@ def _init_distributed(args: argparse.Namespace) -> None:
             raise UsageError(f"--num-processes: must be at least 1, got {args.num_processes}")
         if not 0 <= args.process_id < args.num_processes:
             raise UsageError(f"--process-id: must lie in [0, --num-processes = {args.num_processes}), got {args.process_id}")
+        _check_address(args.coordinator)
         kw = {"coordinator_address": args.coordinator, "num_processes": args.num_processes, "process_id": args.process_id}
     # CPU processes gather results through gloo (GPU and TPU backends bring their own collectives).
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(**kw)
+    try:
+        jax.distributed.initialize(**kw)
+    except (ValueError, RuntimeError) as e:  # no cluster detected, or the coordinator unreachable
+        why = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        flag = "--coordinator" if args.coordinator else "--distributed"
+        raise UsageError(f"{flag}: could not join the processes ({why})") from None
+
+
+def _check_address(address: str) -> None:
+    """HOST:PORT, a port in 1..65535 and a host without spaces (jax.distributed's own parse raises a traceback)."""
+    from fatjax.cli.main import UsageError
+
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or any(c.isspace() for c in host) or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise UsageError(f"--coordinator: expected HOST:PORT (a port in 1..65535), got {address!r}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,10 +121,11 @@ def _throughput(args: argparse.Namespace, cfg, spec) -> int:
     import jax
 
     from fatjax.cli.main import UsageError
-    from fatjax.studies.sweep import measure_throughput
+    from fatjax.studies.sweep import check_throughput, measure_throughput
 
     if min(args.throughput) < 1 or args.repeats < 1:
         raise UsageError("--throughput sizes and --repeats must be positive")
+    check_throughput(cfg, spec, sorted(args.throughput), args.repeats)
     dev = jax.devices()
     print(f"{Path(args.config).name}: {cfg['simulation']['duration']} s per scenario, {len(dev)} {dev[0].platform} device(s)")
     print(f"  {'controller':<10} {'B':>6} {'steps':>7} {'compile+run s':>14} {'run s':>9} {'cpu s':>9} {'scenario-steps/s':>17}")

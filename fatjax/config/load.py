@@ -34,6 +34,12 @@ from fatjax.util.schema import ConfigError, Field, check_value, number, suggest,
 DT_MAX_CAP = 1e-3
 # Overrides for a converged reference run (the own scheme, 50x finer than the defaults in the
 # flat parts, 10x at the anchors): `fatjax bench` and `fatjax convergence` measure errors against it.
+def repository_config_dir() -> Path:
+    """The configs/ folder of the repository this package sits in (fatjax/config/load.py -> the
+    repository root), where an editable install, the way the README installs, has the shipped configs."""
+    return Path(__file__).resolve().parents[2] / "configs"
+
+
 CONVERGED_GRID = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
 # simulation.tolerance: below 1e-7 no check is possible (CONVERGED_GRID is held to diffrax's and scipy's
 # solutions at 1e-7, tests/test_peers.py); above 1e-2 a metric is hardly computed at all.
@@ -203,6 +209,8 @@ def parse_override(text: str) -> tuple[str, Any]:
         raise ConfigError(f"--set {text}: expected TABLE.KEY=VALUE")
     key, value = text.split("=", 1)
     key = key.strip()
+    if not key:
+        raise ConfigError(f"--set {text}: no key before '='; expected TABLE.KEY=VALUE")
     if not _is_subtable_key(key):
         _split_key(key, subtables=True)
     try:
@@ -339,12 +347,14 @@ def _check_physics(cfg: Config) -> None:
         if dt > duration:
             raise ConfigError(f"simulation.dt_max: {dt} exceeds simulation.duration {duration}")
         if sim["dt_min"] > dt:
-            if sim["dt_max"] is None:  # derived from the fastest mode: name the inputs behind it
+            if sim["dt_max"] is None and dt >= duration:  # the derived step is capped by a duration shorter than dt_min
+                raise ConfigError(f"simulation.duration: {duration} s is shorter than simulation.dt_min {sim['dt_min']} s")
+            if sim["dt_max"] is None and dt < DT_MAX_CAP:  # derived from the fastest mode: name the inputs behind it too
                 from fatjax.config.plausible import mode_keys
 
                 lam, what = fastest_mode(cfg)
-                raise ConfigError(f"{mode_keys(what, cfg['controller']['kind'])}: make the fastest mode ({what}) {lam:.4g} 1/s, "
-                                  f"so the stable step {dt:.3g} s is below simulation.dt_min {sim['dt_min']}")
+                raise ConfigError(f"simulation.dt_min: {sim['dt_min']} s exceeds the stable step {dt:.3g} s of the fastest mode "
+                                  f"({what}, {lam:.4g} 1/s, set by {mode_keys(what, cfg['controller']['kind'])})")
             raise ConfigError(f"simulation.dt_min: {sim['dt_min']} exceeds simulation.dt_max {dt}")
         if not 1.0 < sim["growth"] <= 2.0:
             raise ConfigError(f"simulation.growth: must lie in (1, 2] (the ratio of consecutive steps), got {sim['growth']}")
@@ -454,7 +464,7 @@ def _check_workspace(cfg: Config) -> None:
     l1, l2 = lengths[0], lengths[1]
     margin = cfg["simulation"]["singularity_margin"]
     pts = [("trajectory.start", np.asarray(cfg["trajectory"]["start"])[None, :])]
-    key = {"circle": "trajectory.center", "square": "trajectory.corners", "hold": "trajectory.center"}[cfg["trajectory"]["kind"]]
+    key = {"circle": "trajectory.center / trajectory.radius", "square": "trajectory.corners", "hold": "trajectory.center"}[cfg["trajectory"]["kind"]]
     pts.append((key, desired_path(cfg)))
     phi = cfg["trajectory"]["orientation"]
     wrist = f" (wrist point, trajectory.orientation = {phi:.3g} rad)" if len(lengths) == 3 else ""
@@ -478,6 +488,7 @@ def _check_workspace(cfg: Config) -> None:
 
 # ----------------------------------------------------------------------------- loading
 MAX_INCLUDE_DEPTH = 16  # nested includes; a longer chain is a mistake (or a generated loop through copies)
+MAX_CONFIG_BYTES = 16 * 2**20  # a config is a few kB; a file this large is not one (and is read before any check)
 
 
 def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
@@ -489,9 +500,15 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
         if seen:
             raise ConfigError(f"include: {path} (included from {seen[-1]}) is a directory, not a config file")
         raise ConfigError(f"{path}: is a directory, not a config file")
+    if path.exists() and not path.is_file():  # a device or a FIFO would be read without end, or block
+        where = f" (included from {seen[-1]})" if seen else ""
+        raise ConfigError(f"{'include: ' if seen else ''}{path}{where}: not a regular file (a device, FIFO or socket), not a config file")
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: larger than {MAX_CONFIG_BYTES // 2**20} MiB, which no config is")
+        data = tomllib.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
     except tomllib.TOMLDecodeError as err:

@@ -43,6 +43,12 @@ PLAUSIBLE_RANGE: dict[str, tuple[float, float]] = {
     "motor.back_emf": (0.0, 1e4),  # V s / rad
     "wall.stiffness": (1e-3, 1e9),  # N / m
     "payload.mass": (0.0, 1e4),  # kg
+    "trajectory.period": (1e-3, 1e6),  # s (a 1e-300 s circle is a typo, not a fast task)
+    "impedance.inertia": (1e-6, 1e6),  # Mt, kg
+    "impedance.damping": (1e-6, 1e9),  # Bt, N s / m
+    "impedance.stiffness": (1e-6, 1e9),  # Kt, N / m
+    "proposed.basis_period": (1e-3, 1e6),  # s, the Fourier basis' period (the paper's: the task's, 2 s)
+    "standard.basis_period": (1e-3, 1e6),  # s
 }
 
 
@@ -98,7 +104,7 @@ def implausible(cfg: Any, scenarios: Mapping[str, Any] | None = None, size: int 
             flags.append(Flag(mask, key, reason))
 
     for key, (lo, hi) in PLAUSIBLE_RANGE.items():
-        width = 1 if key.startswith(("wall.", "payload.")) else n
+        width = 1 if key.startswith(("wall.", "payload.", "trajectory.")) or key.endswith(".basis_period") else n
         v = per(key, width)
         rule(((v < lo) | (v > hi)).any(axis=1), key, f"outside the plausible range [{lo:g}, {hi:g}] (a unit slip or a typo?)")
     mass, t_on, t_off = per("payload.mass", 1)[:, 0], per("payload.t_on", 1)[:, 0], per("payload.t_off", 1)[:, 0]

@@ -12,7 +12,6 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +19,7 @@ import numpy as np
 from fatjax.cli.main import Parser, UsageError, run_with_subcommands
 from fatjax.config.load import ConfigError, load_config
 from fatjax.util.interrupt import entry_point
+from fatjax.util.io import path_argument
 
 PROG = "fatjax-identify"
 
@@ -30,7 +30,7 @@ def _say(text: str) -> None:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", help="TOML config with an [identify] table (configs/identify_circle.toml)")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--out", type=path_argument, required=True, help="output directory")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE")
 
 
@@ -67,14 +67,14 @@ def _pos_float(text: str) -> float:
     return v
 
 
-def _check_windows(cfg, spec, t: np.ndarray) -> None:
+def _check_windows(cfg, spec, t: np.ndarray, source: str | None = None) -> None:
     """The windows a record at instants t (s) would be cut into, checked before any simulation
     (cut_windows' ConfigError: too few samples, a window longer than the record)."""
     from fatjax.identify.data import Record
     from fatjax.identify.replay import cut_windows
 
     zeros = np.zeros((t.size, cfg.n_links))
-    cut_windows(Record(t, {c: zeros for c in ("q", "qd", "current", "voltage", "force")}, cfg.source),
+    cut_windows(Record(t, {c: zeros for c in ("q", "qd", "current", "voltage", "force")}, source or cfg.source),
                 spec.channels, dict(spec.noise), spec.window, cfg.n_links)
 
 
@@ -289,7 +289,10 @@ def run_independent(args: argparse.Namespace) -> int:
     check_limit("samples", cfg["simulation"]["duration"] * args.rate, "--rate", f"{cfg['simulation']['duration']:g} s at {args.rate:g} Hz is a record of")
     truth = spec.config_values
     duration = cfg["simulation"]["duration"]
-    _check_windows(cfg, spec, np.arange(int(np.floor(duration * args.rate + 1e-9))) / args.rate)  # independent_record's instants
+    try:
+        _check_windows(cfg, spec, np.arange(int(np.floor(duration * args.rate + 1e-9))) / args.rate, "at --rate")  # independent_record's instants
+    except ConfigError as err:  # the record is the one --rate makes: name it beside the window
+        raise UsageError(f"--rate: {duration:g} s at {args.rate:g} Hz makes a record the windows cannot cut ({err})") from None
     with run_dir(out, "--out", f"fatjax-identify independent {args.config}"):
         _say(f"{PROG} independent: numpy reference + scipy solve_ivp (DOP853), {cfg['simulation']['duration']:g} s at {args.rate:g} Hz")
         arrays = independent_record(cfg, rate=args.rate)

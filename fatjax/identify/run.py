@@ -9,7 +9,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from fatjax.config.load import Config, build
+from fatjax.config.load import Config, ConfigError, build
 from fatjax.identify.data import Record
 from fatjax.identify.fit import (
     Data,
@@ -100,6 +100,11 @@ def identify(problem: Problem, progress: Callable[[str], None] | None = None, in
     res = levenberg_marquardt(st, data, z0, X0, spec.iterations, spec.tolerance, progress)
     if st.free_initial:
         res = res._replace(history=first.history + res.history, compile_s=first.compile_s, wall_s=first.wall_s + res.wall_s)
+    if not np.isfinite(res.cost):  # else the covariance's eigen-solve fails with a traceback
+        c0 = res.history[0]["cost"] if res.history else res.cost
+        where = "at the initial parameters" if not np.isfinite(c0) else "after the fit"
+        raise ConfigError(f"identify: the residuals against the record are not finite {where} (cost {c0:.3g} at the start); "
+                          "the record's values are beyond what the model replays: check its channels' units and magnitudes")
     unc = uncertainty(res, spec, st.free_initial, win.x0.shape[0], win.x0.shape[1])
     fitted = np.exp(from_z(res.z, np.log(spec.lower), np.log(spec.upper)))
     r = np.asarray(residuals(st, data, jnp.asarray(res.z), jnp.asarray(res.X))).reshape(win.weight.shape)

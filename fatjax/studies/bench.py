@@ -122,7 +122,9 @@ def usable_cores() -> int:
 
 
 def _configs_dir() -> Path:
-    return Path(__file__).resolve().parents[2] / "configs"  # fatjax/studies/bench.py -> the repository root
+    from fatjax.config.load import repository_config_dir
+
+    return repository_config_dir()
 
 
 def _load(name: str, over: dict[str, Any] | None = None):

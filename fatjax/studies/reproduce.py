@@ -84,8 +84,10 @@ class CaseResult:
 
 
 def default_config_dir() -> Path:
-    """configs/ of the working directory if it holds the cases, else the one beside the package."""
-    candidates = [Path.cwd() / "configs", Path(__file__).resolve().parents[1] / "configs"]
+    """configs/ of the working directory if it holds the cases, else the repository's (beside the package)."""
+    from fatjax.config.load import repository_config_dir
+
+    candidates = [Path.cwd() / "configs", repository_config_dir()]
     for c in candidates:
         if all((c / f"{s.name}.toml").is_file() for s in SCENARIOS):
             return c
@@ -627,6 +629,7 @@ def reproduce(
     check_output_dir(out / CASES_DIR, out_key, case_file_names(cases))
     for case in cases:  # before the folder is claimed: the work budget and the memory
         check_run(case.config)
+        check_run(case.config, 1, 1 + repeats, "--repeats")  # measure_costs: a compiling call and `repeats` timed ones
         check_trajectory(case.config, None if figures else 0)
     with run_dir(out, out_key, "fatjax reproduce"):
         (out / CASES_DIR).mkdir(parents=True, exist_ok=True)

@@ -26,12 +26,22 @@ from fatjax.util.schema import ConfigError
 
 __all__ = [
     "OutputError", "add_write_hook", "atomic_savefig", "atomic_savez", "atomic_write_bytes", "atomic_write_text",
-    "check_output_dir", "check_output_file", "remove_temporaries", "remove_write_hook",
+    "check_output_dir", "check_output_file", "path_argument", "remove_temporaries", "remove_write_hook",
 ]
 
 
 class OutputError(ConfigError):
     """An output path that cannot be written; str(err) is one line naming the option or key."""
+
+
+def path_argument(text: str) -> Path:
+    """argparse `type=` for a path option: an empty string is refused (argparse names the option
+    in its one-line error), where `Path("")` would silently mean the current directory."""
+    import argparse
+
+    if text.strip() == "":
+        raise argparse.ArgumentTypeError("empty path; give a directory or file name")
+    return Path(text)
 
 
 def _as_path(path: str | os.PathLike[str], key: str) -> Path:

@@ -33,6 +33,7 @@ from fatjax.studies.sweep.outputs import write_outputs as write_outputs
 from fatjax.studies.sweep.outputs import write_plots as write_plots
 from fatjax.studies.sweep.run import SweepResult as SweepResult
 from fatjax.studies.sweep.run import check_sweep_memory as check_sweep_memory
+from fatjax.studies.sweep.run import check_throughput as check_throughput
 from fatjax.studies.sweep.run import extreme_warnings as extreme_warnings
 from fatjax.studies.sweep.run import keys_for as keys_for
 from fatjax.studies.sweep.run import measure_throughput as measure_throughput

@@ -139,6 +139,11 @@ def parse_distributions(table: Mapping[str, Any], where: str = "sweep.dist") -> 
             a, b = (params[p] for p in fields)  # (std >= 0: DISTRIBUTIONS)
             if kind == "uniform" and np.any(a > b):
                 raise ConfigError(f"{name}: low {body['low']!r} exceeds high {body['high']!r}")
+            if kind == "lognormal" and np.any(a + 8.0 * b >= np.log(np.finfo(float).max)):
+                # mean and std are of log(value): a draw 8 std above the mean would be inf, and the batch
+                # would flag every such scenario before refusing the key it cannot name
+                raise ConfigError(f"{name}.mean: a lognormal's mean and std are of log(value); exp(mean + 8 std) = "
+                                  f"exp({float(np.max(a + 8.0 * b)):.4g}) overflows float64 (did you mean mean = log({body['mean']!r})?)")
         table_name, field = key.split(".")
         if shape and schema()[table_name][field].kind == "float":
             raise ConfigError(f"{name}: {key} is a scalar, but the distribution draws {shape[0]} entries")

@@ -94,6 +94,18 @@ def check_sweep_memory(cfg: Config, spec: SweepSpec, chunk: int) -> None:
         check_batch(ck, spec.samples, chunk, per, len(spec.controllers), keys=("sweep.samples (--samples)", "sweep.chunk (--chunk)"))
 
 
+def check_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: int) -> None:
+    """ConfigError naming --throughput when its batches (each run 1 + repeats times, one chunk each) exceed
+    the work budget or memory (fatjax.runs.memory), before anything is sampled or compiled."""
+    from fatjax.runs.memory import check_batch, check_run
+
+    per = sum(int(np.prod(np.shape(cfg.get(k)) or (1,))) for k in spec.dists)
+    for kind in spec.controllers:
+        ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+        check_run(ck, sum(sizes), 1 + repeats, "--throughput (with --repeats)")
+        check_batch(ck, max(sizes), max(sizes), per, 1, keys=("--throughput", "--throughput"))
+
+
 def measure_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: int = 1) -> Iterator[dict[str, Any]]:
     """Scenario-steps per second of the batched rollout, per controller and batch size B.
 
