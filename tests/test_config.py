@@ -116,3 +116,4 @@ def test_override_of_a_controller_that_does_not_run_is_refused():
         load_config("configs/circle.toml", {"controller.kind": "nominal", "proposed.Kp": [900.0, 900.0]})
     assert load_config("configs/circle.toml", {"controller.kind": "nominal"})["proposed"]["Kp"] == [1200.0, 1200.0]
     load_config("configs/circle.toml", {"standard.Kd": [20.0, 20.0]}, running=("proposed", "standard"))
+

@@ -55,18 +55,20 @@ def _pages() -> list[Path]:
 
 
 def test_every_relative_link_resolves_to_a_file_and_heading():
-    bad = []
+    bad, checked = [], 0
     for page in _pages():
         text = FENCE.sub("", page.read_text(encoding="utf-8"))
         for target in re.findall(r"\]\(([^)\s]+)\)", text):
             if re.match(r"[a-z]+:", target):
                 continue  # http:, https:, mailto:
+            checked += 1
             path, _, fragment = target.partition("#")
             dest = (page.parent / path).resolve() if path else page
             if not dest.exists():
                 bad.append(f"{page.relative_to(ROOT)}: {target} (no such file)")
             elif fragment and dest.suffix == ".md" and fragment not in _anchors(dest):
                 bad.append(f"{page.relative_to(ROOT)}: {target} (no such heading)")
+    assert checked > 20, f"only {checked} links found: the pattern no longer matches the docs' links"
     assert not bad, "\n".join(bad)
 
 

@@ -143,6 +143,7 @@ IDENTIFY_CASES = {
     "noise length": ('fit = ["wall.stiffness"]\n[identify.noise]\nq = [1e-3, 1e-3, 1e-3]', "identify.noise.q: expected 2 values"),
     "short window": ('fit = ["wall.stiffness"]\nwindow = 0.002', "identify.window: window 0"),
     "tiny window": ('fit = ["wall.stiffness"]\nwindow = 1e-12', "identify.window: 1e-12 s cuts"),
+    "subnormal window": ('fit = ["wall.stiffness"]\nwindow = 5e-324', "into inf windows"),
     "tiny max_step": ('fit = ["wall.stiffness"]\nwindow = 0.02\nmax_step = 1e-9', "identify.max_step: the record's longest interval 0.001 s needs RK4 sub-steps"),
 }
 

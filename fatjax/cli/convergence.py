@@ -41,7 +41,7 @@ def _floats(text: str, key: str) -> list[float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fatjax.config.load import CONVERGED_GRID, ConfigError, load_config
+    from fatjax.config.load import CONVERGED_GRID, ConfigError, StabilityError, load_config
 
     dt_maxes, growths, uniforms = _floats(args.dt_max, "--dt-max"), _floats(args.growth, "--growth"), _floats(args.uniform, "--uniform")
     base = load_config(args.config, args.overrides)  # every config error before any compilation
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
             # A grid beyond the integrator's stability limit is a finding: its row says so, the others run.
             # Any other invalid grid (growth outside (1, 2], dt_max below dt_min, dt beyond the duration) is
             # the option's mistake: refused now, before the reference's minutes.
-            if option is None or "stability" not in str(err):
+            if option is None or not isinstance(err, StabilityError):
                 raise UsageError(f"{option}: {err}" if option else str(err)) from None
             configs.append((label, str(err)))
     fine = base.with_values({**CONVERGED_GRID, **unfit})

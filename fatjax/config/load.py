@@ -34,6 +34,11 @@ from fatjax.util.schema import ConfigError, Field, check_value, number, suggest,
 DT_MAX_CAP = 1e-3
 # Overrides for a converged reference run (the own scheme, 50x finer than the defaults in the
 # flat parts, 10x at the anchors): `fatjax bench` and `fatjax convergence` measure errors against it.
+class StabilityError(ConfigError):
+    """A step beyond the integrator's stability limit for the config's fastest mode: a finding about a
+    grid (fatjax convergence reports it as that grid's row), not a malformed value."""
+
+
 def repository_config_dir() -> Path:
     """The configs/ folder of the repository this package sits in (fatjax/config/load.py -> the
     repository root), where an editable install, the way the README installs, has the shipped configs."""
@@ -353,7 +358,7 @@ def _check_physics(cfg: Config) -> None:
                 from fatjax.config.plausible import mode_keys
 
                 lam, what = fastest_mode(cfg)
-                raise ConfigError(f"simulation.dt_min: {sim['dt_min']} s exceeds the stable step {dt:.3g} s of the fastest mode "
+                raise StabilityError(f"simulation.dt_min: {sim['dt_min']} s exceeds the stable step {dt:.3g} s of the fastest mode "
                                   f"({what}, {lam:.4g} 1/s, set by {mode_keys(what, cfg['controller']['kind'])})")
             raise ConfigError(f"simulation.dt_min: {sim['dt_min']} exceeds simulation.dt_max {dt}")
         if not 1.0 < sim["growth"] <= 2.0:
@@ -368,7 +373,7 @@ def _check_physics(cfg: Config) -> None:
     lam, what = fastest_mode(cfg)
     limit = STABILITY_LIMIT[sim["integrator"]]
     if lam * dt >= limit:
-        raise ConfigError(
+        raise StabilityError(
             f"{dt_key}: {dt} s is beyond the {sim['integrator']} stability limit {limit / lam:.3g} s "
             f"of the fastest mode ({what}, about {lam:.4g} 1/s, set by {_mode_keys(what, cfg)})"
         )
@@ -500,14 +505,13 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
         if seen:
             raise ConfigError(f"include: {path} (included from {seen[-1]}) is a directory, not a config file")
         raise ConfigError(f"{path}: is a directory, not a config file")
-    if path.exists() and not path.is_file():  # a device or a FIFO would be read without end, or block
-        where = f" (included from {seen[-1]})" if seen else ""
-        raise ConfigError(f"{'include: ' if seen else ''}{path}{where}: not a regular file (a device, FIFO or socket), not a config file")
     try:
+        # At most MAX_CONFIG_BYTES: a device (/dev/zero) would otherwise be read without end. A pipe
+        # (/dev/stdin, a shell's <(...)) is read like a file.
         with open(path, "rb") as fh:
             raw = fh.read(MAX_CONFIG_BYTES + 1)
         if len(raw) > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{path}: larger than {MAX_CONFIG_BYTES // 2**20} MiB, which no config is")
+            raise ConfigError(f"{path}: more than {MAX_CONFIG_BYTES // 2**20} MiB, which no config is (a device?)")
         data = tomllib.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None

@@ -63,14 +63,15 @@ def cut_windows(rec: Record, channels: tuple[str, ...], noise: dict[str, np.ndar
     span = t[-1] - t[0]
     if window > span * (1.0 + 1e-9):
         raise ConfigError(f"identify.window: {window:g} s is longer than the record {rec.source} ({span:.6g} s)")
-    n_win = max(1, int(math.floor(span / window + 0.5)))  # a tail under half a window is dropped
-    if span / window < 0.5:
-        n_win = 1
-    if n_win > len(t):  # more windows than samples (before the edges: a tiny window would allocate one per window)
+    ratio = float(span) / float(window)  # Python floats: inf for a subnormal window, without numpy's overflow warning
+    if not ratio <= len(t):  # more windows than samples, or inf (a subnormal window): before the edges, one per window
         raise ConfigError(
-            f"identify.window: {window:g} s cuts {rec.source} ({len(t)} samples over {span:.6g} s) into {n_win:.3g} windows; "
+            f"identify.window: {window:g} s cuts {rec.source} ({len(t)} samples over {span:.6g} s) into {ratio:.3g} windows; "
             f"each needs at least {MIN_WINDOW_SAMPLES} samples (lengthen the window)"
         )
+    n_win = max(1, int(math.floor(ratio + 0.5)))  # a tail under half a window is dropped
+    if ratio < 0.5:
+        n_win = 1
     edges = t[0] + window * np.arange(n_win + 1)
     starts = [int(np.searchsorted(t, e - 1e-12 * max(1.0, abs(e)), side="left")) for e in edges[:-1]]
     ends = starts[1:] + [int(np.searchsorted(t, edges[-1] + 1e-9 * window, side="right"))]
