@@ -306,6 +306,26 @@ def _api_write_outputs_to_file(d):
     write_outputs(SweepResult(spec, {}, {"proposed": m}, cfg, 8, 1), _file(d))
 
 
+def _fj():
+    import fatjax
+
+    return fatjax
+
+
+def _api_other_precision():
+    """Params built in float64, then a float32 build (which switches JAX's x64 mode off): rollout refuses.
+    x64 is switched back on whatever happens: the rest of the suite runs in float64."""
+    import jax
+
+    fatjax = _fj()
+    params, static = fatjax.build(_cfg(), save_every=0)
+    try:
+        fatjax.build(_cfg(**{"simulation.precision": "float32"}), save_every=0)
+        fatjax.rollout(params, static)
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
 API_CASES = [
     ("load-nan-corner", lambda d: load_config(CIRCLE, {"trajectory.kind": "square", "trajectory.corners": [[0.3, 0.8], [float("nan"), 0.8], [0.5, 1.0], [0.3, 1.0]]}), "trajectory.corners"),
     ("load-inf-corner", lambda d: load_config(CIRCLE, {"trajectory.corners": [[0.3, 0.8], [0.5, float("inf")], [0.5, 1.0], [0.3, 1.0]]}), "trajectory.corners"),
@@ -342,6 +362,25 @@ API_CASES = [
     ("absurd-link-mass", lambda d: load_config(CIRCLE, {"robot.link_masses": [1e6, 0.5]}), "robot.link_masses: "),
     ("derived-step-names-its-inputs", lambda d: load_config(CIRCLE, {"motor.inductance": [1e-6, 1e-6]}), "motor.inductance / motor.resistance"),
     ("uniform-dt-names-the-mode-inputs", lambda d: load_config(CIRCLE, {"simulation.dt": 1e-3, "motor.inductance": [1e-5, 1e-5]}), "set by motor.inductance"),
+    # found by a review of the Python API (twenty-first session)
+    ("build-save-every-fractional", lambda d: _fj().build(_cfg(), save_every=2.5), "save_every: expected a non-negative integer"),
+    ("build-save-every-negative", lambda d: _fj().build(_cfg(), save_every=-1), "save_every: expected a non-negative integer"),
+    ("build-save-every-bool", lambda d: _fj().build(_cfg(), save_every=True), "save_every: expected a non-negative integer"),
+    ("build-a-plain-dict", lambda d: _fj().build({"simulation": {}}), "build: expected the Config"),
+    ("batch-a-plain-dict", lambda d: _fj().simulate_batch({"simulation": {}}, {"payload.mass": [1.0]}), "simulate_batch: expected the Config"),
+    ("batch-booleans", _api_batch({"payload.mass": np.array([True, False])}), "payload.mass"),
+    ("replace-strings-in-a-list", lambda d: _fj().replace(_fj().build(_cfg())[0], {"proposed.Kp": ["900", "1e3"]}), "proposed.Kp: expected a number"),
+    ("replace-booleans", lambda d: _fj().replace(_fj().build(_cfg())[0], {"proposed.Kp": [True, False]}), "proposed.Kp: expected a number"),
+    ("replace-complex-jax-array", lambda d: _fj().replace(_fj().build(_cfg())[0], {"proposed.Kp": __import__("jax").numpy.array([1 + 2j, 1.0])}),
+     "proposed.Kp: expected a number"),
+    ("overrides-a-single-string", lambda d: load_config(CIRCLE, "simulation.duration=0.1"), "overrides: expected a list"),
+    ("overrides-not-strings", lambda d: load_config(CIRCLE, [5]), "overrides: expected 'TABLE.KEY=VALUE' strings"),
+    ("rollout-static-of-another-controller", lambda d: _fj().rollout(_fj().build(_cfg(**{"controller.kind": "standard"}))[0], _fj().build(_cfg())[1]),
+     "rollout: params hold StandardGains but static is for the 'proposed' controller"),
+    ("rollout-static-of-another-arm", lambda d: _fj().rollout(_fj().build(load_config(str(REPO / "configs" / "circle_3link.toml"), {"simulation.duration": 0.05}),
+                                                                           fitted=False)[0], _fj().build(_cfg())[1]), "rollout: params are for a 3-link arm"),
+    ("rollout-static-none", lambda d: _fj().rollout(_fj().build(_cfg())[0], None), "rollout: static must be the Static"),
+    ("rollout-in-another-precision", lambda d: _api_other_precision(), "simulation.precision: these Params were built in float64, but JAX now runs float32"),
 ]
 
 

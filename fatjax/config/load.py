@@ -562,8 +562,18 @@ def load_config(
     for table, body in raw.items():
         if not isinstance(body, Mapping):
             raise ConfigError(f"{table}: expected a [table], got {body!r}")
+    if isinstance(overrides, (str, bytes)) or not (overrides is None or isinstance(overrides, (Mapping, Iterable))):
+        raise ConfigError(f"overrides: expected a list of 'TABLE.KEY=VALUE' strings or a mapping {{dotted key: value}}, "
+                          f"got {type(overrides).__name__} {str(overrides)[:40]!r}")
     if overrides:
-        items = list(overrides.items() if isinstance(overrides, Mapping) else (parse_override(o) for o in overrides))
+        if isinstance(overrides, Mapping):  # numpy and JAX values as the TOML values they stand for
+            items = [(k, v.tolist() if hasattr(v, "tolist") and hasattr(v, "dtype") else v) for k, v in overrides.items()]
+        else:
+            items = []
+            for o in overrides:
+                if not isinstance(o, str):
+                    raise ConfigError(f"overrides: expected 'TABLE.KEY=VALUE' strings, got {type(o).__name__} {o!r}")
+                items.append(parse_override(o))
         layer: dict[str, dict[str, Any]] = {}
         nested: list[tuple[str, str, str, Any]] = []
         for dotted, value in items:
@@ -630,6 +640,10 @@ def build(cfg: Config, save_every: int | None = None, fitted: bool = True):
     """
     import jax.numpy as jnp
 
+    if not isinstance(cfg, Config):
+        raise ConfigError(f"build: expected the Config of fatjax.load_config(...), got {type(cfg).__name__}")
+    if save_every is not None and (isinstance(save_every, (bool, np.bool_)) or not isinstance(save_every, (int, np.integer)) or save_every < 0):
+        raise ConfigError(f"save_every: expected a non-negative integer (0 records no trajectory), got {save_every!r}")
     use_precision(cfg)  # simulation.precision sets JAX's float width before any array is made
     from fatjax.controllers import ControllerParams, ModelParams
     from fatjax.physics.arm import ArmParams
@@ -674,9 +688,10 @@ def build(cfg: Config, save_every: int | None = None, fitted: bool = True):
         trajectory=cfg["trajectory"]["kind"],
         integrator=sim["integrator"],
         grid=time_grid(cfg, fitted=False),
-        save_every=sim["save_every"] if save_every is None else save_every,
+        save_every=sim["save_every"] if save_every is None else int(save_every),
         divergence_threshold=sim["divergence_threshold"],
         stages=sim["stages"],
+        precision=sim["precision"],
     )
     if fitted:
         static, _, fit = _fit_static(params, static, sim)

@@ -110,10 +110,23 @@ def _leaf(params: Params, key: str) -> Array:
     return getattr(params.controller.gains, field)
 
 
+def _dtype_kind(value: Any) -> str | None:
+    """numpy's dtype kind of a value ('f', 'i', 'b', 'c', 'U', 'O', ...): a JAX array's or tracer's own,
+    else what np.asarray makes of it; None where numpy cannot tell (a list holding tracers)."""
+    dtype = getattr(value, "dtype", None)
+    if dtype is not None:
+        return np.dtype(dtype).kind
+    try:
+        return np.asarray(value).dtype.kind
+    except Exception:  # a list of tracers: jnp.asarray below converts it or says why not
+        return None
+
+
 def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
     import jax.numpy as jnp
 
-    if isinstance(value, (str, bytes, bool, np.bool_)) or (isinstance(value, np.ndarray) and value.dtype.kind not in "iuf"):
+    if isinstance(value, (str, bytes, bool, np.bool_)) or _dtype_kind(value) not in (None, *"iuf"):
+        # booleans, strings (a list of them too) and complex numbers are not gains: refused, not cast
         raise ConfigError(f"{key}: expected a number or an array of numbers, got {value!r}")
     try:
         v = jnp.asarray(value, dtype=leaf.dtype)
@@ -278,7 +291,7 @@ def scenario_arrays(params: Params, scenarios: Mapping[str, Any]) -> tuple[dict[
         leaf = _leaf(params, key)
         try:
             raw = np.asarray(value)
-            if raw.dtype.kind not in "biuf":  # strings, objects (ragged lists), complex
+            if raw.dtype.kind not in "iuf":  # booleans, strings, objects (ragged lists), complex
                 raise TypeError(raw.dtype)
             a = np.asarray(raw, dtype=np.dtype(leaf.dtype))
         except (ValueError, TypeError, OverflowError):
@@ -414,6 +427,8 @@ def simulate_batch(
     from fatjax.config.load import use_precision
     from fatjax.runs.memory import check_batch, check_run
 
+    if not isinstance(config, Config):
+        raise ConfigError(f"simulate_batch: expected the Config of fatjax.load_config(...), got {type(config).__name__}")
     if not isinstance(scenarios, Mapping):
         raise ConfigError(f"scenarios: expected a mapping {{dotted key: values}}, got {type(scenarios).__name__}")
     use_precision(config)

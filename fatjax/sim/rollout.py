@@ -37,6 +37,7 @@ from fatjax.sim.types import Params as Params
 from fatjax.sim.types import RolloutResult as RolloutResult
 from fatjax.sim.types import Sample as Sample
 from fatjax.sim.types import Static as Static
+from fatjax.util.schema import ConfigError
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
@@ -70,11 +71,33 @@ def _rollout_fast_jvp(static: Static, primals: tuple[Params], tangents: tuple[Pa
 _rollout_fast_primal.defjvp(_rollout_fast_jvp, symbolic_zeros=True)
 
 
+def check_pair(params: Params, static: Static) -> None:
+    """ConfigError (one line) unless params and static come from one build: the types, the controller
+    the gains are for, the number of links, and JAX's float width against the one they were built in.
+    At trace time, on static information only: nothing is computed."""
+    if not isinstance(static, Static):
+        raise ConfigError(f"rollout: static must be the Static of fatjax.build(config), got {type(static).__name__}")
+    if not isinstance(params, Params):
+        raise ConfigError(f"rollout: params must be the Params of fatjax.build(config), got {type(params).__name__}")
+    want = controller_spec(static.controller).gains
+    if type(params.controller.gains) is not want:
+        raise ConfigError(f"rollout: params hold {type(params.controller.gains).__name__} but static is for the {static.controller!r} "
+                          "controller; build both from one config")
+    n = jax.numpy.shape(params.plant.arm.link_lengths)[-1:]
+    if n != (static.n_links,):
+        raise ConfigError(f"rollout: params are for a {n[0] if n else '?'}-link arm, static for a {static.n_links}-link one; build both from one config")
+    if static.precision is not None and (static.precision == "float64") != bool(jax.config.jax_enable_x64):
+        now = "float64" if jax.config.jax_enable_x64 else "float32"
+        raise ConfigError(f"simulation.precision: these Params were built in {static.precision}, but JAX now runs {now} (a later "
+                          "fatjax.build of the other precision switched it); build them again, or set jax_enable_x64 back")
+
+
 def _dispatch(params: Params, static: Static, fast: Callable[[Params, Static], RolloutResult]) -> RolloutResult:
     """`fast` where the controller has a LinearForm and the integrator a tableau, else the straightforward
     formulation. Whatever static.stages: the stage layout is the straightforward formulation's (every
     derivative of `rollout`); the values stay the fast formulation's, which for the standard controller are
     about twice as fast as the rolled straightforward ones (docs/performance.md, "Rolled stages")."""
+    check_pair(params, static)
     if static.integrator not in INTEGRATORS:
         raise ValueError(f"simulation.integrator: unknown {static.integrator!r}; expected one of {tuple(INTEGRATORS)}")
     if static.integrator in TABLEAUS and controller_spec(static.controller).linear_form is not None:

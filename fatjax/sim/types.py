@@ -32,7 +32,10 @@ class Static:
     (every derivative of `rollout`, and rollout_reference's values), "inline" (a copy of the vector field
     per stage) or "rolled" (a lax.scan over one copy: fatjax.sim.integrator.rk_step); the values of
     `rollout` stay the fast formulation's either way; "auto" is read as "inline" here (fatjax-tune's
-    training resolves it: tuning.train.training_stages).
+    training resolves it: tuning.train.training_stages); precision: the float width the Params were built
+    in ("float64" | "float32", simulation.precision; None, as a hand-made Static has it, is not checked):
+    `rollout` refuses to run while JAX's x64 mode says otherwise (a later build of another precision
+    switches it, and the Params would silently run in the other width).
     """
 
     n_links: int = 2
@@ -44,6 +47,7 @@ class Static:
     save_every: int = 0
     divergence_threshold: float = 1e6
     stages: str = "auto"
+    precision: str | None = None
 
     @property
     def basis_terms(self) -> int:
