@@ -149,3 +149,22 @@ def test_rollout_direct_equals_rollout_and_its_forward_mode_agrees(short_cfg):
     _, t_dir = jax.jvp(lambda kp, kc: metrics_of(rollout_direct, kp, kc), (g.Kp, g.Kc), tangent)
     np.testing.assert_allclose(np.asarray(t_dir), np.asarray(t_ref), rtol=1e-9)
     assert np.all(np.abs(np.asarray(t_ref)) > 0.0)  # every metric moves with the gains
+
+
+def test_a_start_out_of_reach_is_flagged_diverged_at_t0_not_clamped(short_cfg):
+    """A `trajectory.start` replaced out of the arm's reach: initial_state clamps it onto the workspace's
+    edge, so the run is flagged diverged at t = 0 (its numbers never reported as a run's), in both
+    formulations and per scenario under vmap; a reachable start is untouched."""
+    from fatjax.sim.rollout import rollout_reference
+
+    params, static = build(short_cfg(**{"simulation.duration": 0.02}), save_every=0)
+    far = replace(params, {"trajectory.start": jnp.array([5.0, 5.0])})
+    for run in (rollout, rollout_reference):
+        m = run(far, static).metrics
+        assert bool(m.diverged) and float(m.divergence_time) == 0.0
+        assert all(np.isfinite(float(getattr(m, k))) for k in ("mse_task", "mse_current", "peak_voltage", "rms_voltage"))
+        assert not bool(run(params, static).metrics.diverged)
+    starts = jnp.array([params.trajectory.start, [5.0, 5.0], params.trajectory.start])
+    batch = jax.vmap(lambda s: rollout(replace(params, {"trajectory.start": s}), static).metrics)(starts)
+    assert batch.diverged.tolist() == [False, True, False]
+    assert batch.divergence_time.tolist()[1] == 0.0

@@ -306,11 +306,18 @@ def small_solve(a: Array, b: Array) -> Array:
     return jnp.linalg.solve(a, b)
 
 
+def elbow_cosine(lengths: Array, point: Array) -> Array:
+    """cos q2 of a 2-link arm whose tip is at point (m): |cos q2| > 1 where the point is out of reach."""
+    l1, l2 = lengths[0], lengths[1]
+    return (point[0] ** 2 + point[1] ** 2 - l1**2 - l2**2) / (2.0 * l1 * l2)
+
+
 def inverse_kinematics_2link(lengths: Array, point: Array) -> Array:
-    """Elbow-up (q2 > 0) joint angles placing a 2-link arm's tip at point (m)."""
+    """Elbow-up (q2 > 0) joint angles placing a 2-link arm's tip at point (m); a point out of reach
+    is clamped onto the workspace's edge (plant.start_reachable says which)."""
     l1, l2 = lengths[0], lengths[1]
     x, y = point[0], point[1]
-    c2 = (x**2 + y**2 - l1**2 - l2**2) / (2.0 * l1 * l2)
+    c2 = elbow_cosine(lengths, point)
     q2 = jnp.arccos(jnp.clip(c2, -1.0, 1.0))
     q1 = jnp.arctan2(y, x) - jnp.arctan2(l2 * trig.sin(q2), l1 + l2 * trig.cos(q2))
     return jnp.stack([q1, q2])

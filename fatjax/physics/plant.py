@@ -13,7 +13,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.physics import arm, contact, motor
+from fatjax.physics import arm, contact, motor, trig
 from fatjax.physics.arm import ArmParams
 from fatjax.physics.contact import WallParams
 from fatjax.physics.motor import MotorParams
@@ -84,6 +84,19 @@ def lumped_uncertainty(p: PlantParams, x: PlantState, hdd: Array) -> Array:
     """The true Xi of eq 9, Xi = h'' - J^-T H I, shape (n,) m/s^2 (for plots and diagnostics)."""
     jac = arm.jacobian(p.arm.link_lengths, x.q)
     return hdd - arm.small_solve(jac.T, motor.torque(p.motor, x.current))
+
+
+def start_reachable(p: PlantParams, start: Array) -> Array:
+    """Whether the task point `start` ((x, y), or (x, y, phi) for n = 3 through its wrist point) lies in
+    the arm's reach, a () bool: initial_state clamps a point out of reach onto the workspace's edge, and
+    the rollout flags such a run as diverged at t = 0 (config.plausible's `reach` is the same test)."""
+    n = p.arm.link_lengths.shape[0]
+    lengths = p.arm.link_lengths
+    if n == 2:
+        point = start
+    else:
+        point = start[:2] - lengths[2] * jnp.stack([trig.cos(start[2]), trig.sin(start[2])])
+    return jnp.abs(arm.elbow_cosine(lengths, point)) <= 1.0
 
 
 def initial_state(p: PlantParams, start: Array) -> PlantState:

@@ -49,8 +49,8 @@ from fatjax.controllers import spec as controller_spec
 from fatjax.physics import plant as plant_mod
 from fatjax.physics.trajectory import Desired
 from fatjax.sim.integrator import TABLEAUS, ExpCoefficients, Tableau, exp_coefficients
-from fatjax.sim.loop import batched_as, closed_loop, current_decay, reference_signals, sample_of, scan_steps, select
-from fatjax.sim.metrics import finalize, initial_peaks, integrand_values, peak_inputs, update_peaks
+from fatjax.sim.loop import batched_as, closed_loop, current_decay, reference_signals, sample_of, scan_steps, select, start_peaks
+from fatjax.sim.metrics import finalize, integrand_values, peak_inputs, update_peaks
 from fatjax.sim.scalar import all_finite, barrier, chunks, combine, once, project, scalars
 from fatjax.sim.types import Params, RolloutResult, Sample, Static
 from fatjax.util.lanes import Lanes, as_array, as_arrays, lane_max_abs
@@ -118,7 +118,6 @@ def _setup(params: Params, static: Static) -> tuple[_Fast, tuple]:
     """The constants of the stages and the initial carry (k = 0, small state, weight blocks,
     proj (R, 3), peaks), from the closed loop's initial state as the reference starts it."""
     form = controller_spec(static.controller).linear_form(static.n_links, dict(static.options))
-    dtype = params.plant.arm.link_lengths.dtype
     y0_flat, _, unravel0 = closed_loop(params, static)
     x0, c0, integrals0 = unravel0(y0_flat)
     _, zz5_0, _ = _signals(params, static, form, jnp.asarray(0))
@@ -139,7 +138,7 @@ def _setup(params: Params, static: Static) -> tuple[_Fast, tuple]:
     rate_i = current_decay(params)  # (n,) 1/s
     fx = _Fast(params, static, TABLEAUS[static.integrator], form, leaves0, treedef, lanes, blocks, n_r, decay, rate_i, scalars(rate_i), low0, wt0)
     # k stays shared by a batch (the time-only signals depend on it alone); the rest is per scenario.
-    return fx, (jnp.asarray(0), *batched_as((low0, wt0, proj0, initial_peaks(dtype)), params))
+    return fx, (jnp.asarray(0), *batched_as((low0, wt0, proj0, start_peaks(params, static)), params))
 
 
 def _tree_of(fx: _Fast, entries: list[Array]) -> Any:

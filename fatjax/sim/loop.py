@@ -22,7 +22,7 @@ from fatjax.physics import plant as plant_mod
 from fatjax.physics.basis import fourier_basis
 from fatjax.physics.plant import PlantParams
 from fatjax.physics.trajectory import desired, task_start
-from fatjax.sim.metrics import INTEGRALS, integrands
+from fatjax.sim.metrics import INTEGRALS, initial_peaks, integrands
 from fatjax.sim.types import Params, Sample, Static
 
 
@@ -166,6 +166,16 @@ def sample_of(pp: PlantParams, r0: Reference, aux: tuple, on: Array) -> Sample:
         r0.t, x.q, x.qd, x.current, meas.h, meas.hd, meas.force, r0.desired.pos, out.target, out.reference,
         out.current_ref, out.voltage, out.xi_hat, plant_mod.lumped_uncertainty(pp, x, hdd), out.f_hat, on & (pp.payload.mass > 0),
     )
+
+
+def start_peaks(params: Params, static: Static) -> Array:
+    """The (5,) peaks a rollout starts from: fatjax.sim.metrics.initial_peaks, with the run flagged as
+    diverged at t = 0 when its start is out of the arm's reach (initial_state clamped it: a clipped
+    run's numbers are never reported as a run's)."""
+    dtype = params.plant.arm.link_lengths.dtype
+    ok = plant_mod.start_reachable(params.plant, task_start(params.trajectory, static.n_links))
+    p0 = initial_peaks(dtype)
+    return jnp.stack([p0[0], p0[1], p0[2], jnp.where(ok, 0.0, 1.0).astype(dtype), jnp.where(ok, jnp.inf, 0.0).astype(dtype)])
 
 
 def closed_loop(params: Params, static: Static) -> tuple[Array, Callable[[Array, Reference, Array], tuple[Array, tuple]], Callable]:

@@ -15,8 +15,8 @@ from jax import Array
 from fatjax.controllers import Reference
 from fatjax.physics import plant as plant_mod
 from fatjax.sim.integrator import INTEGRATORS, TABLEAUS
-from fatjax.sim.loop import batched_as, closed_loop, current_decay, reference_signals, sample_of, scan_steps
-from fatjax.sim.metrics import finalize, initial_peaks, peak_inputs, update_peaks
+from fatjax.sim.loop import batched_as, closed_loop, current_decay, reference_signals, sample_of, scan_steps, start_peaks
+from fatjax.sim.metrics import finalize, peak_inputs, update_peaks
 from fatjax.sim.types import Params, RolloutResult, Sample, Static
 
 
@@ -124,7 +124,7 @@ def _straightforward(params: Params, static: Static, residuals: tuple[bool, Arra
         return sample_of(pp, unpack(xs[0][0]), aux, on)
 
     xs_all = (stages, t_k, h_k)
-    carry0 = batched_as((y0, initial_peaks(dtype)), params)
+    carry0 = batched_as((y0, start_peaks(params, static)), params)
     save_every = static.save_every if residuals is None else 1
     (y_end, peaks), traj = scan_steps(step, sample, carry0, xs_all, n_steps, save_every)
     integrals = unravel(y_end)[2]
