@@ -369,6 +369,7 @@ API_CASES = [
     ("build-a-plain-dict", lambda d: _fj().build({"simulation": {}}), "build: expected the Config"),
     ("batch-a-plain-dict", lambda d: _fj().simulate_batch({"simulation": {}}, {"payload.mass": [1.0]}), "simulate_batch: expected the Config"),
     ("batch-booleans", _api_batch({"payload.mass": np.array([True, False])}), "payload.mass"),
+    ("batch-a-static-key", _api_batch({"simulation.duration": [1.0]}), "simulation.duration: cannot vary per scenario (it is static"),
     ("replace-strings-in-a-list", lambda d: _fj().replace(_fj().build(_cfg())[0], {"proposed.Kp": ["900", "1e3"]}), "proposed.Kp: expected a number"),
     ("replace-booleans", lambda d: _fj().replace(_fj().build(_cfg())[0], {"proposed.Kp": [True, False]}), "proposed.Kp: expected a number"),
     ("replace-complex-jax-array", lambda d: _fj().replace(_fj().build(_cfg())[0], {"proposed.Kp": __import__("jax").numpy.array([1 + 2j, 1.0])}),

@@ -87,8 +87,10 @@ def check_keys(keys: Iterable[str], controller_kind: str) -> None:
         if not isinstance(key, str):
             raise ConfigError(f"scenarios: keys must be dotted config keys (strings), got {key!r}")
         if key not in batchable():
-            why = "is not a config key" if not _in_schema(key) else "cannot vary per scenario (static or shared)"
-            raise ConfigError(f"{key}: {why}{suggest(key, batchable())}")
+            if _in_schema(key):  # a real key that sets the structure: a near name would mislead
+                raise ConfigError(f"{key}: cannot vary per scenario (it is static or shared: it sets the grid, the controller or "
+                                  "its structure); set it in the config (load_config overrides) and build again")
+            raise ConfigError(f"{key}: is not a config key{suggest(key, batchable())}")
         table = key.split(".")[0]
         if table in registry.REGISTRY and table != controller_kind:
             raise ConfigError(f"{key}: not a gain of the controller being run ({controller_kind})")
@@ -208,7 +210,8 @@ def share_equal(stacked: Params) -> tuple[Params, Params]:
         shape = np.shape(leaf)
         if not shape or shape[0] == 0 or (size is not None and shape[0] != size):
             raise ValueError(f"share_equal: leaf {jax.tree_util.keystr(path)} has shape {shape}; every leaf needs the leading "
-                             f"batch axis{' (of at least one scenario)' if size is None else f' of size {size}'}")
+                             f"batch axis{' (of at least one scenario)' if size is None else f' of size {size}'} (a Params of one "
+                             "scenario? stack B of them first: jax.tree.map(lambda *x: jnp.stack(x), p1, p2, ...))")
         size = shape[0]
     out, axes = [], []
     for _, leaf in flat:
@@ -299,7 +302,8 @@ def scenario_arrays(params: Params, scenarios: Mapping[str, Any]) -> tuple[dict[
             shown = shown if len(shown) <= 60 else shown[:57] + "..."
             raise ConfigError(f"{key}: scenario values must be numbers, one per scenario (or one vector each, all the same length); got {shown}") from None
         if a.ndim == 0 or a.shape[1:] not in ((), tuple(leaf.shape)):
-            raise ConfigError(f"{key}: scenario values have shape {a.shape}; expected (B,) or (B, {', '.join(map(str, leaf.shape))})")
+            want = "(B,)" if leaf.ndim == 0 else f"(B,) or (B, {', '.join(map(str, leaf.shape))})"
+            raise ConfigError(f"{key}: scenario values have shape {a.shape}; expected {want}")
         if size is not None and a.shape[0] != size:
             raise ConfigError(f"{key}: {a.shape[0]} scenarios, but other keys have {size}")
         size = a.shape[0]
