@@ -117,3 +117,15 @@ def test_override_of_a_controller_that_does_not_run_is_refused():
     assert load_config("configs/circle.toml", {"controller.kind": "nominal"})["proposed"]["Kp"] == [1200.0, 1200.0]
     load_config("configs/circle.toml", {"standard.Kd": [20.0, 20.0]}, running=("proposed", "standard"))
 
+
+def test_overrides_take_numpy_and_jax_values():
+    """A mapping of overrides may hold numpy and JAX values, nested in lists too: they are the numbers
+    they hold (a float32 scalar its float32 value), as a TOML literal would be."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    cfg = load_config("configs/circle.toml", {"proposed.Kp": np.array([900.0, 901.0]), "payload.mass": np.float64(2.5),
+                                              "robot.link_masses": [np.float32(0.5), jnp.asarray(0.25)], "wall.stiffness": jnp.asarray(4e3)})
+    assert cfg["proposed"]["Kp"] == [900.0, 901.0] and cfg["payload"]["mass"] == 2.5
+    assert cfg["robot"]["link_masses"] == [0.5, 0.25] and cfg["wall"]["stiffness"] == 4e3
+

@@ -382,6 +382,11 @@ API_CASES = [
                                                                            fitted=False)[0], _fj().build(_cfg())[1]), "rollout: params are for a 3-link arm"),
     ("rollout-static-none", lambda d: _fj().rollout(_fj().build(_cfg())[0], None), "rollout: static must be the Static"),
     ("rollout-in-another-precision", lambda d: _api_other_precision(), "simulation.precision: these Params were built in float64, but JAX now runs float32"),
+    ("replace-a-prng-key", lambda d: _fj().replace(_fj().build(_cfg())[0], {"payload.mass": __import__("jax").random.key(0)}), "payload.mass: expected a number"),
+    ("overrides-a-traced-value", lambda d: __import__("jax").jit(lambda m: load_config(CIRCLE, {"payload.mass": m}))(1.0), "payload.mass: expected a number"),
+    ("rollout-reference-static-of-another-controller",
+     lambda d: __import__("fatjax.sim.rollout").sim.rollout.rollout_reference(_fj().build(_cfg(**{"controller.kind": "standard"}))[0], _fj().build(_cfg())[1]),
+     "rollout: params hold StandardGains"),
 ]
 
 

@@ -207,6 +207,21 @@ def _split_key(dotted: str, subtables: bool = False) -> tuple[str, str]:
     return table, key
 
 
+def _plain(value: Any) -> Any:
+    """A numpy or JAX value (an array, a scalar, nested in lists) as the Python numbers and lists a TOML
+    value would be; a traced value (under jit or vmap) is left as it is, for the schema to refuse."""
+    import sys
+
+    jax_core = sys.modules.get("jax.core")  # only if JAX is loaded: config stays importable without it
+    if jax_core is not None and isinstance(value, jax_core.Tracer):
+        return value
+    if hasattr(value, "dtype") and hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """'TABLE.KEY=VALUE' (or 'TABLE.SUBTABLE.KEY=VALUE' for a subtable of an owned table) with VALUE a
     TOML literal (bare words are taken as strings)."""
@@ -567,7 +582,7 @@ def load_config(
                           f"got {type(overrides).__name__} {str(overrides)[:40]!r}")
     if overrides:
         if isinstance(overrides, Mapping):  # numpy and JAX values as the TOML values they stand for
-            items = [(k, v.tolist() if hasattr(v, "tolist") and hasattr(v, "dtype") else v) for k, v in overrides.items()]
+            items = [(k, _plain(v)) for k, v in overrides.items()]
         else:
             items = []
             for o in overrides:

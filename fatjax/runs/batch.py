@@ -112,12 +112,21 @@ def _leaf(params: Params, key: str) -> Array:
     return getattr(params.controller.gains, field)
 
 
+def _one_line(value: Any, width: int = 60) -> str:
+    """repr(value) on one line, at most `width` characters (an error message is one line)."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def _dtype_kind(value: Any) -> str | None:
     """numpy's dtype kind of a value ('f', 'i', 'b', 'c', 'U', 'O', ...): a JAX array's or tracer's own,
     else what np.asarray makes of it; None where numpy cannot tell (a list holding tracers)."""
     dtype = getattr(value, "dtype", None)
     if dtype is not None:
-        return np.dtype(dtype).kind
+        try:
+            return np.dtype(dtype).kind
+        except TypeError:  # a dtype numpy cannot read (a PRNG key's): not numbers
+            return "O"
     try:
         return np.asarray(value).dtype.kind
     except Exception:  # a list of tracers: jnp.asarray below converts it or says why not
@@ -129,11 +138,11 @@ def _as_leaf(key: str, leaf: Array, value: Any) -> Array:
 
     if isinstance(value, (str, bytes, bool, np.bool_)) or _dtype_kind(value) not in (None, *"iuf"):
         # booleans, strings (a list of them too) and complex numbers are not gains: refused, not cast
-        raise ConfigError(f"{key}: expected a number or an array of numbers, got {value!r}")
+        raise ConfigError(f"{key}: expected a number or an array of numbers, got {_one_line(value)}")
     try:
         v = jnp.asarray(value, dtype=leaf.dtype)
     except (TypeError, ValueError):
-        raise ConfigError(f"{key}: expected a number or an array of numbers, got {value!r}") from None
+        raise ConfigError(f"{key}: expected a number or an array of numbers, got {_one_line(value)}") from None
     except OverflowError:  # a Python int beyond float range (10**400)
         raise ConfigError(f"{key}: {str(value)[:20]}... is beyond the range of a {jnp.dtype(leaf.dtype).name}") from None
     if v.shape == leaf.shape:

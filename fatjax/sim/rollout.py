@@ -89,7 +89,7 @@ def check_pair(params: Params, static: Static) -> None:
     if static.precision is not None and (static.precision == "float64") != bool(jax.config.jax_enable_x64):
         now = "float64" if jax.config.jax_enable_x64 else "float32"
         raise ConfigError(f"simulation.precision: these Params were built in {static.precision}, but JAX now runs {now} (a later "
-                          "fatjax.build of the other precision switched it); build them again, or set jax_enable_x64 back")
+                          "fatjax.build of the other precision, or jax.enable_x64, switched it); build them again, or set jax_enable_x64 back")
 
 
 def _dispatch(params: Params, static: Static, fast: Callable[[Params, Static], RolloutResult]) -> RolloutResult:
@@ -145,6 +145,11 @@ differentiation `rollout` returns the straightforward formulation's values along
 this one the fast formulation's: they agree to rounding.
 """
 
-rollout_reference = jax.jit(_rollout_reference, static_argnames="static")
+def _rollout_reference_checked(params: Params, static: Static) -> RolloutResult:
+    check_pair(params, static)
+    return _rollout_reference(params, static)
+
+
+rollout_reference = jax.jit(_rollout_reference_checked, static_argnames="static")
 rollout_reference.__doc__ = """`rollout` by the straightforward formulation (flat state, generic integrator, the
 controller's step): slower; equal to `rollout` up to rounding (a test checks 1e-12)."""
