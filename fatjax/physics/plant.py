@@ -96,7 +96,10 @@ def start_reachable(p: PlantParams, start: Array) -> Array:
         point = start
     else:
         point = start[:2] - lengths[2] * jnp.stack([trig.cos(start[2]), trig.sin(start[2])])
-    return jnp.abs(arm.elbow_cosine(lengths, point)) <= 1.0
+    c2 = arm.elbow_cosine(lengths, point)
+    # A few ulps of slack: load_config's test runs in float64 numpy, this one in the run's width, and a
+    # float32 start its margin keeps inside the reach must not round out of it.
+    return jnp.abs(c2) <= 1.0 + 8.0 * jnp.finfo(c2.dtype).eps
 
 
 def initial_state(p: PlantParams, start: Array) -> PlantState:
