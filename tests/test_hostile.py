@@ -810,3 +810,36 @@ def test_an_interrupted_run_leaves_the_folder_as_found_or_marked(tmp_path):
     rundir.abandon_all()
     assert "ended early (interrupted)" in (out / rundir.INCOMPLETE).read_text() and "a.csv" in (out / rundir.INCOMPLETE).read_text()
     assert not (out / rundir.LOCK).exists() and rd not in rundir._ACTIVE
+    # A second run interrupted before it wrote anything leaves the first run's marker as it was: that run is
+    # still unfinished (it used to delete it), whether the interrupt unwinds or the hard exit settles it.
+    before = (out / rundir.INCOMPLETE).read_text()
+    with pytest.raises(KeyboardInterrupt), rundir.run_dir(out, "--out", "z"):
+        raise KeyboardInterrupt
+    assert (out / rundir.INCOMPLETE).read_text() == before and not (out / rundir.LOCK).exists()
+    rundir.RunDir(out, "--out", "w").__enter__()
+    rundir.abandon_all()
+    assert (out / rundir.INCOMPLETE).read_text() == before and not (out / rundir.LOCK).exists()
+
+
+def test_an_interrupt_while_a_run_claims_its_folder_leaves_no_lock(tmp_path, monkeypatch):
+    """Ctrl-C between taking the lock and writing the marker: the lock is released and an earlier
+    run's INCOMPLETE is put back (the run is registered for the hard exit from the lock on)."""
+    from fatjax.util import rundir
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / rundir.INCOMPLETE).write_text("started earlier: x\nended early (interrupted); finished files: a.csv\n")
+    before = (out / rundir.INCOMPLETE).read_text()
+    real, calls = rundir.atomic_write_text, []
+
+    def interrupted_once(path, text):
+        calls.append(path)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return real(path, text)
+
+    monkeypatch.setattr(rundir, "atomic_write_text", interrupted_once)
+    with pytest.raises(KeyboardInterrupt):
+        rundir.RunDir(out, "--out", "y").__enter__()
+    assert not (out / rundir.LOCK).exists() and not rundir._ACTIVE
+    assert (out / rundir.INCOMPLETE).read_text() == before

@@ -16,10 +16,11 @@ which promises:
   are removed (only those: files the user put there are never touched), so an old sweep's
   figures do not sit beside the new sweep's;
 - a run refused for its input (a ConfigError) or interrupted (Ctrl-C) before it wrote anything
-  leaves the folder as it found it (a folder it created is removed);
-- a run that ends early (an exception, Ctrl-C, a kill) leaves `INCOMPLETE`, a text file that
-  says when the run started, what it was and which files it did finish; a completed run
-  removes it.
+  leaves the folder as it found it (a folder it created is removed, an earlier run's INCOMPLETE
+  stays: that run is still unfinished), Ctrl-C while it claims the folder included;
+- a run that ends early (an exception, Ctrl-C) leaves `INCOMPLETE`, a text file that says when
+  the run started, what it was and which files it did finish; a killed run (a signal that cannot
+  be caught) leaves it saying that it ran, without the list; a completed run removes it.
 """
 
 from __future__ import annotations
@@ -62,6 +63,8 @@ class RunDir:
         self.written: list[str] = []
         self.previous: list[str] = []
         self._locked = False
+        self._marker: str | None = None  # the INCOMPLETE a previous run left, put back if this one leaves nothing
+        self._started = ""
 
     # -------------------------------------------------------------- lock
     def _lock(self) -> None:
@@ -112,19 +115,24 @@ class RunDir:
         self._existed = self.path.exists()
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock()
+        _ACTIVE.append(self)  # from the lock on: a hard exit (Ctrl-C) in what follows still settles the folder
         try:
+            with contextlib.suppress(OSError, UnicodeDecodeError):
+                self._marker = (self.path / INCOMPLETE).read_text()
             with contextlib.suppress(OSError, ValueError, TypeError, AttributeError):
                 old = json.loads((self.path / MANIFEST).read_text())
                 self.previous = [f for f in old.get("files", []) if isinstance(f, str)]
             started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
             self._started = started
             atomic_write_text(self.path / INCOMPLETE, f"started {started}: {self.command}\nrunning (pid {os.getpid()}); "
-                              f"if this file remains, the run ended early and the files it finished are listed in {MANIFEST}\n")
+                              "if this file remains, the run was killed before it could say which files it finished "
+                              f"({MANIFEST}, if any, may be an earlier run's)\n")
             add_write_hook(self._note)
         except BaseException:
-            self._unlock()
+            if self in _ACTIVE:
+                _ACTIVE.remove(self)
+            self._undo()
             raise
-        _ACTIVE.append(self)
         return self
 
     def __exit__(self, kind: type[BaseException] | None, err: BaseException | None, tb: object) -> None:
@@ -160,8 +168,13 @@ class RunDir:
         self._unlock()
 
     def _undo(self) -> None:
+        """The folder as this run found it: the previous run's INCOMPLETE put back (an earlier run that
+        ended early is still unfinished), else none; the lock released; a folder it created removed."""
         with contextlib.suppress(OSError):
-            (self.path / INCOMPLETE).unlink()
+            if self._marker is not None:
+                atomic_write_text(self.path / INCOMPLETE, self._marker)
+            else:
+                (self.path / INCOMPLETE).unlink()
         self._unlock()
         if not self._existed:
             with contextlib.suppress(OSError):
