@@ -43,7 +43,7 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
     starts; tune.mode = "auto" counted as reverse mode); gauss_newton
     holds its residual Jacobian (training scenarios x steps x stages x links, by tuned scalar); sqp with
     candidate peaks or the Gauss-Newton matrix its Jacobian over the recorded rollout."""
-    from fatjax.runs.memory import _gb, available_bytes, check_batch, check_run
+    from fatjax.runs.memory import _gb, available_bytes, check_run
 
     methods = methods or (spec.method,)
     steps = check_run(cfg, spec.train_samples, 1, "tune.train_samples")
@@ -53,8 +53,7 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
             m, spec.train_samples * int(o.get("population", 0) or 16))
         evals = per_iter * spec.iterations + spec.validation_samples * (spec.iterations // spec.validate_every + 1)
         check_run(cfg, evals, 1, "tune.iterations (with tune.train_samples, tune.batch)")
-    for n, key in ((spec.train_samples, "tune.train_samples"), (spec.validation_samples, "tune.validation_samples")):
-        check_batch(cfg, n, n, 1, 1, keys=(key, key))
+    check_scenario_sets(cfg, spec)
     n = cfg.n_links
     kind = cfg["controller"]["kind"]
     d = sum(len(v) if isinstance(v, list) else 1 for v in (cfg[kind][g] for g in spec.gains))  # tuned scalars
@@ -97,6 +96,15 @@ def check_tune_budget(cfg: Any, spec: Any, methods: tuple[str, ...] | None = Non
         else:
             key = "tune.train_samples"
         check_gradient_memory(cfg, b, steps, key)
+
+
+def check_scenario_sets(cfg: Any, spec: Any) -> None:
+    """The setup evaluates the initial gains on the whole training and the whole validation set, each in
+    one batch: ConfigError naming tune.train_samples or tune.validation_samples when one will not fit."""
+    from fatjax.runs.memory import check_batch
+
+    for n, key in ((spec.train_samples, "tune.train_samples"), (spec.validation_samples, "tune.validation_samples")):
+        check_batch(cfg, n, n, 1, 1, keys=(key, key))
 
 
 def check_gradient_memory(cfg: Any, scenarios: int, steps: int, key: str) -> None:

@@ -345,15 +345,14 @@ def run_grad_cost(args: argparse.Namespace) -> int:
     for g in subset:
         if g not in spec.gains:
             raise UsageError(f"--subset: {g!r} is not among tune.gains ({', '.join(spec.gains)})")
-    from fatjax.runs.memory import check_batch, check_run
-    from tuning.checks import check_gradient_memory, check_validation_set
+    from fatjax.runs.memory import check_run
+    from tuning.checks import check_gradient_memory, check_scenario_sets, check_validation_set
 
     # What grad-cost runs, before setup compiles it: the setup's initial gains on the training and
     # validation sets, then a few timed forward and gradient calls of the training set (not the run's iterations).
     check_validation_set(spec)
     steps = check_run(cfg, spec.train_samples, 36, "tune.train_samples")  # 3 programs x (a first call + 5 rounds), twice with --subset
-    for n, key in ((spec.train_samples, "tune.train_samples"), (spec.validation_samples, "tune.validation_samples")):
-        check_batch(cfg, n, n, 1, 1, keys=(key, key))
+    check_scenario_sets(cfg, spec)
     check_gradient_memory(cfg, spec.train_samples, steps, "tune.train_samples")
     if args.starts > 1:  # the batched value-and-gradient over --starts x the training set: a first call and 3 rounds
         check_run(cfg, args.starts * spec.train_samples, 4, "--starts (with tune.train_samples)")

@@ -32,8 +32,6 @@ from fatjax.util.schema import ConfigError, Field, check_value, number, suggest,
 # the paper's circle with the payload within 1e-4 (relative) of a converged run
 # (tests/test_grid.py checks the shipped configs; `fatjax bench` prints the errors).
 DT_MAX_CAP = 1e-3
-# Overrides for a converged reference run (the own scheme, 50x finer than the defaults in the
-# flat parts, 10x at the anchors): `fatjax bench` and `fatjax convergence` measure errors against it.
 class StabilityError(ConfigError):
     """A step beyond the integrator's stability limit for the config's fastest mode: a finding about a
     grid (fatjax convergence reports it as that grid's row), not a malformed value."""
@@ -45,6 +43,8 @@ def repository_config_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "configs"
 
 
+# Overrides for a converged reference run (the own scheme, 50x finer than the defaults in the
+# flat parts, 10x at the anchors): `fatjax bench` and `fatjax convergence` measure errors against it.
 CONVERGED_GRID = {"simulation.grid": "graded", "simulation.dt_max": 2e-5, "simulation.growth": 1.02, "simulation.dt_min": 1e-7}
 # simulation.tolerance: below 1e-7 no check is possible (CONVERGED_GRID is held to diffrax's and scipy's
 # solutions at 1e-7, tests/test_peers.py); above 1e-2 a metric is hardly computed at all.

@@ -104,7 +104,7 @@ def implausible(cfg: Any, scenarios: Mapping[str, Any] | None = None, size: int 
             flags.append(Flag(mask, key, reason))
 
     for key, (lo, hi) in PLAUSIBLE_RANGE.items():
-        width = 1 if key.startswith(("wall.", "payload.", "trajectory.")) or key.endswith(".basis_period") else n
+        width = int(np.size(cfg.get(key)))  # a scalar key 1, a per-joint key n
         v = per(key, width)
         rule(((v < lo) | (v > hi)).any(axis=1), key, f"outside the plausible range [{lo:g}, {hi:g}] (a unit slip or a typo?)")
     mass, t_on, t_off = per("payload.mass", 1)[:, 0], per("payload.t_on", 1)[:, 0], per("payload.t_off", 1)[:, 0]

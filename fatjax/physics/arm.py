@@ -323,12 +323,16 @@ def inverse_kinematics_2link(lengths: Array, point: Array) -> Array:
     return jnp.stack([q1, q2])
 
 
+def wrist_point(lengths: Array, point: Array, orientation: Array) -> Array:
+    """(2,) m: the tip of link 2 of a 3-link arm whose tip is at point (2,) m with orientation phi () rad."""
+    return point - lengths[2] * jnp.stack([trig.cos(orientation), trig.sin(orientation)])
+
+
 def inverse_kinematics_3link(lengths: Array, point: Array, orientation: Array) -> Array:
     """Joint angles (3,) placing a 3-link arm's tip at point (2,) m with orientation phi () rad.
 
     Closed form: the wrist (tip of link 2) is point - l3 (cos phi, sin phi); links 1, 2
     reach it elbow up (q2 > 0); q3 = phi - q1 - q2.
     """
-    wrist = point - lengths[2] * jnp.stack([trig.cos(orientation), trig.sin(orientation)])
-    q12 = inverse_kinematics_2link(lengths[:2], wrist)
+    q12 = inverse_kinematics_2link(lengths[:2], wrist_point(lengths, point, orientation))
     return jnp.concatenate([q12, (orientation - q12[0] - q12[1])[None]])

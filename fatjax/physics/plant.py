@@ -13,7 +13,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from fatjax.physics import arm, contact, motor, trig
+from fatjax.physics import arm, contact, motor
 from fatjax.physics.arm import ArmParams
 from fatjax.physics.contact import WallParams
 from fatjax.physics.motor import MotorParams
@@ -90,12 +90,8 @@ def start_reachable(p: PlantParams, start: Array) -> Array:
     """Whether the task point `start` ((x, y), or (x, y, phi) for n = 3 through its wrist point) lies in
     the arm's reach, a () bool: initial_state clamps a point out of reach onto the workspace's edge, and
     the rollout flags such a run as diverged at t = 0 (config.plausible's `reach` is the same test)."""
-    n = p.arm.link_lengths.shape[0]
     lengths = p.arm.link_lengths
-    if n == 2:
-        point = start
-    else:
-        point = start[:2] - lengths[2] * jnp.stack([trig.cos(start[2]), trig.sin(start[2])])
+    point = start if lengths.shape[0] == 2 else arm.wrist_point(lengths, start[:2], start[2])
     c2 = arm.elbow_cosine(lengths, point)
     # A few ulps of slack: load_config's test runs in float64 numpy, this one in the run's width, and a
     # float32 start its margin keeps inside the reach must not round out of it.

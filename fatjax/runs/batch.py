@@ -307,9 +307,8 @@ def scenario_arrays(params: Params, scenarios: Mapping[str, Any]) -> tuple[dict[
                 raise TypeError(raw.dtype)
             a = np.asarray(raw, dtype=np.dtype(leaf.dtype))
         except (ValueError, TypeError, OverflowError):
-            shown = repr(value)
-            shown = shown if len(shown) <= 60 else shown[:57] + "..."
-            raise ConfigError(f"{key}: scenario values must be numbers, one per scenario (or one vector each, all the same length); got {shown}") from None
+            raise ConfigError(f"{key}: scenario values must be numbers, one per scenario (or one vector each, all the same length); "
+                              f"got {_one_line(value)}") from None
         if a.ndim == 0 or a.shape[1:] not in ((), tuple(leaf.shape)):
             want = "(B,)" if leaf.ndim == 0 else f"(B,) or (B, {', '.join(map(str, leaf.shape))})"
             raise ConfigError(f"{key}: scenario values have shape {a.shape}; expected {want}")

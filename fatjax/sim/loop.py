@@ -174,8 +174,7 @@ def start_peaks(params: Params, static: Static) -> Array:
     run's numbers are never reported as a run's)."""
     dtype = params.plant.arm.link_lengths.dtype
     ok = plant_mod.start_reachable(params.plant, task_start(params.trajectory, static.n_links))
-    p0 = initial_peaks(dtype)
-    return jnp.stack([p0[0], p0[1], p0[2], jnp.where(ok, 0.0, 1.0).astype(dtype), jnp.where(ok, jnp.inf, 0.0).astype(dtype)])
+    return initial_peaks(dtype).at[3].set(jnp.where(ok, 0.0, 1.0)).at[4].set(jnp.where(ok, jnp.inf, 0.0))  # Peaks' diverged, divergence_time
 
 
 def closed_loop(params: Params, static: Static) -> tuple[Array, Callable[[Array, Reference, Array], tuple[Array, tuple]], Callable]:

@@ -67,8 +67,7 @@ def run_sweep(cfg: Config, spec: SweepSpec, show_progress: bool = True) -> Sweep
     values = sample(spec.dists, spec.samples, spec.seed)
     n_chunks = math.ceil(spec.samples / c)
     metrics = {}
-    for kind in spec.controllers:
-        ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+    for kind, ck in controller_configs(cfg, spec):
         vals = keys_for(kind, values)
         if show_progress:
             for note in extreme_warnings(ck, vals):
@@ -83,13 +82,23 @@ def run_sweep(cfg: Config, spec: SweepSpec, show_progress: bool = True) -> Sweep
     return SweepResult(spec, values, metrics, cfg, c, n_dev)
 
 
+def controller_configs(cfg: Config, spec: SweepSpec) -> Iterator[tuple[str, Config]]:
+    """(kind, the config run under that controller) for each of the sweep's controllers."""
+    for kind in spec.controllers:
+        yield kind, (cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind}))
+
+
+def _values_per_scenario(cfg: Config, spec: SweepSpec) -> int:
+    """How many numbers a scenario's draws hold (a vector key counts its entries)."""
+    return sum(int(np.prod(np.shape(cfg.get(k)) or (1,))) for k in spec.dists)
+
+
 def check_sweep_memory(cfg: Config, spec: SweepSpec, chunk: int) -> None:
     """ConfigError naming sweep.samples / sweep.chunk when the sweep will not fit in memory (fatjax.runs.memory)."""
     from fatjax.runs.memory import check_batch, check_run
 
-    per = sum(int(np.prod(np.shape(cfg.get(k)) or (1,))) for k in spec.dists)
-    for kind in spec.controllers:
-        ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+    per = _values_per_scenario(cfg, spec)
+    for _, ck in controller_configs(cfg, spec):
         check_run(ck, spec.samples, 1, "sweep.samples (--samples)")  # the work budget
         check_batch(ck, spec.samples, chunk, per, len(spec.controllers), keys=("sweep.samples (--samples)", "sweep.chunk (--chunk)"))
 
@@ -99,9 +108,8 @@ def check_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: in
     the work budget or memory (fatjax.runs.memory), before anything is sampled or compiled."""
     from fatjax.runs.memory import check_batch, check_run
 
-    per = sum(int(np.prod(np.shape(cfg.get(k)) or (1,))) for k in spec.dists)
-    for kind in spec.controllers:
-        ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+    per = _values_per_scenario(cfg, spec)
+    for _, ck in controller_configs(cfg, spec):
         check_run(ck, sum(sizes), 1 + repeats, "--throughput (with --repeats)")
         check_batch(ck, max(sizes), max(sizes), per, 1, keys=("--throughput", "--throughput"))
 
@@ -118,8 +126,7 @@ def measure_throughput(cfg: Config, spec: SweepSpec, sizes: list[int], repeats: 
 
     use_precision(cfg)
     values = sample(spec.dists, max(sizes), spec.seed)
-    for kind in spec.controllers:
-        ck = cfg if cfg["controller"]["kind"] == kind else cfg.with_values({"controller.kind": kind})
+    for kind, ck in controller_configs(cfg, spec):
         steps = time_grid(ck).n_steps  # the controllers' graded grids differ (their dt_max defaults do)
         for b in sizes:
             vals = {k: v[:b] for k, v in keys_for(kind, values).items()}
